@@ -1,0 +1,2 @@
+# PO4NCPA (placeholder until the agent lands).
+name: po4ncpa

@@ -1,0 +1,44 @@
+# Shared by every subcommand: the optical system, camera, NCPA and simulation engine.
+# Every key is documented here or in its group's file. Units are in the key names.
+defaults:
+  - telescope: elt
+  - coronagraph: svc
+  - ncpa: static
+  - _self_
+
+# One seed fixes everything: NCPA screens, photon noise, network initialisation, exploration.
+seed: 0
+# Where tensors live: auto (cuda if available, else cpu) | cpu | cuda. Asking for cuda without a GPU is an error.
+device: auto
+
+dm:
+  # Number of controlled modes: Zernike Noll first_noll .. first_noll + n_modes - 1,
+  # orthonormalised over the pupil (coefficient vector norm = RMS OPD in metres).
+  n_modes: 54
+  # First Noll index (2 = tip; piston is never controlled).
+  first_noll: 2
+  # Stroke per mode: commands are clipped to +-max_command_m metres of RMS OPD.
+  max_command_m: 2.0e-6
+
+camera:
+  # Focal-plane sampling in pixels per lambda/D. The paper's "8 px per lambda/D" is inconsistent
+  # with its 33 x 33 image over +-5.5 lambda/D; 3 px per lambda/D gives exactly 33 x 33.
+  pixels_per_lambda_d: 3
+  # Half field of view in lambda/D (image spans +-field_lambda_d).
+  field_lambda_d: 5.5
+  # Star flux entering the pupil, photons per frame (paper Table 1, mag_N = 1).
+  star_photons: 3.67e9
+  # Thermal background, photons per pixel per frame (paper Table 1).
+  background_photons: 1.0e8
+  # Photon (Poisson) noise on star + background. false gives noise-free images.
+  noise: true
+  # Subtract the known mean background from each frame (its shot noise stays).
+  subtract_background: true
+  # Frame rate in Hz: one environment step is 1 / frame_rate_hz seconds.
+  frame_rate_hz: 10.0
+
+sim:
+  # Optical propagation engine: hcipy (reference, one wavefront at a time) | torch (batched).
+  engine: hcipy
+  # Steps per episode (paper: 20 for training and static evaluation).
+  episode_steps: 20

@@ -1,0 +1,10 @@
+"""po4ncpa: PO4NCPA (model-based RL) for NCPA correction behind vortex coronagraphs on the ELT."""
+
+__version__ = "0.1.0"
+
+
+def make_env(*overrides: str, num_envs: int = 1, cfg=None):
+    """Environment composed from Hydra ``overrides``; see :func:`po4ncpa_cli.env.make_env`."""
+    from .env import make_env as _make_env
+
+    return _make_env(*overrides, num_envs=num_envs, cfg=cfg)

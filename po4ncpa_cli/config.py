@@ -1,0 +1,235 @@
+"""Configuration: composing the Hydra config tree and validating it.
+
+The YAML files under the top-level ``conf/`` directory are the single source of defaults and
+documentation. They are shipped inside the wheel as the package ``po4ncpa_cli.conf`` so that an
+installed console script finds them. This module
+
+* composes a config with Hydra's compose API (``compose``), exactly as the CLI does;
+* checks types against small OmegaConf structured schemas and values against allowed ranges
+  (``validate``), raising :class:`ConfigError` with a one-line message that names the key and
+  what is allowed.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from typing import Any, Optional, Sequence
+
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+CONF_MODULE = "po4ncpa_cli.conf"
+HYDRA_VERSION_BASE = "1.3"
+
+
+class ConfigError(ValueError):
+    """A user mistake in the configuration; its message is one line, shown without traceback."""
+
+
+# --------------------------------------------------------------------------------------------
+# Typed schemas (types only; defaults and documentation live in the YAML files).
+# --------------------------------------------------------------------------------------------
+@dataclass
+class TelescopeSchema:
+    name: str
+    diameter_m: float
+    pupil_pixels: int
+    segmented: bool
+    spider_width_m: float
+    crane_arm: bool
+    crane_width_m: float
+    crane_arm_index: int
+    supersampling: int
+    wavelength_m: float
+
+
+@dataclass
+class LyotSchema:
+    outer_diameter: float
+    inner_diameter: float
+    spider_oversize: float
+
+
+@dataclass
+class CoronagraphSchema:
+    type: str
+    charge: int
+    vortex_q: int
+    lyot: LyotSchema
+
+
+@dataclass
+class NcpaSchema:
+    mode: str
+    r0_m: float
+    r0_wavelength_m: float
+    L0_m: float
+    wind_speed_m_s: float
+    wind_direction_deg: float
+    oversampling: int
+    target_rms_nm: Optional[float]
+
+
+@dataclass
+class DmSchema:
+    n_modes: int
+    first_noll: int
+    max_command_m: float
+
+
+@dataclass
+class CameraSchema:
+    pixels_per_lambda_d: float
+    field_lambda_d: float
+    star_photons: float
+    background_photons: float
+    noise: bool
+    subtract_background: bool
+    frame_rate_hz: float
+
+
+@dataclass
+class SimSchema:
+    engine: str
+    episode_steps: int
+
+
+SCHEMAS: dict[str, type] = {
+    "telescope": TelescopeSchema,
+    "coronagraph": CoronagraphSchema,
+    "ncpa": NcpaSchema,
+    "dm": DmSchema,
+    "camera": CameraSchema,
+    "sim": SimSchema,
+}
+
+# Largest Noll index HCIPy's Zernike generator is used for here (radial order 20).
+MAX_NOLL = 231
+
+# (key, test, what is allowed). Tests take the value and the whole config.
+RANGE_CHECKS: list[tuple[str, Any, str]] = [
+    ("seed", lambda v, c: isinstance(v, int) and v >= 0, "a non-negative integer"),
+    ("device", lambda v, c: v in ("auto", "cpu", "cuda"), "one of auto, cpu, cuda"),
+    ("telescope.diameter_m", lambda v, c: v > 0, "> 0 metres"),
+    ("telescope.pupil_pixels", lambda v, c: 16 <= v <= 2048, "an integer in [16, 2048]"),
+    ("telescope.spider_width_m", lambda v, c: 0 <= v < c.telescope.diameter_m / 4, ">= 0 and < D/4"),
+    ("telescope.crane_width_m", lambda v, c: 0 <= v < c.telescope.diameter_m / 4, ">= 0 and < D/4"),
+    ("telescope.crane_arm_index", lambda v, c: 0 <= v <= 5, "an integer in [0, 5]"),
+    ("telescope.supersampling", lambda v, c: 1 <= v <= 16, "an integer in [1, 16]"),
+    ("telescope.wavelength_m", lambda v, c: 0 < v < 1e-3, "in (0, 1e-3) metres"),
+    ("coronagraph.type", lambda v, c: v in ("svc", "vvc", "none"), "one of svc, vvc, none"),
+    ("coronagraph.charge", lambda v, c: v != 0 and abs(v) <= 16, "a non-zero integer, |charge| <= 16"),
+    ("coronagraph.vortex_q", lambda v, c: 2 <= v <= 4096, "an integer in [2, 4096]"),
+    ("coronagraph.lyot.outer_diameter", lambda v, c: 0 < v <= 1.2, "in (0, 1.2] (units of D)"),
+    ("coronagraph.lyot.inner_diameter", lambda v, c: 0 <= v < c.coronagraph.lyot.outer_diameter,
+     ">= 0 and < coronagraph.lyot.outer_diameter"),
+    ("coronagraph.lyot.spider_oversize", lambda v, c: 0 <= v < 0.25, "in [0, 0.25) (units of D)"),
+    ("ncpa.mode", lambda v, c: v in ("static", "dynamic"), "one of static, dynamic"),
+    ("ncpa.r0_m", lambda v, c: v > 0, "> 0 metres"),
+    ("ncpa.r0_wavelength_m", lambda v, c: v > 0, "> 0 metres"),
+    ("ncpa.L0_m", lambda v, c: v > 0, "> 0 metres"),
+    ("ncpa.wind_speed_m_s", lambda v, c: v >= 0, ">= 0 m/s"),
+    ("ncpa.oversampling", lambda v, c: 1 <= v <= 64, "an integer in [1, 64]"),
+    ("ncpa.target_rms_nm", lambda v, c: v is None or v > 0, "null or > 0 nm"),
+    ("dm.first_noll", lambda v, c: v >= 2, "an integer >= 2 (piston, Noll 1, is never controlled)"),
+    ("dm.n_modes", lambda v, c: 1 <= v <= MAX_NOLL - c.dm.first_noll + 1,
+     f"an integer in [1, {MAX_NOLL} - dm.first_noll + 1] (the basis has Noll indices up to {MAX_NOLL})"),
+    ("dm.max_command_m", lambda v, c: v > 0, "> 0 metres"),
+    ("camera.pixels_per_lambda_d", lambda v, c: 0.5 <= v <= 64, "in [0.5, 64]"),
+    ("camera.field_lambda_d", lambda v, c: 0 < v <= 64, "in (0, 64]"),
+    ("camera.star_photons", lambda v, c: v > 0, "> 0 photons per frame"),
+    ("camera.background_photons", lambda v, c: v >= 0, ">= 0 photons per pixel per frame"),
+    ("camera.frame_rate_hz", lambda v, c: v > 0, "> 0 Hz"),
+    ("sim.engine", lambda v, c: v in ("hcipy", "torch"), "one of hcipy, torch"),
+    ("sim.episode_steps", lambda v, c: v >= 1, "an integer >= 1"),
+]
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__
+
+
+def validate(cfg: DictConfig, extra_checks: Sequence[tuple[str, Any, str]] = ()) -> None:
+    """Check types and ranges of every known key; raise :class:`ConfigError` on the first problem.
+
+    ``extra_checks`` lets a subcommand add ``(key, test(value, cfg), allowed)`` checks of its own
+    (keys absent from ``cfg`` are skipped).
+    """
+    for section, schema in SCHEMAS.items():
+        if section not in cfg:
+            continue
+        try:
+            OmegaConf.merge(OmegaConf.structured(schema), cfg[section])
+        except OmegaConfBaseException as exc:
+            key = getattr(exc, "full_key", None) or section
+            key = key if key.startswith(section) else f"{section}.{key}"
+            raise ConfigError(f"{key}: {_first_line(exc)}") from None
+    for key, test, allowed in list(RANGE_CHECKS) + list(extra_checks):
+        value = OmegaConf.select(cfg, key, default="__absent__")
+        if isinstance(value, str) and value == "__absent__":
+            continue
+        try:
+            ok = bool(test(value, cfg))
+        except TypeError:
+            ok = False
+        if not ok:
+            raise ConfigError(f"{key}={value!r} is not allowed: must be {allowed}")
+
+
+def _translate_hydra_error(exc: BaseException) -> ConfigError:
+    """Turn Hydra's multi-line composition errors into one line naming the key and the options."""
+    from hydra.errors import MissingConfigException
+
+    msg = str(exc)
+    if isinstance(exc, MissingConfigException):
+        m = re.search(r"Could not find '([^']+)'", msg)
+        options = getattr(exc, "options", None)
+        if m and "/" in m.group(1):
+            group, name = m.group(1).rsplit("/", 1)
+            allowed = ", ".join(sorted(o for o in (options or []) if not o.startswith("_")))
+            return ConfigError(f"{group}={name} is not an option; choose one of: {allowed}")
+    m = re.search(r"Could not override '([^']+)'", msg)
+    if m and "To append to your config" in msg:
+        return ConfigError(f"{m.group(1)} is not a config key (check its spelling; `po4ncpa <subcommand> --cfg job` lists them)")
+    if m:
+        detail = ""
+        for line in msg.splitlines()[1:]:
+            line = line.strip()
+            if line and not line.startswith(("To append", "Key", "full_key", "object_type")):
+                detail = line
+                break
+        return ConfigError(f"{m.group(1)}: {detail or _first_line(exc)}")
+    m = re.search(r"Could not append to config. An item is already at '([^']+)'", msg)
+    if m:
+        return ConfigError(f"{m.group(1)} already exists: override it without '+'")
+    return ConfigError(_first_line(exc).replace("\n", " "))
+
+
+def compose(config_name: str = "system", overrides: Sequence[str] = (), return_hydra_config: bool = False) -> DictConfig:
+    """Compose ``conf/<config_name>.yaml`` with Hydra overrides, validated.
+
+    Same composition as the CLI (``po4ncpa <subcommand> overrides...``). Raises
+    :class:`ConfigError` with a one-line message on unknown options, wrong types or bad values.
+    """
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_module(config_module=CONF_MODULE, version_base=HYDRA_VERSION_BASE):
+            cfg = hydra_compose(config_name=config_name, overrides=list(overrides),
+                                return_hydra_config=return_hydra_config)
+    except Exception as exc:  # Hydra raises several types; all are user mistakes here.
+        raise _translate_hydra_error(exc) from None
+    finally:
+        GlobalHydra.instance().clear()
+    validate(cfg)
+    return cfg
+
+
+def to_yaml(cfg: DictConfig) -> str:
+    """Resolved YAML text of a config (what runs record)."""
+    return OmegaConf.to_yaml(cfg, resolve=True)

@@ -1,0 +1,98 @@
+"""Water-vapour NCPA: von Karman OPD screens on the pupil grid (paper Sec. 2.4).
+
+* ``static``: an independent screen per episode, constant within it
+  (HCIPy ``FiniteAtmosphericLayer``, oversampling ``ncpa.oversampling`` to keep the low orders of
+  L0 = 500 m).
+* ``dynamic``: one frozen-flow layer (HCIPy ``InfiniteAtmosphericLayer``) moving at
+  ``ncpa.wind_speed_m_s``, sampled every frame (``1 / camera.frame_rate_hz`` seconds).
+
+Every screen is piston-removed (aperture-weighted) and, if ``ncpa.target_rms_nm`` is set, rescaled
+to that RMS. A screen is a pure function of its seed: episode ``k`` of base seed ``s`` uses
+:func:`episode_seed` ``(s, k)``, so every controller sees the same screens and resumed runs
+continue the same sequence.
+"""
+
+from __future__ import annotations
+
+import hcipy
+import numpy as np
+
+from .optics import OpticalSystem
+
+# Independent random streams derived from the one user seed.
+STREAM_NCPA = 1
+STREAM_NOISE = 2
+
+
+def episode_seed(seed: int, episode: int, stream: int) -> np.random.SeedSequence:
+    """Seed of one random stream (NCPA screen or photon noise) of one episode."""
+    return np.random.SeedSequence([int(seed), int(stream), int(episode)])
+
+
+def cn_squared(ncpa_cfg) -> float:
+    """Integrated Cn^2 (m^{1/3}) giving r0 = ``ncpa.r0_m`` at ``ncpa.r0_wavelength_m``."""
+    return float(hcipy.Cn_squared_from_fried_parameter(float(ncpa_cfg.r0_m), float(ncpa_cfg.r0_wavelength_m)))
+
+
+class NcpaScreen:
+    """The NCPA of one sub-environment, as an OPD in metres over the pupil, shape ``(npix,)``.
+
+    ``reset(seed)`` starts an episode; ``advance()`` moves to the next frame. ``opd`` is the
+    current frame's screen and ``next_opd`` the next frame's (what an oracle acting now would
+    face); for a static screen both are the same.
+    """
+
+    def __init__(self, optics: OpticalSystem, ncpa_cfg, frame_time_s: float):
+        self.optics = optics
+        self.cfg = ncpa_cfg
+        self.dynamic = ncpa_cfg.mode == "dynamic"
+        self.frame_time_s = float(frame_time_s)
+        self.frame = 0
+        self._layer = None
+        self._scale = 1.0
+        self.opd = np.zeros(optics.pupil_grid.size)
+        self.next_opd = self.opd
+
+    def _layer_opd(self) -> np.ndarray:
+        # HCIPy's phase_for(wavelength) = achromatic / wavelength, with achromatic = 2 pi OPD.
+        return self.optics.remove_piston(np.asarray(self._layer.phase_for(1.0)) / (2 * np.pi))
+
+    def reset(self, seed: np.random.SeedSequence) -> None:
+        """New independent screen from ``seed`` (a SeedSequence or int), frame 0."""
+        rng = np.random.default_rng(seed)
+        self.dynamic = self.cfg.mode == "dynamic"
+        grid = self.optics.pupil_grid
+        cn2 = cn_squared(self.cfg)
+        L0 = float(self.cfg.L0_m)
+        if self.dynamic:
+            angle = np.radians(float(self.cfg.wind_direction_deg))
+            velocity = float(self.cfg.wind_speed_m_s) * np.array([np.cos(angle), np.sin(angle)])
+            self._layer = hcipy.InfiniteAtmosphericLayer(grid, cn2, L0, velocity, seed=rng)
+        else:
+            self._layer = hcipy.FiniteAtmosphericLayer(grid, cn2, L0, oversampling=int(self.cfg.oversampling), seed=rng)
+        self.frame = 0
+        opd = self._layer_opd()
+        self._scale = 1.0
+        if self.cfg.target_rms_nm is not None:
+            # One scale per episode, fixed at frame 0, so the dynamic screen keeps its statistics.
+            self._scale = float(self.cfg.target_rms_nm) * 1e-9 / float(self.optics.rms(opd))
+        self.opd = self._scale * opd
+        self.next_opd = self._evolve(1) if self.dynamic else self.opd
+
+    def set_static(self, opd: np.ndarray) -> None:
+        """Replace the NCPA by a fixed OPD (metres, ``(npix,)``) for the rest of the episode."""
+        self._layer = None
+        self.dynamic = False
+        self.frame = 0
+        self.opd = self.next_opd = np.asarray(opd, dtype=float)
+
+    def _evolve(self, frame: int) -> np.ndarray:
+        self._layer.evolve_until(frame * self.frame_time_s)
+        return self._scale * self._layer_opd()
+
+    def advance(self) -> None:
+        """Move to the next frame."""
+        self.frame += 1
+        self.opd = self.next_opd
+        if self.dynamic:
+            self.next_opd = self._evolve(self.frame + 1)

@@ -1,0 +1,114 @@
+"""The closed-loop simulation of B independent copies of the system (batch-first).
+
+One step of sub-environment ``b``: the DM command is applied, the NCPA advances one frame, then
+the image is taken. So a command computed from frame t acts on frame t+1 (the paper's one-frame
+delay). Residual OPD = NCPA - DM (metres).
+
+The Gymnasium environments in :mod:`po4ncpa_cli.env` are thin wrappers around this class.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+from omegaconf import DictConfig
+
+from .camera import Camera
+from .config import ConfigError
+from .ncpa import STREAM_NCPA, STREAM_NOISE, NcpaScreen, episode_seed
+from .optics import OpticalSystem
+
+
+def make_engine(cfg: DictConfig, optics: OpticalSystem):
+    """The propagation engine named by ``sim.engine`` (``hcipy`` reference or batched ``torch``)."""
+    if cfg.sim.engine == "hcipy":
+        return optics.engine
+    if cfg.sim.engine == "torch":
+        try:
+            from .torch_engine import TorchEngine
+        except ImportError as exc:  # pragma: no cover - only while the engine is absent
+            raise ConfigError(f"sim.engine=torch is not available: {exc}") from None
+        from .devices import resolve_device
+
+        return TorchEngine(optics, device=resolve_device(cfg.device))
+    raise ConfigError(f"sim.engine={cfg.sim.engine!r} is not allowed: must be one of hcipy, torch")
+
+
+class Simulator:
+    """B sub-environments sharing one optical system, each with its own NCPA and noise stream.
+
+    Arrays are batch-first: observations ``(B, ny, nx)`` float32 photons, commands and modal
+    coefficients ``(B, n_modes)`` metres.
+    """
+
+    def __init__(self, cfg: DictConfig, num_envs: int = 1, optics: Optional[OpticalSystem] = None):
+        if num_envs < 1:
+            raise ConfigError(f"num_envs={num_envs} is not allowed: must be an integer >= 1")
+        self.cfg = cfg
+        self.num_envs = int(num_envs)
+        self.optics = optics if optics is not None else OpticalSystem.from_config(cfg)
+        self.engine = make_engine(cfg, self.optics)
+        self.camera = Camera(cfg.camera)
+        self.frame_time_s = 1.0 / float(cfg.camera.frame_rate_hz)
+        self.max_command_m = float(cfg.dm.max_command_m)
+        self.screens = [NcpaScreen(self.optics, cfg.ncpa, self.frame_time_s) for _ in range(self.num_envs)]
+        self.noise_rngs: list[Optional[np.random.Generator]] = [None] * self.num_envs
+        self.dm = np.zeros((self.num_envs, self.optics.n_modes))
+        self.episode = np.zeros(self.num_envs, dtype=np.int64)
+        # Expected noise-free frame without aberration: the observation's reference.
+        self.reference_obs = (self.optics.reference_image + self.camera.offset).astype(np.float32)
+        self.reward_scale = 1.0 / self.optics.offaxis_peak_photons
+
+    # ---- episodes ------------------------------------------------------------------------
+    def reset_one(self, b: int, seed: int, episode: int, ncpa_coeffs: Optional[np.ndarray] = None) -> None:
+        """Start episode ``episode`` of base seed ``seed`` in sub-environment ``b`` (DM flat)."""
+        self.episode[b] = episode
+        self.screens[b].reset(episode_seed(seed, episode, STREAM_NCPA))
+        if ncpa_coeffs is not None:
+            coeffs = np.asarray(ncpa_coeffs, dtype=float)
+            if coeffs.shape != (self.optics.n_modes,):
+                raise ValueError(f"ncpa_coeffs has shape {coeffs.shape}; expected ({self.optics.n_modes},) metres")
+            self.screens[b].set_static(self.optics.opd_from_coeffs(coeffs))
+        self.noise_rngs[b] = np.random.default_rng(episode_seed(seed, episode, STREAM_NOISE))
+        self.dm[b] = 0.0
+
+    def step_dm(self, actions: np.ndarray) -> None:
+        """Apply DM commands ``(B, n_modes)`` metres (clipped to +-dm.max_command_m), advance the NCPA."""
+        actions = np.asarray(actions, dtype=float).reshape(self.num_envs, self.optics.n_modes)
+        if not np.all(np.isfinite(actions)):
+            raise ValueError("DM command contains NaN or inf")
+        self.dm[:] = np.clip(actions, -self.max_command_m, self.max_command_m)
+        for screen in self.screens:
+            screen.advance()
+
+    # ---- measurement ---------------------------------------------------------------------
+    def residual_opd(self) -> np.ndarray:
+        """NCPA - DM, ``(B, npix)`` metres."""
+        ncpa = np.stack([s.opd for s in self.screens])
+        return ncpa - self.optics.opd_from_coeffs(self.dm)
+
+    def observe(self) -> tuple[np.ndarray, np.ndarray, dict]:
+        """Take the images of the current frame: ``(obs (B, ny, nx), reward (B,), info)``.
+
+        ``info`` holds arrays with a leading batch axis: ``ncpa_coeffs`` (projection of the
+        current NCPA, metres), ``next_ncpa_coeffs`` (the next frame's; privileged, for oracle
+        baselines only), ``dm_coeffs``, ``residual_rms`` (metres, whole residual, piston
+        removed), ``strehl`` (exact), ``time`` (s), ``episode``, ``frame``.
+        """
+        residual = self.residual_opd()
+        images = self.engine.science_images(residual)
+        obs = np.stack([self.camera.expose(images[b], self.noise_rngs[b]) for b in range(self.num_envs)])
+        reward = -np.sum(((obs - self.reference_obs) * self.reward_scale) ** 2, axis=(-2, -1))
+        frames = np.array([s.frame for s in self.screens])
+        info = {
+            "ncpa_coeffs": self.optics.project(np.stack([s.opd for s in self.screens])),
+            "next_ncpa_coeffs": self.optics.project(np.stack([s.next_opd for s in self.screens])),
+            "dm_coeffs": self.dm.copy(),
+            "residual_rms": self.optics.rms(residual),
+            "strehl": self.optics.strehl(residual),
+            "time": frames * self.frame_time_s,
+            "episode": self.episode.copy(),
+            "frame": frames,
+        }
+        return obs, reward.astype(np.float64), info
