@@ -17,10 +17,8 @@ train:
   # Write the latest checkpoint every this many episodes.
   checkpoint_every: 5
 
-# Where the run is written. Named by coronagraph, NCPA mode and time.
-run_dir: ${hydra:runtime.output_dir}
-
 hydra:
+  # The run directory: named by coronagraph, NCPA mode and time.
   run:
     dir: outputs/train/${coronagraph.type}_${ncpa.mode}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:

@@ -1,0 +1,156 @@
+"""Episodes on disk: one self-describing HDF5 layout for training and evaluation.
+
+Layout (schema version :data:`SCHEMA_VERSION`), readable with plain h5py::
+
+    /                       attrs: schema = "po4ncpa-episodes", schema_version, config_yaml
+                                   (resolved config), seed, packages (JSON of versions),
+                                   created (ISO time), plus any caller attrs
+    /episodes/<NNNNNN>/     one group per episode, NNNNNN = episode index (6 digits)
+        attrs: episode (int), controller (str), seed (int)
+        images       (T, ny, nx) float32  photons per pixel (as observed)
+        dm_coeffs    (T, n_modes) float64 metres, DM command acting on each frame
+        ncpa_coeffs  (T, n_modes) float64 metres, projection of each frame's NCPA
+        strehl       (T,)         float64 exact Strehl of each frame
+        reward       (T,)         float64 the environment's reward
+        (optional extra (T, ...) datasets, e.g. residual_rms)
+
+Files are written atomically: to ``<name>.tmp-<pid>`` in the same directory, flushed, fsynced,
+then renamed, so a file is either complete or absent. A write failure (e.g. a full disk) leaves
+any earlier file of the same name untouched.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from contextlib import contextmanager
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Iterator, Mapping, Sequence
+
+import h5py
+import numpy as np
+
+SCHEMA = "po4ncpa-episodes"
+SCHEMA_VERSION = 1
+REQUIRED_DATASETS = ("images", "dm_coeffs", "ncpa_coeffs", "strehl", "reward")
+
+
+class StorageError(RuntimeError):
+    """An episode file that is missing, truncated, corrupt or not ours (one-line message)."""
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of the packages that determine results."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for name in ("po4ncpa", "hcipy", "numpy", "scipy", "torch", "hydra-core", "omegaconf", "h5py", "gymnasium"):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = "absent"
+    return out
+
+
+@contextmanager
+def atomic_path(path: Path | str) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; on success fsync and rename it onto ``path``.
+
+    On any exception the temporary file is removed and ``path`` is left as it was.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    try:
+        yield tmp
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_episodes(path: Path | str, episodes: Sequence[Mapping[str, Any]], attrs: Mapping[str, Any]) -> Path:
+    """Write ``episodes`` atomically to ``path``.
+
+    Each episode maps the datasets of the layout (``REQUIRED_DATASETS`` and optional extras) to
+    arrays with a leading time axis, plus the scalars ``episode`` (int), ``controller`` (str) and
+    ``seed`` (int). ``attrs`` must hold ``config_yaml`` and ``seed``; package versions, schema and
+    creation time are added here.
+    """
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        with h5py.File(tmp, "w") as f:
+            f.attrs["schema"] = SCHEMA
+            f.attrs["schema_version"] = SCHEMA_VERSION
+            f.attrs["packages"] = json.dumps(package_versions())
+            f.attrs["created"] = datetime.now(timezone.utc).isoformat()
+            for key, value in attrs.items():
+                f.attrs[key] = value
+            group = f.create_group("episodes")
+            for ep in episodes:
+                g = group.create_group(f"{int(ep['episode']):06d}")
+                for key in ("episode", "controller", "seed"):
+                    g.attrs[key] = ep[key]
+                for key, value in ep.items():
+                    if key in ("episode", "controller", "seed"):
+                        continue
+                    g.create_dataset(key, data=np.asarray(value))
+    return path
+
+
+def read_episodes(path: Path | str) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Read a file written by :func:`write_episodes`: ``(episodes, root attrs)``.
+
+    Raises :class:`StorageError` (one line) for a missing, corrupt, truncated or foreign file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise StorageError(f"{path}: no such episode file")
+    try:
+        with h5py.File(path, "r") as f:
+            if f.attrs.get("schema") != SCHEMA:
+                raise StorageError(f"{path}: not a po4ncpa episode file (schema attribute {f.attrs.get('schema')!r})")
+            version = int(f.attrs.get("schema_version", -1))
+            if version != SCHEMA_VERSION:
+                raise StorageError(f"{path}: schema version {version}, this po4ncpa reads {SCHEMA_VERSION}")
+            attrs = {k: (v.item() if hasattr(v, "item") else v) for k, v in f.attrs.items()}
+            episodes = []
+            for name in sorted(f["episodes"].keys()):
+                g = f["episodes"][name]
+                missing = [k for k in REQUIRED_DATASETS if k not in g]
+                if missing:
+                    raise StorageError(f"{path}: episode {name} lacks datasets {', '.join(missing)}")
+                ep = {k: g[k][()] for k in g.keys()}
+                ep.update({k: (v.item() if hasattr(v, "item") else v) for k, v in g.attrs.items()})
+                episodes.append(ep)
+    except StorageError:
+        raise
+    except (OSError, KeyError, ValueError) as exc:
+        raise StorageError(f"{path}: unreadable or corrupt HDF5 file ({str(exc).splitlines()[0]})") from None
+    return episodes, attrs
+
+
+def write_json_atomic(path: Path | str, obj: Any) -> Path:
+    """Write ``obj`` as indented JSON, atomically."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
+    return path
+
+
+def write_text_atomic(path: Path | str, text: str) -> Path:
+    """Write ``text`` atomically."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+    return path
+
+
+def run_metadata(cfg) -> dict[str, Any]:
+    """Root attributes every episode file of a run carries: resolved config YAML and seed."""
+    from .config import to_yaml
+
+    return {"config_yaml": to_yaml(cfg), "seed": int(cfg.seed)}
