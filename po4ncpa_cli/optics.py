@@ -103,7 +103,7 @@ class OpticalSystem:
     def __post_init__(self):
         # HCIPy reads ~/.hcipy/hcipy_config.yaml and ./hcipy_config.yaml, which could change FFT
         # backends and accuracy; use its packaged defaults only, so results do not depend on them.
-        hcipy.config.reset(enable_user_overrides=False)
+        hcipy.Configuration().reset(enable_user_overrides=False)
 
     @classmethod
     def from_config(cls, cfg: DictConfig) -> "OpticalSystem":
