@@ -111,6 +111,17 @@ def hydra_task(run: Callable) -> Callable:
     return task
 
 
+def load_subcommand(sub: str):
+    """The module behind a subcommand (imported only when a job runs)."""
+    module_name = SUBCOMMANDS[sub][0]
+    try:
+        return importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name == module_name:
+            raise UserError(f"'po4ncpa {sub}' is not implemented yet in this version") from None
+        raise
+
+
 def main(argv: Optional[Sequence[str]] = None) -> None:
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] not in SUBCOMMANDS:
@@ -122,13 +133,6 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
         print(usage(), file=sys.stderr)
         sys.exit(EXIT_USAGE)
     sub, rest = args[0], args[1:]
-    module_name, _ = SUBCOMMANDS[sub]
-    try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as exc:
-        if exc.name == module_name:
-            fail(f"'po4ncpa {sub}' is not implemented yet in this version")
-        raise
     overrides, multirun, runs_job = split_overrides(rest)
     if runs_job:
         try:
@@ -139,7 +143,8 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     import hydra
 
     sys.argv = [f"po4ncpa {sub}"] + rest
-    app = hydra.main(config_path=f"pkg://{CONF_MODULE}", config_name=sub, version_base=HYDRA_VERSION_BASE)(hydra_task(module.run))
+    app = hydra.main(config_path=f"pkg://{CONF_MODULE}", config_name=sub, version_base=HYDRA_VERSION_BASE)(
+        hydra_task(lambda cfg: load_subcommand(sub).run(cfg)))
     app()
 
 

@@ -1,0 +1,86 @@
+"""The console script and configuration errors (issue 2): one line, exit 2, no traceback."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from po4ncpa_cli.cli import split_overrides
+from po4ncpa_cli.config import ConfigError, compose
+
+
+def po4ncpa(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "po4ncpa_cli.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+@pytest.mark.parametrize("args", [(), ("frobnicate",)])
+def test_no_or_unknown_subcommand_lists_subcommands(args):
+    res = po4ncpa(*args)
+    assert res.returncode == 2
+    for sub in ("train", "evaluate", "report", "inspect"):
+        assert sub in res.stderr
+
+
+BAD = [
+    (("coronagraph=foo",), "coronagraph=foo is not an option; choose one of: none, svc, vvc"),
+    (("ncpa=windy",), "ncpa=windy is not an option; choose one of: dynamic, static"),
+    (("telescope.pupil_pixels=-3",), "telescope.pupil_pixels=-3 is not allowed"),
+    (("telescope.pupil_pixels=abc",), "telescope.pupil_pixels"),
+    (("ncpa.r0_m=0",), "ncpa.r0_m=0 is not allowed: must be > 0"),
+    (("ncpa.r0_m=-95",), "ncpa.r0_m=-95 is not allowed"),
+    (("dm.n_modes=300",), "dm.n_modes=300 is not allowed"),
+    (("camera.noise=maybe",), "camera.noise"),
+    (("telescope.pupil_pixel=64",), "telescope.pupil_pixel is not a config key"),
+    (("seed=-1",), "seed=-1 is not allowed"),
+    (("device=tpu",), "device='tpu' is not allowed"),
+]
+
+
+@pytest.mark.parametrize("overrides,message", BAD)
+def test_bad_input_is_one_line_error(overrides, message):
+    with pytest.raises(ConfigError) as err:
+        compose("inspect", overrides)
+    assert message in str(err.value)
+    assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("overrides,message", BAD[:3] + BAD[8:9])
+def test_cli_bad_input_exit_2_without_traceback(overrides, message):
+    res = po4ncpa("inspect", *overrides)
+    assert res.returncode == 2
+    assert "Traceback" not in res.stderr
+    lines = [line for line in res.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and message in lines[0]
+
+
+def test_cli_multirun_checks_every_sweep_value():
+    res = po4ncpa("inspect", "-m", "coronagraph=svc,bogus")
+    assert res.returncode == 2 and "coronagraph=bogus is not an option" in res.stderr
+
+
+def test_cfg_job_prints_composed_config():
+    res = po4ncpa("train", "--cfg", "job", "coronagraph=vvc", "ncpa=dynamic")
+    assert res.returncode == 0, res.stderr
+    assert "type: vvc" in res.stdout and "mode: dynamic" in res.stdout and "pupil_pixels: 128" in res.stdout
+
+
+def test_help_per_subcommand():
+    res = po4ncpa("inspect", "--help")
+    assert res.returncode == 0
+    assert "coronagraph: none, svc, vvc" in res.stdout
+
+
+def test_split_overrides():
+    assert split_overrides(["-m", "seed=0,1", "--cfg", "job", "a=b"]) == (["seed=0,1", "a=b"], True, True)
+    assert split_overrides(["--help"])[2] is False
+
+
+def test_inspect_writes_figures_and_prints_statistics(tmp_outputs):
+    res = po4ncpa("inspect", "telescope=tiny", "inspect.screens=3", cwd=tmp_outputs)
+    assert res.returncode == 0, res.stderr
+    for word in ("NCPA RMS", "open-loop Strehl", "fitting Strehl", "raw peak rejection"):
+        assert word in res.stdout
+    pngs = sorted(p.name for p in (tmp_outputs / "outputs").rglob("*.png"))
+    assert pngs == ["lyot_stop.png", "psf_images.png", "pupil.png", "raw_contrast.png"]
