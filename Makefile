@@ -45,7 +45,7 @@ wheel-check: install
 	$(PYTHON) -m venv build/wheel-check/venv
 	$(if $(TORCH_WHEEL),build/wheel-check/venv/bin/pip install -q "$(TORCH_WHEEL)",)
 	build/wheel-check/venv/bin/pip install -q build/wheel-check/dist/po4ncpa-*.whl
-	cd /tmp && $(CURDIR)/build/wheel-check/venv/bin/po4ncpa train --cfg job coronagraph=vvc ncpa=dynamic | head -n 5
+	cd /tmp && $(CURDIR)/build/wheel-check/venv/bin/po4ncpa train --cfg job coronagraph=vvc ncpa=dynamic | grep -E "^  type: vvc|^  mode: dynamic"
 	@echo "wheel-check: the installed wheel found its configs"
 
 clean:
