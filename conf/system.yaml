@@ -42,3 +42,14 @@ sim:
   engine: hcipy
   # Steps per episode (paper: 20 for training and static evaluation).
   episode_steps: 20
+
+# Multirun (-m): one directory per job, named after its overrides (e.g. coronagraph=svc,seed=1).
+hydra:
+  sweep:
+    dir: outputs/multirun/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.override_dirname}
+  job:
+    config:
+      override_dirname:
+        kv_sep: "="
+        item_sep: ","

@@ -21,11 +21,3 @@ hydra:
   # The run directory: named by coronagraph, NCPA mode and time.
   run:
     dir: outputs/train/${coronagraph.type}_${ncpa.mode}/${now:%Y-%m-%d_%H-%M-%S}
-  sweep:
-    dir: outputs/multirun/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.override_dirname}
-  job:
-    config:
-      override_dirname:
-        kv_sep: "="
-        item_sep: ","
