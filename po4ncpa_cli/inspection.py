@@ -10,10 +10,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import hcipy
 import numpy as np
 from omegaconf import DictConfig
 
+from .metrics import raw_contrast
 from .ncpa import STREAM_NCPA, NcpaScreen, episode_seed
 from .optics import OpticalSystem
 
@@ -42,14 +42,6 @@ def screen_statistics(optics: OpticalSystem, cfg: DictConfig, n_screens: int, se
         out["fitting_strehl"].append(optics.strehl(fit_res))
         out["fitting_rms_m"].append(optics.rms(fit_res))
     return {k: np.asarray(v, dtype=float) for k, v in out.items()}
-
-
-def raw_contrast(optics: OpticalSystem, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Azimuthal mean of ``image`` / off-axis PSF peak, against separation in lambda/D."""
-    field = hcipy.Field(np.asarray(image).ravel() / optics.offaxis_peak_photons, optics.focal_grid)
-    bin_rad = optics.lambda_over_d_rad / float(optics.cfg.camera.pixels_per_lambda_d)
-    r, profile, _, _ = hcipy.radial_profile(field, bin_rad)
-    return np.asarray(r) / optics.lambda_over_d_rad, np.asarray(profile)
 
 
 def write_figures(optics: OpticalSystem, out_dir: Path) -> list[Path]:

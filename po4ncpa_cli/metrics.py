@@ -1,0 +1,174 @@
+"""Evaluation metrics of the paper (Sec. 2.4, Eq. 3-6; Sec. 3), on plain arrays.
+
+Conventions
+-----------
+* Modal coefficients are metres of RMS OPD per orthonormal mode (see :mod:`po4ncpa_cli.optics`),
+  so the Euclidean norm of a coefficient vector is the RMS OPD of that modal wavefront.
+* ``err`` has shape ``(X, T, n_modes)``: X episodes, T frames, n modes; frame ``t`` pairs the
+  NCPA of frame ``t`` with the DM command acting on frame ``t`` (Eq. 3:
+  ``err = A_WV - A_DM``).
+* "Retained" frames are ``t >= discard`` of every episode (the paper drops the first 3 of 20
+  in static runs and the first 500 of 5000 in dynamic runs).
+* Images are ``(ny, nx)`` photons per pixel on the detector grid of
+  :attr:`OpticalSystem.focal_grid`.
+
+Definitions (where the paper is silent, the choice is stated here)
+-----------------------------------------------------------------
+* Per-mode mean, standard deviation and RMS over all retained (episode, frame) pairs: Eq. 4, 6,
+  and Eq. 5 read as the ordinary (population) standard deviation (the paper's Eq. 5 lacks the
+  square inside the sum).
+* Residual RMSE of a frame: ``||err(x, t, :)||_2``, the RMS OPD of the modal residual over the
+  controlled modes (the fitting error outside them is not included). Median and (population)
+  standard deviation over the retained frames.
+* Strehl of the time-averaged PSF: ``max(mean PSF) / max(unaberrated PSF)``, both noise-free,
+  non-coronagraphic, on the detector grid (odd-sized, so the optical axis is a pixel). For a
+  residual without tip/tilt the maximum is on axis and this equals the mean of the exact
+  instantaneous Strehl ``|sum A e^{i phi}|^2 / |sum A|^2``.
+* Raw contrast: azimuthal mean (:func:`hcipy.radial_profile`, bins of one detector pixel) of the
+  time-averaged coronagraphic image divided by the off-axis PSF peak (the unaberrated PSF through
+  the Lyot stop without focal mask), against separation in lambda/D.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping, Sequence
+
+import hcipy
+import numpy as np
+
+NM = 1e9  # metres -> nanometres
+
+
+# --------------------------------------------------------------------------------------------
+# Modal errors (Eq. 3-6)
+# --------------------------------------------------------------------------------------------
+def modal_errors(ncpa_coeffs: np.ndarray, dm_coeffs: np.ndarray) -> np.ndarray:
+    """Eq. 3: ``err = A_WV - A_DM``, any shape ``(..., n_modes)`` (metres)."""
+    ncpa, dm = np.asarray(ncpa_coeffs, dtype=float), np.asarray(dm_coeffs, dtype=float)
+    if ncpa.shape != dm.shape:
+        raise ValueError(f"ncpa_coeffs {ncpa.shape} and dm_coeffs {dm.shape} differ in shape")
+    return ncpa - dm
+
+
+def retained(values: np.ndarray, discard: int) -> np.ndarray:
+    """Frames ``t >= discard`` of ``values`` ``(X, T, ...)`` -> ``(X, T - discard, ...)``."""
+    values = np.asarray(values)
+    if values.ndim < 2:
+        raise ValueError(f"expected (episodes, frames, ...) values, got shape {values.shape}")
+    if not 0 <= discard < values.shape[1]:
+        raise ValueError(f"discard={discard} must be in [0, {values.shape[1]}) frames")
+    return values[:, discard:]
+
+
+def modal_statistics(err: np.ndarray, discard: int = 0) -> dict[str, np.ndarray]:
+    """Per-mode ``mean`` (Eq. 4), ``std`` (Eq. 5, ordinary) and ``rms`` (Eq. 6) of ``err``.
+
+    ``err`` ``(X, T, n_modes)`` metres; statistics over the retained frames of all episodes.
+    Returns arrays of shape ``(n_modes,)`` in metres. ``rms**2 = mean**2 + std**2``.
+    """
+    e = retained(err, discard).reshape(-1, np.shape(err)[-1])
+    mean = e.mean(axis=0)
+    return {"mean": mean, "std": np.sqrt(np.mean((e - mean) ** 2, axis=0)), "rms": np.sqrt(np.mean(e ** 2, axis=0))}
+
+
+def rmse_per_frame(err: np.ndarray) -> np.ndarray:
+    """Residual RMSE of each frame over the modes: ``||err||_2`` along the last axis (metres)."""
+    return np.linalg.norm(np.asarray(err, dtype=float), axis=-1)
+
+
+def rmse_statistics(err: np.ndarray, discard: int = 0) -> dict[str, float]:
+    """``median``, ``std``, ``min``, ``max`` of the per-frame RMSE over the retained frames (metres)."""
+    r = rmse_per_frame(retained(err, discard)).ravel()
+    return {"median": float(np.median(r)), "std": float(np.std(r)), "min": float(r.min()), "max": float(r.max())}
+
+
+def radial_orders(noll_indices: Sequence[int]) -> np.ndarray:
+    """Zernike radial order ``n`` of each Noll index (HCIPy's ``noll_to_zernike``)."""
+    return np.array([hcipy.noll_to_zernike(int(j))[0] for j in noll_indices], dtype=int)
+
+
+# --------------------------------------------------------------------------------------------
+# Strehl and contrast
+# --------------------------------------------------------------------------------------------
+def strehl_of_mean_psf(mean_psf: np.ndarray, reference_psf: np.ndarray) -> float:
+    """Strehl of a time-averaged PSF: ``max(mean_psf) / max(reference_psf)`` (both ``(ny, nx)``)."""
+    ref = float(np.max(reference_psf))
+    if not ref > 0:
+        raise ValueError("reference PSF has no positive pixel")
+    return float(np.max(mean_psf)) / ref
+
+
+def raw_contrast(optics, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Azimuthal mean of ``image`` ``(ny, nx)`` photons / off-axis PSF peak vs separation.
+
+    Returns ``(separation_lambda_d, raw_contrast)``, each ``(n_bins,)``; bins one detector pixel
+    wide (``1 / camera.pixels_per_lambda_d`` lambda/D), centred on the optical axis
+    (:func:`hcipy.radial_profile`).
+    """
+    return radial_contrast(image, optics.focal_grid, optics.offaxis_peak_photons, optics.lambda_over_d_rad,
+                           float(optics.cfg.camera.pixels_per_lambda_d))
+
+
+def radial_contrast(image: np.ndarray, focal_grid, peak_photons: float, lambda_over_d_rad: float,
+                    pixels_per_lambda_d: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`raw_contrast` without an :class:`OpticalSystem` (grid in radians, peak in photons)."""
+    field = hcipy.Field(np.asarray(image, dtype=float).ravel() / float(peak_photons), focal_grid)
+    r, profile, _, _ = hcipy.radial_profile(field, lambda_over_d_rad / float(pixels_per_lambda_d))
+    return np.asarray(r) / lambda_over_d_rad, np.asarray(profile)
+
+
+# --------------------------------------------------------------------------------------------
+# One controller's summary
+# --------------------------------------------------------------------------------------------
+def _nm_list(x: np.ndarray) -> list[float]:
+    return [float(v) for v in np.asarray(x) * NM]
+
+
+def summarize_controller(episodes: Sequence[Mapping[str, Any]], discard: int, reference_psf: np.ndarray,
+                         contrast_fn) -> dict[str, Any]:
+    """The ``summary.json`` entry of one controller from its evaluation episodes.
+
+    ``episodes``: dicts as written to / read from the episode files (:mod:`po4ncpa_cli.storage`),
+    with ``ncpa_coeffs``/``dm_coeffs`` ``(T, n)`` metres, ``strehl`` ``(T,)``, ``images``
+    ``(T, ny, nx)`` and the per-episode means over the retained frames ``mean_psf`` and
+    ``mean_image_noiseless`` ``(ny, nx)`` photons. ``reference_psf`` ``(ny, nx)`` photons is the
+    unaberrated noise-free PSF; ``contrast_fn(image) -> (separation_lambda_d, raw_contrast)``.
+    All episodes must have the same length. Keys are documented in the README
+    ("Episode files and summary.json").
+    """
+    if not episodes:
+        raise ValueError("no episodes to summarise")
+    ncpa = np.stack([ep["ncpa_coeffs"] for ep in episodes])
+    dm = np.stack([ep["dm_coeffs"] for ep in episodes])
+    err = modal_errors(ncpa, dm)
+    modal = modal_statistics(err, discard)
+    rmse = rmse_statistics(err, discard)
+    strehl = retained(np.stack([ep["strehl"] for ep in episodes]), discard)
+    mean_psf = np.mean([ep["mean_psf"] for ep in episodes], axis=0)
+    mean_image = np.mean([ep["mean_image_noiseless"] for ep in episodes], axis=0)
+    # Observed frames are background-subtracted if the camera does so: their mean keeps the
+    # averaged background shot noise (sigma / sqrt(frames) per pixel).
+    mean_obs = retained(np.stack([ep["images"] for ep in episodes]), discard).mean(axis=(0, 1))
+    sep, con = contrast_fn(mean_image)
+    sep_n, con_n = contrast_fn(mean_obs)
+    out = {
+        "episodes": len(episodes),
+        "frames_per_episode": int(err.shape[1]),
+        "retained_frames": int(err.shape[0] * (err.shape[1] - discard)),
+        "strehl_percent": 100.0 * strehl_of_mean_psf(mean_psf, reference_psf),
+        "strehl_median_percent": 100.0 * float(np.median(strehl)),
+        "strehl_mean_percent": 100.0 * float(np.mean(strehl)),
+        "median_rmse_nm": rmse["median"] * NM,
+        "rmse_std_nm": rmse["std"] * NM,
+        "rmse_min_nm": rmse["min"] * NM,
+        "rmse_max_nm": rmse["max"] * NM,
+        "modal_rms_nm": _nm_list(modal["rms"]),
+        "modal_mean_nm": _nm_list(modal["mean"]),
+        "modal_std_nm": _nm_list(modal["std"]),
+        "contrast": {"separation_lambda_d": [float(v) for v in sep], "raw_contrast": [float(v) for v in con]},
+        "contrast_noisy": {"separation_lambda_d": [float(v) for v in sep_n], "raw_contrast": [float(v) for v in con_n]},
+    }
+    if "residual_rms" in episodes[0]:
+        total = retained(np.stack([ep["residual_rms"] for ep in episodes]), discard)
+        out["median_residual_rms_nm"] = float(np.median(total)) * NM
+    return out
