@@ -5,6 +5,10 @@ defaults:
   - coronagraph: svc
   - ncpa: static
   - _self_
+  # Site settings (a SLURM launcher, a scratch output path, ...) in the git-ignored conf/local/:
+  # conf/local/default.yaml applies to every run when present; `local=<name>` picks another file.
+  # See examples/local/README.md (copy that folder to conf/local/).
+  - optional local: default
 
 # One seed fixes everything: NCPA screens, photon noise, network initialisation, exploration.
 seed: 0
@@ -53,3 +57,5 @@ hydra:
       override_dirname:
         kv_sep: "="
         item_sep: ","
+        # Site settings are not part of an experiment's name.
+        exclude_keys: [local]

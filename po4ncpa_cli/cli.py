@@ -8,11 +8,13 @@ exit status 2, and no traceback.
 
 from __future__ import annotations
 
+import errno
 import importlib
+import os
 import sys
 from typing import Callable, Optional, Sequence
 
-from .config import CONF_MODULE, HYDRA_VERSION_BASE, ConfigError, compose
+from .config import CONF_MODULE, HYDRA_VERSION_BASE, ConfigError, compose, with_local_searchpath
 
 # subcommand -> (module providing ``run(cfg)``, one-line description)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
@@ -23,10 +25,30 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 }
 
 EXIT_USAGE = 2
+#: Exit status of a run that failed on its own (full disk, diverged training): one line, no traceback.
+EXIT_FAILURE = 1
 
 
 class UserError(RuntimeError):
     """A mistake of the user's (bad path, missing checkpoint, ...): one line, no traceback, exit 2."""
+
+
+class RunFailure(RuntimeError):
+    """A run that cannot go on (training diverged, ...): one line, no traceback, exit 1.
+
+    The message says what happened and what was kept (e.g. the last good checkpoint).
+    """
+
+
+def os_error_line(exc: OSError) -> str:
+    """One line for an OS error met while a job runs (full disk, read-only or missing path)."""
+    text = str(exc).strip().splitlines()
+    what = exc.strerror or (text[0] if text else type(exc).__name__)
+    where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+    hint = ""
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        hint = "; files written before are intact (every write is atomic); free some space and rerun"
+    return f"{where}{what}{hint}"
 
 
 def usage() -> str:
@@ -105,10 +127,38 @@ def hydra_task(run: Callable) -> Callable:
     def task(cfg):
         try:
             return run(cfg)
-        except (ConfigError, UserError) as exc:
+        except (ConfigError, UserError) as exc:  # includes storage.StorageError
             fail(str(exc))
+        except RunFailure as exc:
+            fail(str(exc), EXIT_FAILURE)
+        except OSError as exc:
+            fail(os_error_line(exc), EXIT_FAILURE)
 
     return task
+
+
+def _guard_hydra_os_errors() -> None:
+    """Make OS errors in Hydra's own steps (creating the run directory, writing ``.hydra/`` and
+    the log) one line too: Hydra would print a traceback. Wraps Hydra 1.3's ``run_and_report``."""
+    try:
+        from hydra._internal import utils as hydra_utils
+    except ImportError:  # pragma: no cover - another Hydra layout: its own reporting stays
+        return
+    original = getattr(hydra_utils, "run_and_report", None)
+    if original is None or getattr(original, "_po4ncpa_guard", False):
+        return
+
+    def run_and_report(func):
+        def guarded():
+            try:
+                return func()
+            except OSError as exc:
+                fail(os_error_line(exc), EXIT_FAILURE)
+
+        return original(guarded)
+
+    run_and_report._po4ncpa_guard = True
+    hydra_utils.run_and_report = run_and_report
 
 
 def load_subcommand(sub: str):
@@ -142,10 +192,17 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
 
     import hydra
 
+    _guard_hydra_os_errors()
+    # Site configs in <cwd>/conf/local or $PO4NCPA_CONF_DIR/local (compose() adds the same).
+    rest = rest + with_local_searchpath(overrides)[len(overrides):]
     sys.argv = [f"po4ncpa {sub}"] + rest
     app = hydra.main(config_path=f"pkg://{CONF_MODULE}", config_name=sub, version_base=HYDRA_VERSION_BASE)(
         hydra_task(lambda cfg: load_subcommand(sub).run(cfg)))
-    app()
+    try:
+        app()
+    except BrokenPipeError:  # output piped into `head` and the like: stop quietly
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        sys.exit(EXIT_FAILURE)
 
 
 if __name__ == "__main__":  # pragma: no cover

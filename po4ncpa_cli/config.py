@@ -12,8 +12,11 @@ installed console script finds them. This module
 
 from __future__ import annotations
 
+import math
+import os
 import re
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Optional, Sequence
 
 from omegaconf import DictConfig, OmegaConf
@@ -143,7 +146,47 @@ RANGE_CHECKS: list[tuple[str, Any, str]] = [
     ("camera.frame_rate_hz", lambda v, c: v > 0, "> 0 Hz"),
     ("sim.engine", lambda v, c: v in ("hcipy", "torch"), "one of hcipy, torch"),
     ("sim.episode_steps", lambda v, c: v >= 1, "an integer >= 1"),
+    # Subcommand sections (absent keys are skipped, so each applies where its section exists).
+    ("inspect.screens", lambda v, c: _is_int(v) and v >= 1, "an integer >= 1"),
+    ("train.episodes", lambda v, c: _is_int(v) and v >= 1, "an integer >= 1"),
+    ("train.max_minutes", lambda v, c: v is None or (_is_number(v) and v > 0), "null or > 0 minutes"),
+    ("train.keep_episode_files", lambda v, c: _is_int(v) and v >= 0, "an integer >= 0"),
+    ("train.episodes_per_file", lambda v, c: _is_int(v) and v >= 1, "an integer >= 1"),
+    ("train.checkpoint_every", lambda v, c: _is_int(v) and v >= 1, "an integer >= 1"),
 ]
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _non_finite_key(node: Any, prefix: str = "") -> Optional[tuple[str, float]]:
+    """The first ``(key, value)`` in a config holding NaN or +-inf (``None`` if all finite)."""
+    if isinstance(node, DictConfig):
+        for key in node.keys():
+            if str(key) == "hydra" and not prefix:
+                continue
+            if OmegaConf.is_missing(node, key):
+                continue
+            try:
+                child = node[key]
+            except OmegaConfBaseException:
+                continue
+            found = _non_finite_key(child, f"{prefix}{key}.")
+            if found:
+                return found
+    elif OmegaConf.is_list(node):
+        for i, child in enumerate(node):
+            found = _non_finite_key(child, f"{prefix[:-1]}[{i}].")
+            if found:
+                return found
+    elif isinstance(node, float) and not math.isfinite(node):
+        return prefix[:-1], node
+    return None
 
 
 def _first_line(exc: BaseException) -> str:
@@ -166,6 +209,9 @@ def validate(cfg: DictConfig, extra_checks: Sequence[tuple[str, Any, str]] = ())
             key = getattr(exc, "full_key", None) or section
             key = key if key.startswith(section) else f"{section}.{key}"
             raise ConfigError(f"{key}: {_first_line(exc)}") from None
+    bad = _non_finite_key(cfg)
+    if bad:
+        raise ConfigError(f"{bad[0]}={bad[1]!r} is not allowed: must be a finite number")
     for key, test, allowed in list(RANGE_CHECKS) + list(extra_checks):
         value = OmegaConf.select(cfg, key, default="__absent__")
         if isinstance(value, str) and value == "__absent__":
@@ -189,8 +235,15 @@ def _translate_hydra_error(exc: BaseException) -> ConfigError:
         if m and "/" in m.group(1):
             group, name = m.group(1).rsplit("/", 1)
             allowed = ", ".join(sorted(o for o in (options or []) if not o.startswith("_")))
+            if group == "local":
+                where = f"choose one of: {allowed}" if allowed else "there is no conf/local/ directory"
+                return ConfigError(f"local={name} is not an option ({where}); site configs live in conf/local/, "
+                                   "see examples/local/README.md")
             return ConfigError(f"{group}={name} is not an option; choose one of: {allowed}")
     m = re.search(r"Could not override '([^']+)'", msg)
+    if m and m.group(1) == "local":
+        return ConfigError("local=... needs a conf/local/ directory of site configs (none found); "
+                           "see examples/local/README.md")
     if m and "To append to your config" in msg:
         return ConfigError(f"{m.group(1)} is not a config key (check its spelling; `po4ncpa <subcommand> --cfg job` lists them)")
     if m:
@@ -207,12 +260,79 @@ def _translate_hydra_error(exc: BaseException) -> ConfigError:
     return ConfigError(_first_line(exc).replace("\n", " "))
 
 
+#: Environment variable naming an extra config directory whose ``local/`` group is searched.
+LOCAL_CONF_ENV = "PO4NCPA_CONF_DIR"
+
+
+def _package_conf_dir() -> Optional[Path]:
+    try:
+        from importlib.resources import files
+
+        return Path(str(files(CONF_MODULE))).resolve()
+    except Exception:  # pragma: no cover - a zipped or odd install
+        return None
+
+
+def local_config_dirs(cwd: Optional[Path] = None) -> list[Path]:
+    """Config directories beyond the package's own that hold a site-local ``local/`` group.
+
+    Searched: ``$PO4NCPA_CONF_DIR`` and ``<cwd>/conf``, each only if it has a ``local/``
+    subdirectory and is not the package's ``conf/`` (in an editable install the repository's
+    ``conf/local/`` is found without this). Absolute paths, in that order.
+    """
+    cwd = Path.cwd() if cwd is None else Path(cwd)
+    package = _package_conf_dir()
+    out: list[Path] = []
+    candidates = [os.environ.get(LOCAL_CONF_ENV) or None, cwd / "conf"]
+    for cand in candidates:
+        if not cand:
+            continue
+        path = Path(cand).expanduser().resolve()
+        if (path / "local").is_dir() and path != package and path not in out:
+            out.append(path)
+    return out
+
+
+def with_local_searchpath(overrides: Sequence[str]) -> list[str]:
+    """``overrides`` plus ``hydra.searchpath=[file://...]`` for :func:`local_config_dirs`.
+
+    Left unchanged when there is no such directory or the user sets ``hydra.searchpath``.
+    """
+    overrides = list(overrides)
+    dirs = local_config_dirs()
+    if not dirs or any(o.lstrip("+~").startswith("hydra.searchpath") for o in overrides):
+        return overrides
+    paths = ",".join(f"'file://{d}'" for d in dirs)
+    return overrides + [f"hydra.searchpath=[{paths}]"]
+
+
+def local_options() -> list[str]:
+    """Names of the site configs in every ``local/`` group searched (package and extra dirs)."""
+    dirs = [d for d in [_package_conf_dir()] if d is not None] + local_config_dirs()
+    return sorted({p.stem for d in dirs for p in (d / "local").glob("*.yaml")})
+
+
+def _check_local_choice(overrides: Sequence[str]) -> None:
+    """``local=<name>`` must name an existing site config (Hydra skips a missing optional one)."""
+    for ov in overrides:
+        key, sep, name = ov.partition("=")
+        if sep and key.lstrip("+") == "local" and name not in ("null", "") and "," not in name:
+            options = local_options()
+            if name not in options:
+                where = f"choose one of: {', '.join(options)}" if options else "there is no conf/local/ directory"
+                raise ConfigError(f"local={name} is not an option ({where}); site configs live in conf/local/, "
+                                  "see examples/local/README.md")
+
+
 def compose(config_name: str = "system", overrides: Sequence[str] = (), return_hydra_config: bool = False) -> DictConfig:
     """Compose ``conf/<config_name>.yaml`` with Hydra overrides, validated.
 
-    Same composition as the CLI (``po4ncpa <subcommand> overrides...``). Raises
-    :class:`ConfigError` with a one-line message on unknown options, wrong types or bad values.
+    Same composition as the CLI (``po4ncpa <subcommand> overrides...``), site-local configs
+    (``conf/local/``, :func:`local_config_dirs`) included. Raises :class:`ConfigError` with a
+    one-line message on unknown options, wrong types, non-finite or out-of-range values.
     """
+    _check_local_choice(overrides)
+    overrides = with_local_searchpath(overrides)
     from hydra import compose as hydra_compose
     from hydra import initialize_config_module
     from hydra.core.global_hydra import GlobalHydra

@@ -31,13 +31,16 @@ from typing import Any, Iterator, Mapping, Sequence
 import h5py
 import numpy as np
 
+from .cli import UserError
+
 SCHEMA = "po4ncpa-episodes"
 SCHEMA_VERSION = 1
 REQUIRED_DATASETS = ("images", "dm_coeffs", "ncpa_coeffs", "strehl", "reward")
 
 
-class StorageError(RuntimeError):
-    """An episode file that is missing, truncated, corrupt or not ours (one-line message)."""
+class StorageError(UserError):
+    """An episode file that is missing, truncated, corrupt or not ours (one-line message; the CLI
+    prints it without traceback and exits with status 2)."""
 
 
 def package_versions() -> dict[str, str]:
@@ -104,32 +107,45 @@ def write_episodes(path: Path | str, episodes: Sequence[Mapping[str, Any]], attr
 def read_episodes(path: Path | str) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Read a file written by :func:`write_episodes`: ``(episodes, root attrs)``.
 
-    Raises :class:`StorageError` (one line) for a missing, corrupt, truncated or foreign file.
+    Raises :class:`StorageError` (one line) for a missing, corrupt, truncated or foreign file,
+    including one whose groups, datasets or time axes do not follow the layout. Only arrays and
+    attributes are read: nothing in the file is ever executed or unpickled.
     """
     path = Path(path)
     if not path.is_file():
         raise StorageError(f"{path}: no such episode file")
     try:
         with h5py.File(path, "r") as f:
-            if f.attrs.get("schema") != SCHEMA:
-                raise StorageError(f"{path}: not a po4ncpa episode file (schema attribute {f.attrs.get('schema')!r})")
+            schema = f.attrs.get("schema")
+            if not isinstance(schema, str) or schema != SCHEMA:
+                raise StorageError(f"{path}: not a po4ncpa episode file (schema attribute {schema!r})")
             version = int(f.attrs.get("schema_version", -1))
             if version != SCHEMA_VERSION:
                 raise StorageError(f"{path}: schema version {version}, this po4ncpa reads {SCHEMA_VERSION}")
             attrs = {k: (v.item() if hasattr(v, "item") else v) for k, v in f.attrs.items()}
+            group = f.get("episodes")
+            if not isinstance(group, h5py.Group):
+                raise StorageError(f"{path}: not a po4ncpa episode file (no /episodes group)")
             episodes = []
-            for name in sorted(f["episodes"].keys()):
-                g = f["episodes"][name]
-                missing = [k for k in REQUIRED_DATASETS if k not in g]
+            for name in sorted(group.keys()):
+                g = group[name]
+                if not isinstance(g, h5py.Group):
+                    raise StorageError(f"{path}: /episodes/{name} is not an episode group")
+                missing = [k for k in REQUIRED_DATASETS if not isinstance(g.get(k), h5py.Dataset)]
                 if missing:
                     raise StorageError(f"{path}: episode {name} lacks datasets {', '.join(missing)}")
-                ep = {k: g[k][()] for k in g.keys()}
+                ep = {k: g[k][()] for k in g.keys() if isinstance(g.get(k), h5py.Dataset)}
+                lengths = {k: (np.shape(ep[k])[0] if np.ndim(ep[k]) else None) for k in REQUIRED_DATASETS}
+                if len(set(lengths.values())) != 1 or None in lengths.values():
+                    raise StorageError(f"{path}: episode {name} has inconsistent time axes "
+                                       f"({', '.join(f'{k}: {n}' for k, n in lengths.items())})")
                 ep.update({k: (v.item() if hasattr(v, "item") else v) for k, v in g.attrs.items()})
                 episodes.append(ep)
     except StorageError:
         raise
-    except (OSError, KeyError, ValueError) as exc:
-        raise StorageError(f"{path}: unreadable or corrupt HDF5 file ({str(exc).splitlines()[0]})") from None
+    except (OSError, KeyError, ValueError, TypeError, AttributeError, RuntimeError) as exc:
+        text = str(exc).strip().splitlines()
+        raise StorageError(f"{path}: unreadable or corrupt HDF5 file ({text[0] if text else type(exc).__name__})") from None
     return episodes, attrs
 
 

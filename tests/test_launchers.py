@@ -1,0 +1,119 @@
+"""Scale-out through Hydra launchers (issue 6): joblib, submitit's local executor, site configs.
+
+Every sweep runs the real console script on tiny configs and checks one output directory per
+job, named after the job's overrides (``conf/system.yaml``: ``hydra.sweep.subdir``), holding that
+job's own resolved config and outputs.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+EXAMPLES = REPO / "examples" / "local"
+INSPECT_PNGS = {"pupil.png", "lyot_stop.png", "psf_images.png", "raw_contrast.png"}
+
+
+def po4ncpa(*args, cwd, env=None, timeout=300):
+    full_env = dict(os.environ, **(env or {}))
+    return subprocess.run([sys.executable, "-m", "po4ncpa_cli.cli", *args], capture_output=True, text=True,
+                          cwd=cwd, timeout=timeout, env=full_env)
+
+
+def job_dirs(sweep: Path) -> dict[str, Path]:
+    """Job directories of a sweep (Hydra's and submitit's own entries left out)."""
+    return {p.name: p for p in sweep.iterdir() if p.is_dir() and not p.name.startswith(".")}
+
+
+def assert_one_dir_per_job(sweep: Path, expected: dict[str, str]) -> None:
+    """``expected``: job directory name -> coronagraph.type its config must hold."""
+    dirs = job_dirs(sweep)
+    assert sorted(dirs) == sorted(expected), f"job directories {sorted(dirs)}"
+    for name, coronagraph in expected.items():
+        cfg = yaml.safe_load((dirs[name] / ".hydra" / "config.yaml").read_text())
+        assert cfg["coronagraph"]["type"] == coronagraph
+        assert cfg["telescope"]["pupil_pixels"] == 48 and cfg["inspect"]["screens"] == 2
+        assert INSPECT_PNGS <= {p.name for p in dirs[name].glob("*.png")}, f"{name}: figures missing"
+
+
+SWEEP = ["-m", "telescope=tiny", "inspect.screens=2", "coronagraph=svc,vvc"]
+EXPECTED = {"coronagraph=svc,inspect.screens=2,telescope=tiny": "svc",
+            "coronagraph=vvc,inspect.screens=2,telescope=tiny": "vvc"}
+
+
+@pytest.fixture
+def site(tmp_path):
+    """A working directory holding a copy of ``examples/local`` as ``conf/local``."""
+    shutil.copytree(EXAMPLES, tmp_path / "conf" / "local", ignore=shutil.ignore_patterns("*.md"))
+    return tmp_path
+
+
+def test_joblib_sweep_through_site_config(site):
+    """``local=workstation`` (examples/local/workstation.yaml) runs the jobs with joblib, in
+    parallel processes; ``local`` itself is not part of the directory names."""
+    sweep = site / "sweep"
+    res = po4ncpa("inspect", *SWEEP, "local=workstation", f"hydra.sweep.dir={sweep}", cwd=site)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "Joblib.Parallel" in res.stdout + res.stderr, "the joblib launcher did not run the sweep"
+    assert_one_dir_per_job(sweep, EXPECTED)
+    hydra_cfg = yaml.safe_load((sweep / next(iter(EXPECTED)) / ".hydra" / "hydra.yaml").read_text())
+    assert hydra_cfg["hydra"]["runtime"]["choices"]["hydra/launcher"] == "joblib"
+
+
+def test_submitit_local_sweep(tmp_path):
+    """``hydra/launcher=submitit_local``: the submitit code path SLURM uses, on this machine."""
+    pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
+    sweep = tmp_path / "sweep"
+    res = po4ncpa("inspect", *SWEEP, "hydra/launcher=submitit_local", f"hydra.sweep.dir={sweep}", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert_one_dir_per_job(sweep, EXPECTED)
+    logs = list((sweep / ".submitit").rglob("*_log.out"))
+    assert len(logs) == 2, "one submitit job per sweep job"
+
+
+def test_slurm_site_config_composes(site):
+    """The committed SLURM example selects submitit's SLURM launcher with its placeholders."""
+    pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
+    res = po4ncpa("inspect", "--cfg", "hydra", "local=slurm", cwd=site)
+    assert res.returncode == 0, res.stderr
+    launcher = yaml.safe_load(res.stdout)["hydra"]["launcher"]
+    assert launcher["_target_"].endswith("submitit_launcher.SlurmLauncher")
+    assert launcher["partition"] == "<PARTITION>" and launcher["gpus_per_node"] == 1
+    assert launcher["max_num_timeout"] >= 1
+
+
+def test_site_default_applies_to_every_run(tmp_path):
+    """``conf/local/default.yaml`` is picked up from the working directory and from
+    ``$PO4NCPA_CONF_DIR``, without any override."""
+    site = tmp_path / "site"
+    (site / "local").mkdir(parents=True)
+    (site / "local" / "default.yaml").write_text("# @package _global_\nseed: 7\n")
+    plain = po4ncpa("inspect", "--cfg", "job", cwd=tmp_path)
+    assert yaml.safe_load(plain.stdout)["seed"] == 0
+    by_env = po4ncpa("inspect", "--cfg", "job", cwd=tmp_path, env={"PO4NCPA_CONF_DIR": str(site)})
+    assert by_env.returncode == 0, by_env.stderr
+    assert yaml.safe_load(by_env.stdout)["seed"] == 7
+    (tmp_path / "conf").mkdir()
+    shutil.copytree(site / "local", tmp_path / "conf" / "local")
+    by_cwd = po4ncpa("inspect", "--cfg", "job", cwd=tmp_path)
+    assert yaml.safe_load(by_cwd.stdout)["seed"] == 7
+    # a command-line value still wins over the site default
+    explicit = po4ncpa("inspect", "--cfg", "job", "seed=3", cwd=tmp_path)
+    assert yaml.safe_load(explicit.stdout)["seed"] == 3
+
+
+def test_compose_finds_site_configs(site, monkeypatch):
+    """The compose API (what tests and scripts use) sees the same site configs as the CLI."""
+    from po4ncpa_cli.config import compose, local_options
+
+    monkeypatch.chdir(site)
+    assert {"default", "slurm", "workstation"} <= set(local_options())
+    cfg = compose("inspect", ["local=workstation"], return_hydra_config=True)
+    assert cfg.hydra.launcher.n_jobs == 2
