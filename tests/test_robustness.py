@@ -1,0 +1,472 @@
+"""Hostile and broken input (issue 6): every case gives one line, a non-zero exit, no traceback,
+keeps every earlier file intact and never executes code from a data file.
+
+``CASES`` is the single list behind both the tests and the table of ``docs/bad-inputs.md``:
+``test_docs_table_matches_cases`` fails when they differ. Regenerate the table with
+
+    .venv/bin/python tests/test_robustness.py > /dev/null   # rewrites docs/bad-inputs.md
+
+Each case runs the real console script in-process (``po4ncpa_cli.cli.main``, much faster than a
+subprocess; ``test_cli.py`` covers the subprocess path) from a temporary working directory, or
+calls a library function (``kind="api"``). ``sees`` is the exact line the user sees, with
+``{tmp}`` for the temporary directory and ``...`` for text that varies (library messages).
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import pickle
+import re
+import shutil
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Optional
+
+import h5py
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+DOC = REPO / "docs" / "bad-inputs.md"
+TINY = ["telescope=tiny", "dm.n_modes=5", "camera.noise=false"]
+
+
+@dataclass
+class Case:
+    """One bad input. ``args``: the po4ncpa command line (``{tmp}`` substituted), or for
+    ``kind="api"`` the call shown in the table. ``setup(tmp)`` prepares files; ``inject(mp, tmp)``
+    patches faults in (monkeypatch); ``check(tmp)`` asserts afterwards (earlier files intact, no
+    code ran). ``call(tmp)`` is the library call of an ``api`` case."""
+
+    id: str
+    what: str
+    args: list[str]
+    sees: str
+    exit: int | str = 2
+    kind: str = "cli"
+    setup: Optional[Callable[[Path], None]] = None
+    inject: Optional[Callable] = None
+    check: Optional[Callable[[Path], None]] = None
+    call: Optional[Callable[[Path], None]] = None
+    marks: list = field(default_factory=list)
+
+
+# --------------------------------------------------------------------------------------------
+# Files the cases need
+# --------------------------------------------------------------------------------------------
+def episode(k: int = 0, steps: int = 3, n_modes: int = 5) -> dict:
+    rng = np.random.default_rng(k)
+    return {"episode": k, "controller": "open_loop", "seed": 0,
+            "images": rng.random((steps, 33, 33), dtype=np.float32), "dm_coeffs": np.zeros((steps, n_modes)),
+            "ncpa_coeffs": rng.normal(size=(steps, n_modes)) * 1e-7, "strehl": np.full(steps, 0.9),
+            "reward": -rng.random(steps)}
+
+
+def write_good_h5(path: Path, k: int = 0) -> Path:
+    from po4ncpa_cli.storage import write_episodes
+
+    return write_episodes(path, [episode(k)], {"config_yaml": "seed: 0\n", "seed": 0})
+
+
+def truncated_h5(tmp: Path) -> None:
+    data = write_good_h5(tmp / "good.h5").read_bytes()
+    (tmp / "bad.h5").write_bytes(data[: len(data) // 2])
+
+
+def random_bytes_h5(tmp: Path) -> None:
+    (tmp / "bad.h5").write_bytes(np.random.default_rng(0).bytes(4096))
+
+
+def empty_h5(tmp: Path) -> None:
+    (tmp / "bad.h5").write_bytes(b"")
+
+
+def foreign_h5(tmp: Path) -> None:
+    with h5py.File(tmp / "bad.h5", "w") as f:
+        f.create_dataset("data", data=np.arange(10))
+
+
+def episodes_not_a_group_h5(tmp: Path) -> None:
+    write_good_h5(tmp / "bad.h5")
+    with h5py.File(tmp / "bad.h5", "r+") as f:
+        del f["episodes"]
+        f.create_dataset("episodes", data=np.arange(3))
+
+
+def missing_dataset_h5(tmp: Path) -> None:
+    write_good_h5(tmp / "bad.h5")
+    with h5py.File(tmp / "bad.h5", "r+") as f:
+        del f["episodes/000000/strehl"]
+
+
+def ragged_h5(tmp: Path) -> None:
+    write_good_h5(tmp / "bad.h5")
+    with h5py.File(tmp / "bad.h5", "r+") as f:
+        del f["episodes/000000/reward"]
+        f["episodes/000000"].create_dataset("reward", data=np.zeros(7))
+
+
+def future_version_h5(tmp: Path) -> None:
+    write_good_h5(tmp / "bad.h5")
+    with h5py.File(tmp / "bad.h5", "r+") as f:
+        f.attrs["schema_version"] = 99
+
+
+class Canary:
+    """Pickles to ``open(<canary>, "w")``: unpickling it creates the canary file."""
+
+    def __init__(self, path: Path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+def canary(tmp: Path) -> Path:
+    return tmp / "CODE_WAS_EXECUTED"
+
+
+def pickled_code_h5(tmp: Path) -> None:
+    """A po4ncpa episode file whose attribute and an opaque dataset hold a live pickle."""
+    write_good_h5(tmp / "bad.h5")
+    payload = pickle.dumps(Canary(canary(tmp)))
+    with h5py.File(tmp / "bad.h5", "r+") as f:
+        f.attrs["config_yaml"] = np.void(payload)
+        f["episodes/000000"].create_dataset("extra", data=np.void(payload))
+
+
+def no_canary(tmp: Path) -> None:
+    assert not canary(tmp).exists(), "code from a data file was executed"
+
+
+def read_bad_h5(tmp: Path) -> None:
+    from po4ncpa_cli.storage import read_episodes
+
+    read_episodes(tmp / "bad.h5")
+
+
+def checkpoint_payload(**agent) -> dict:
+    from po4ncpa_cli.checkpoint import FORMAT, VERSION
+
+    return {"format": FORMAT, "version": VERSION, "kind": "latest", "config_yaml": "seed: 0\n", "packages": "{}",
+            "agent": agent, "trainer": {}, "rng": {}}
+
+
+def write_checkpoint(tmp: Path, payload) -> Path:
+    import torch
+
+    path = tmp / "run" / "checkpoints" / "latest.pt"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(payload, path)
+    return path
+
+
+def pickled_code_checkpoint(tmp: Path) -> None:
+    import torch
+
+    write_checkpoint(tmp, checkpoint_payload(weights=torch.zeros(3), hook=Canary(canary(tmp))))
+
+
+def raw_pickle_checkpoint(tmp: Path) -> None:
+    path = write_checkpoint(tmp, checkpoint_payload())
+    path.write_bytes(pickle.dumps(Canary(canary(tmp))))
+
+
+def truncated_checkpoint(tmp: Path) -> None:
+    import torch
+
+    path = write_checkpoint(tmp, checkpoint_payload(weights=torch.arange(10000.0)))
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+
+
+def garbage_checkpoint(tmp: Path) -> None:
+    path = write_checkpoint(tmp, checkpoint_payload())
+    path.write_bytes(np.random.default_rng(1).bytes(2048))
+
+
+def foreign_checkpoint(tmp: Path) -> None:
+    import torch
+
+    write_checkpoint(tmp, {"state_dict": {"w": torch.zeros(2)}})
+
+
+def load_bad_checkpoint(tmp: Path) -> None:
+    from po4ncpa_cli.checkpoint import load_checkpoint
+
+    load_checkpoint(tmp / "run" / "checkpoints" / "latest.pt")
+
+
+def full_disk_on_replace(monkeypatch, tmp: Path) -> None:
+    """Every atomic rename fails as on a full disk (the temporary file is written, then lost)."""
+
+    def replace(src, dst):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(dst))
+
+    monkeypatch.setattr("po4ncpa_cli.storage.os.replace", replace)
+
+
+def earlier_h5_intact(tmp: Path) -> None:
+    from po4ncpa_cli.storage import read_episodes
+
+    episodes, _ = read_episodes(tmp / "good.h5")
+    assert len(episodes) == 1 and episodes[0]["episode"] == 0
+    assert not list(tmp.glob("*.tmp-*")), "a temporary file was left behind"
+
+
+def overwrite_good_h5_on_full_disk(tmp: Path) -> None:
+    write_good_h5(tmp / "good.h5", k=0)
+
+
+def rewrite_good_h5(tmp: Path) -> None:
+    write_good_h5(tmp / "good.h5", k=5)
+
+
+# --------------------------------------------------------------------------------------------
+# The cases (the table of docs/bad-inputs.md, in this order)
+# --------------------------------------------------------------------------------------------
+NOT_KEY = "is not a config key (check its spelling; `po4ncpa <subcommand> --cfg job` lists them)"
+CASES: list[Case] = [
+    # ---- configuration: unknown options
+    Case("unknown-subcommand", "unknown subcommand", ["frobnicate"],
+         "po4ncpa: error: unknown subcommand 'frobnicate'; choose one of: train, evaluate, report, inspect"),
+    Case("unknown-key", "misspelt key", ["inspect", "telescope.pupil_pixel=64"],
+         f"po4ncpa: error: telescope.pupil_pixel {NOT_KEY}"),
+    Case("unknown-top-key", "unknown top-level key", ["train", "episodes=3"], f"po4ncpa: error: episodes {NOT_KEY}"),
+    Case("unknown-option", "unknown option of a config group", ["inspect", "coronagraph=foo"],
+         "po4ncpa: error: coronagraph=foo is not an option; choose one of: none, svc, vvc"),
+    Case("unknown-sweep-value", "one bad value in a multirun sweep", ["inspect", "-m", "coronagraph=svc,bogus"],
+         "po4ncpa: error: coronagraph=bogus is not an option; choose one of: none, svc, vvc"),
+    Case("unknown-site-config", "misspelt site config (`conf/local/`)", ["train", "-m", "seed=0,1", "local=slrum"],
+         "po4ncpa: error: local=slrum is not an option (there is no conf/local/ directory); site configs live in "
+         "conf/local/, see examples/local/README.md"),
+    # ---- configuration: wrong types
+    Case("type-int", "text for an integer", ["inspect", "telescope.pupil_pixels=abc"],
+         "po4ncpa: error: telescope.pupil_pixels: Value 'abc' of type 'str' could not be converted to Integer"),
+    Case("type-bool", "text for a boolean", ["inspect", "camera.noise=maybe"],
+         "po4ncpa: error: camera.noise: Value 'maybe' is not a valid bool (type str)"),
+    Case("type-float-for-int", "fraction for an integer", ["inspect", "sim.episode_steps=1.5"],
+         "po4ncpa: error: sim.episode_steps: Value '1.5' of type 'float' could not be converted to Integer"),
+    Case("type-untyped-section", "text where a count is expected (section without schema)",
+         ["inspect", "inspect.screens=abc"], "po4ncpa: error: inspect.screens='abc' is not allowed: must be an integer >= 1"),
+    # ---- configuration: out of range
+    Case("range-negative", "negative pupil sampling", ["inspect", "telescope.pupil_pixels=-3"],
+         "po4ncpa: error: telescope.pupil_pixels=-3 is not allowed: must be an integer in [16, 2048]"),
+    Case("range-zero", "zero Fried parameter", ["inspect", "ncpa.r0_m=0"],
+         "po4ncpa: error: ncpa.r0_m=0 is not allowed: must be > 0 metres"),
+    Case("range-modes", "more modes than the basis has", ["inspect", "dm.n_modes=300"],
+         "po4ncpa: error: dm.n_modes=300 is not allowed: must be an integer in [1, 231 - dm.first_noll + 1] "
+         "(the basis has Noll indices up to 231)"),
+    Case("range-seed", "negative seed", ["train", "seed=-1"],
+         "po4ncpa: error: seed=-1 is not allowed: must be a non-negative integer"),
+    Case("range-device", "unknown device", ["train", "device=tpu"],
+         "po4ncpa: error: device='tpu' is not allowed: must be one of auto, cpu, cuda"),
+    Case("range-nan", "NaN in the config", ["inspect", "ncpa.r0_m=nan"],
+         "po4ncpa: error: ncpa.r0_m=nan is not allowed: must be a finite number"),
+    Case("range-inf", "infinite photon flux", ["inspect", "camera.star_photons=inf"],
+         "po4ncpa: error: camera.star_photons=inf is not allowed: must be a finite number"),
+    Case("range-episodes", "zero training episodes", ["train", "train.episodes=0"],
+         "po4ncpa: error: train.episodes=0 is not allowed: must be an integer >= 1"),
+    Case("range-budget", "negative time budget", ["train", "train.max_minutes=-5"],
+         "po4ncpa: error: train.max_minutes=-5 is not allowed: must be null or > 0 minutes"),
+    Case("range-screens", "zero screens", ["inspect", "inspect.screens=0"],
+         "po4ncpa: error: inspect.screens=0 is not allowed: must be an integer >= 1"),
+    # ---- files and directories
+    Case("unwritable-output", "output directory that cannot be created",
+         ["inspect", *TINY, "inspect.screens=1", "hydra.run.dir=/proc/po4ncpa/x"],
+         "po4ncpa: error: /proc/po4ncpa: No such file or directory", exit=1),
+    # ---- episode files (HDF5), read by po4ncpa_cli.storage.read_episodes
+    Case("h5-missing", "episode file that does not exist", ["read_episodes('bad.h5')  # no such file"],
+         "StorageError: {tmp}/bad.h5: no such episode file", kind="api", call=read_bad_h5, exit="StorageError"),
+    Case("h5-empty", "empty episode file", ["read_episodes('bad.h5')"],
+         "StorageError: {tmp}/bad.h5: unreadable or corrupt HDF5 file (...)", kind="api", setup=empty_h5,
+         call=read_bad_h5, exit="StorageError"),
+    Case("h5-truncated", "truncated episode file (half its bytes)", ["read_episodes('bad.h5')"],
+         "StorageError: {tmp}/bad.h5: unreadable or corrupt HDF5 file (...)", kind="api", setup=truncated_h5,
+         call=read_bad_h5, exit="StorageError"),
+    Case("h5-garbage", "random bytes named .h5", ["read_episodes('bad.h5')"],
+         "StorageError: {tmp}/bad.h5: unreadable or corrupt HDF5 file (...)", kind="api", setup=random_bytes_h5,
+         call=read_bad_h5, exit="StorageError"),
+    Case("h5-foreign", "someone else's HDF5 file", ["read_episodes('bad.h5')"],
+         "StorageError: {tmp}/bad.h5: not a po4ncpa episode file (schema attribute None)", kind="api",
+         setup=foreign_h5, call=read_bad_h5, exit="StorageError"),
+    Case("h5-version", "episode file of a future schema version", ["read_episodes('bad.h5')"],
+         "StorageError: {tmp}/bad.h5: schema version 99, this po4ncpa reads 1", kind="api",
+         setup=future_version_h5, call=read_bad_h5, exit="StorageError"),
+    Case("h5-layout", "/episodes is a dataset, not a group", ["read_episodes('bad.h5')"],
+         "StorageError: {tmp}/bad.h5: not a po4ncpa episode file (no /episodes group)", kind="api",
+         setup=episodes_not_a_group_h5, call=read_bad_h5, exit="StorageError"),
+    Case("h5-missing-dataset", "episode without its Strehl dataset", ["read_episodes('bad.h5')"],
+         "StorageError: {tmp}/bad.h5: episode 000000 lacks datasets strehl", kind="api",
+         setup=missing_dataset_h5, call=read_bad_h5, exit="StorageError"),
+    Case("h5-ragged", "datasets of one episode with different lengths", ["read_episodes('bad.h5')"],
+         "StorageError: {tmp}/bad.h5: episode 000000 has inconsistent time axes (images: 3, dm_coeffs: 3, "
+         "ncpa_coeffs: 3, strehl: 3, reward: 7)", kind="api", setup=ragged_h5, call=read_bad_h5, exit="StorageError"),
+    Case("h5-write-full-disk", "overwriting an episode file on a full disk",
+         ["write_episodes('good.h5', ...)"],
+         "OSError: [Errno 28] No space left on device: '{tmp}/good.h5'", kind="api",
+         setup=overwrite_good_h5_on_full_disk, inject=full_disk_on_replace, call=rewrite_good_h5,
+         check=earlier_h5_intact, exit="OSError"),
+    # ---- checkpoints, read by po4ncpa_cli.checkpoint.load_checkpoint (weights_only)
+    Case("ckpt-pickled-code", "checkpoint carrying pickled code (would create a file)", ["load_checkpoint(...)"],
+         "CheckpointError: {tmp}/run/checkpoints/latest.pt: refused: the file holds something other than tensors "
+         "and plain data (possibly code), which is never executed (...)", kind="api",
+         setup=pickled_code_checkpoint, call=load_bad_checkpoint, check=no_canary, exit="CheckpointError"),
+    Case("ckpt-raw-pickle", "plain pickle (not a torch file) carrying code", ["load_checkpoint(...)"],
+         "CheckpointError: {tmp}/run/checkpoints/latest.pt: refused: the file holds something other than tensors "
+         "and plain data (possibly code), which is never executed (...)", kind="api",
+         setup=raw_pickle_checkpoint, call=load_bad_checkpoint, check=no_canary, exit="CheckpointError"),
+    Case("ckpt-truncated", "truncated checkpoint (half its bytes)", ["load_checkpoint(...)"],
+         "CheckpointError: {tmp}/run/checkpoints/latest.pt: truncated or corrupt checkpoint (...)", kind="api",
+         setup=truncated_checkpoint, call=load_bad_checkpoint, exit="CheckpointError"),
+    Case("ckpt-garbage", "random bytes named latest.pt", ["load_checkpoint(...)"],
+         "CheckpointError: {tmp}/run/checkpoints/latest.pt: ...", kind="api",
+         setup=garbage_checkpoint, call=load_bad_checkpoint, exit="CheckpointError"),
+    Case("ckpt-foreign", "someone else's torch checkpoint", ["load_checkpoint(...)"],
+         "CheckpointError: {tmp}/run/checkpoints/latest.pt: not a po4ncpa checkpoint", kind="api",
+         setup=foreign_checkpoint, call=load_bad_checkpoint, exit="CheckpointError"),
+    Case("h5-pickled-code", "episode file holding a pickle in an attribute and a dataset", ["read_episodes('bad.h5')"],
+         "read as bytes, never unpickled", kind="api", setup=pickled_code_h5, check=no_canary, exit="0 (data)",
+         call=lambda tmp: _read_pickled_h5(tmp)),
+]
+
+
+def _read_pickled_h5(tmp: Path) -> None:
+    from po4ncpa_cli.storage import read_episodes
+
+    episodes, attrs = read_episodes(tmp / "bad.h5")
+    assert isinstance(attrs["config_yaml"], (bytes, np.void)) and "extra" in episodes[0]
+    raise _DataOnly("read as bytes, never unpickled")
+
+
+class _DataOnly(Exception):
+    """Raised by an api case that succeeds on purpose, to show what the caller gets."""
+
+
+# --------------------------------------------------------------------------------------------
+# Running a case
+# --------------------------------------------------------------------------------------------
+def expected_pattern(case: Case, tmp: Path) -> re.Pattern:
+    text = case.sees.replace("{tmp}", str(tmp))
+    return re.compile("^" + ".*".join(re.escape(part) for part in text.split("...")) + "$")
+
+
+def run_cli(args: list[str], capsys) -> tuple[int, str, str]:
+    from po4ncpa_cli.cli import main
+
+    argv = sys.argv[:]
+    capsys.readouterr()
+    try:
+        main(args)
+        code = 0
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else 1
+    finally:
+        sys.argv = argv
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def _params():
+    return [pytest.param(c, id=c.id, marks=c.marks) for c in CASES]
+
+
+@pytest.mark.parametrize("case", _params())
+def test_bad_input(case: Case, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    if case.setup:
+        case.setup(tmp_path)
+    if case.inject:
+        case.inject(monkeypatch, tmp_path)
+    pattern = expected_pattern(case, tmp_path)
+    if case.kind == "api":
+        with pytest.raises(Exception) as err:
+            case.call(tmp_path)
+        exc = err.value
+        line = str(exc) if isinstance(exc, _DataOnly) else f"{type(exc).__name__}: {exc}"
+        assert "\n" not in line
+        assert pattern.match(line), f"{line!r} does not match {case.sees!r}"
+        if case.exit not in ("0 (data)",):
+            assert type(exc).__name__ == case.exit
+    else:
+        args = [a.replace("{tmp}", str(tmp_path)) for a in case.args]
+        code, out, err = run_cli(args, capsys)
+        assert code == case.exit, (code, err[-2000:])
+        assert "Traceback" not in out + err
+        lines = [line for line in err.splitlines() if line.strip()]
+        first = lines[0] if lines else ""
+        assert pattern.match(first), f"{first!r} does not match {case.sees!r}"
+        if case.id != "unknown-subcommand":  # that one is followed by the usage text
+            assert len(lines) == 1, lines
+        if case.exit == 2:
+            assert not (tmp_path / "outputs").exists(), "a rejected command left a run directory behind"
+    if case.check:
+        case.check(tmp_path)
+
+
+def test_pickled_code_cases_are_live(tmp_path):
+    """The crafted pickles do run code when loaded unsafely, so the cases above can fail."""
+    import torch
+
+    pickled_code_checkpoint(tmp_path)
+    torch.load(tmp_path / "run" / "checkpoints" / "latest.pt", weights_only=False)
+    assert canary(tmp_path).exists()
+    canary(tmp_path).unlink()
+    pickled_code_h5(tmp_path)
+    with h5py.File(tmp_path / "bad.h5", "r") as f:
+        pickle.loads(f.attrs["config_yaml"].tobytes())
+    assert canary(tmp_path).exists()
+
+
+@pytest.mark.skipif(shutil.which("unshare") is None or os.geteuid() != 0, reason="needs unshare and root for a tmpfs")
+def test_real_full_disk_is_one_line(tmp_path):
+    """A real full disk (a 16 KiB tmpfs in a private mount namespace): one line, exit 1."""
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    script = (f"mount -t tmpfs -o size=16k tmpfs {mnt} && "
+              f"{sys.executable} -m po4ncpa_cli.cli inspect {' '.join(TINY)} inspect.screens=1 hydra.run.dir={mnt}/run")
+    res = subprocess.run(["unshare", "-rm", "sh", "-c", script], capture_output=True, text=True, timeout=300)
+    if "mount" in res.stderr and "permission" in res.stderr.lower():
+        pytest.skip("tmpfs mounts are not allowed here")
+    assert res.returncode == 1, res.stderr
+    lines = [line for line in res.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "No space left on device" in lines[0], lines
+    assert "Traceback" not in res.stdout + res.stderr
+
+
+# --------------------------------------------------------------------------------------------
+# The table of docs/bad-inputs.md
+# --------------------------------------------------------------------------------------------
+BEGIN = "<!-- BEGIN TABLE: generated from tests/test_robustness.py CASES; do not edit by hand -->"
+END = "<!-- END TABLE -->"
+
+
+def render_table() -> str:
+    def cell(text: str) -> str:
+        return text.replace("|", "\\|")
+
+    def code(text: str) -> str:
+        return f"`` {cell(text)} ``" if "`" in text else f"`{cell(text)}`"
+
+    rows = ["| Bad input | Tried | What the user sees | Exit status (CLI) or exception (API) | Test id |", "|---|---|---|---|---|"]
+    for c in CASES:
+        tried = " ".join(c.args) if c.kind == "api" else "po4ncpa " + " ".join(c.args)
+        rows.append(f"| {cell(c.what)} | {code(tried)} | {code(c.sees)} | {c.exit} | `{c.id}` |")
+    return "\n".join([BEGIN, *rows, END])
+
+
+def test_docs_table_matches_cases():
+    text = DOC.read_text()
+    assert BEGIN in text and END in text, f"{DOC} lacks the table markers"
+    table = text[text.index(BEGIN): text.index(END) + len(END)]
+    assert table == render_table(), f"{DOC} is out of date: run .venv/bin/python tests/test_robustness.py"
+
+
+if __name__ == "__main__":
+    text = DOC.read_text()
+    start, stop = text.index(BEGIN), text.index(END) + len(END)
+    DOC.write_text(text[:start] + render_table() + text[stop:])
+    print(render_table())
