@@ -1,0 +1,42 @@
+# `po4ncpa evaluate run=<train run directory>`: the trained agent and the three baselines
+# (open loop, fitting, fitting + delay) on the same screens and noise seeds (paper Sec. 3).
+#
+# The system (telescope, coronagraph, NCPA, DM, camera, agent, seed) is the run's own, read back
+# from <run>/.hydra/config.yaml. Overrides given here replace the run's values key by key
+# (e.g. `sim.engine=torch`, `camera.noise=false`, `coronagraph=vvc`); the system defaults
+# composed below only make those overrides type-checked and are otherwise unused.
+# `experiment=...` is accepted (so one multirun can sweep the paper's experiments) but never
+# changes the run's system: it only selects `run` through the sweep.
+defaults:
+  - system
+  - agent: po4ncpa
+  - eval: quick
+  - experiment: null
+  - override hydra/job_logging: stdout
+  - _self_
+
+# The train run directory to evaluate (required): holds .hydra/config.yaml and the checkpoints.
+run: ???
+
+evaluate:
+  # Controllers, in this order: `agent` is the run's trained agent (agent.name of the run);
+  # the others are the baselines of conf/agent/.
+  controllers: [agent, open_loop, fitting, fitting_delay]
+  # Which checkpoint of the run loads the agent: best | latest, or a path.
+  checkpoint: best
+  # Propagation engine for the evaluation: null keeps the run's sim.engine; hcipy | torch.
+  engine: null
+  # Episodes simulated at once per controller (sub-environments = controllers x batch_episodes).
+  batch_episodes: 25
+  # Write report.md and its figures into the eval directory at the end.
+  report: true
+  # Print one progress line per this many seconds (0: only per batch).
+  progress_every_s: 60
+
+# Everything an evaluation writes goes to <run>/eval/<time>/ (its merged config.yaml and
+# overrides.yaml included), so Hydra itself writes nothing: no run directory of its own, no
+# .hydra/, logs to stdout. A mistyped run= thus creates nothing.
+hydra:
+  output_subdir: null
+  run:
+    dir: .

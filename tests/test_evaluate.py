@@ -1,0 +1,270 @@
+"""``po4ncpa evaluate``: protocol, same screens and noise for every controller, episode files,
+summary.json, one-line errors, and no partial file after an interruption (issue 4)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from omegaconf import OmegaConf
+
+from po4ncpa_cli import evaluate as ev
+from po4ncpa_cli.config import compose, to_yaml
+from po4ncpa_cli.storage import read_episodes
+
+#: A tiny system: 48-pixel pupil, 6 modes; fast enough for the default test run.
+TINY = ("telescope=tiny", "dm.n_modes=6")
+#: A short protocol: 3 static episodes of 8 frames (2 left out), 2 dynamic episodes of 12 (3 left out).
+QUICK = ("eval.static.episodes=3", "eval.static.steps=8", "eval.static.discard=2", "eval.dynamic.episodes=2",
+         "eval.dynamic.steps=12", "eval.dynamic.discard=3", "evaluate.batch_episodes=2")
+SUMMARY_KEYS = {"strehl_percent", "strehl_median_percent", "strehl_mean_percent", "median_rmse_nm", "rmse_std_nm",
+                "rmse_min_nm", "rmse_max_nm", "modal_rms_nm", "modal_mean_nm", "modal_std_nm", "contrast",
+                "contrast_noisy", "median_residual_rms_nm", "episodes", "frames_per_episode", "retained_frames"}
+
+
+def make_dummy_run(root: Path, *overrides: str, agent: str = "open_loop", tiny: bool = True) -> Path:
+    """A train run directory holding only ``.hydra/config.yaml`` (the composed train config)."""
+    run = Path(root) / f"run_{agent}"
+    (run / ".hydra").mkdir(parents=True, exist_ok=True)
+    cfg = compose("train", [*(TINY if tiny else ()), f"agent={agent}", *overrides])
+    (run / ".hydra" / "config.yaml").write_text(to_yaml(cfg))
+    return run
+
+
+def po4ncpa(*args, cwd=None, timeout=300):
+    return subprocess.run([sys.executable, "-m", "po4ncpa_cli.cli", *args], capture_output=True, text=True, cwd=cwd,
+                          timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def static_eval(tmp_path_factory):
+    """One static evaluation of a dummy run (agent = open loop), report included."""
+    run = make_dummy_run(tmp_path_factory.mktemp("static"))
+    eval_dir, summary = ev.evaluate_run(run, list(QUICK), log=lambda *a: None)
+    return run, eval_dir, summary
+
+
+def test_evaluation_writes_episode_files_summary_and_report(static_eval):
+    run, eval_dir, summary = static_eval
+    assert eval_dir.parent == run / "eval"
+    names = ["open_loop", "fitting", "fitting_delay"]  # the run's agent is open loop: evaluated once
+    assert summary["controller_order"] == names
+    for f in [f"episodes_{n}.h5" for n in names] + ["summary.json", "config.yaml", "overrides.yaml", "report.md"]:
+        assert (eval_dir / f).is_file(), f
+    on_disk = json.loads((eval_dir / "summary.json").read_text())
+    assert on_disk["schema"] == "po4ncpa-eval-summary" and on_disk["schema_version"] == 1
+    assert on_disk["protocol"] == {"mode": "static", "episodes": 3, "steps": 8, "discard": 2, "seed": 0,
+                                   "first_episode": 100000}
+    assert on_disk["noll_indices"] == [2, 3, 4, 5, 6, 7] and on_disk["radial_orders"] == [1, 1, 2, 2, 2, 3]
+    assert on_disk["config"]["telescope"]["pupil_pixels"] == 48 and "hcipy" in on_disk["packages"]
+    for name in names:
+        s = on_disk["controllers"][name]
+        assert SUMMARY_KEYS <= set(s), name
+        assert len(s["modal_rms_nm"]) == len(s["modal_mean_nm"]) == len(s["modal_std_nm"]) == 6
+        assert len(s["contrast"]["separation_lambda_d"]) == len(s["contrast"]["raw_contrast"]) > 10
+        assert s["retained_frames"] == 3 * 6
+    ol, fit = on_disk["controllers"]["open_loop"], on_disk["controllers"]["fitting"]
+    # Open loop leaves the whole modal NCPA; fitting removes it exactly (err = 0) and leaves only
+    # the fitting error: a higher Strehl and a deeper contrast.
+    assert fit["median_rmse_nm"] == pytest.approx(0.0, abs=1e-6) and ol["median_rmse_nm"] > 100
+    assert fit["strehl_percent"] > ol["strehl_percent"]
+    assert np.mean(fit["contrast"]["raw_contrast"]) < np.mean(ol["contrast"]["raw_contrast"])
+    # Without tip/tilt the averaged PSF peaks on axis: its Strehl is the mean exact Strehl.
+    assert fit["strehl_percent"] == pytest.approx(fit["strehl_mean_percent"], abs=1e-6)
+
+
+def test_every_controller_sees_the_same_screens_and_noise(static_eval):
+    _, eval_dir, _ = static_eval
+    eps = {n: read_episodes(eval_dir / f"episodes_{n}.h5")[0] for n in ("open_loop", "fitting", "fitting_delay")}
+    for k in range(3):
+        ref = eps["open_loop"][k]
+        assert ref["episode"] == 100000 + k
+        for name in ("fitting", "fitting_delay"):
+            np.testing.assert_allclose(eps[name][k]["ncpa_coeffs"], ref["ncpa_coeffs"], rtol=1e-12, atol=1e-22)
+        # Static: one screen per episode, different between episodes.
+        np.testing.assert_array_equal(ref["ncpa_coeffs"], np.broadcast_to(ref["ncpa_coeffs"][0], ref["ncpa_coeffs"].shape))
+        assert not np.allclose(ref["ncpa_coeffs"][0], eps["open_loop"][(k + 1) % 3]["ncpa_coeffs"][0])
+        # Frame 0 is taken with the flat DM; the command from frame t acts on frame t + 1.
+        for name in eps:
+            assert not eps[name][k]["dm_coeffs"][0].any()
+        np.testing.assert_allclose(eps["fitting_delay"][k]["dm_coeffs"][1], ref["ncpa_coeffs"][0])
+        # On a static screen fitting and fitting + delay command the same from frame 1 on, so with
+        # the same noise seeds their noisy frames are identical, frame 0 (flat DM) included.
+        np.testing.assert_array_equal(eps["fitting"][k]["images"], eps["fitting_delay"][k]["images"])
+        np.testing.assert_array_equal(eps["fitting"][k]["images"][0], ref["images"][0])
+        assert not np.array_equal(eps["fitting"][k]["images"][1], ref["images"][1])
+
+
+def test_evaluation_is_reproducible_and_avoids_training_screens(static_eval, tmp_path):
+    run, eval_dir, _ = static_eval
+    again, _ = ev.evaluate_run(run, [*QUICK, "evaluate.report=false", "evaluate.controllers=[open_loop]"],
+                               log=lambda *a: None)
+    first = read_episodes(eval_dir / "episodes_open_loop.h5")[0]
+    second = read_episodes(again / "episodes_open_loop.h5")[0]
+    for a, b in zip(first, second):
+        np.testing.assert_array_equal(a["images"], b["images"])
+    # The training screens of the same seed (episodes 0, 1, ...) are others.
+    from po4ncpa_cli.sim import Simulator
+
+    sim = Simulator(OmegaConf.load(eval_dir / "config.yaml"), num_envs=1)
+    sim.reset_one(0, 0, 0)
+    _, _, info = sim.observe()
+    assert not np.allclose(info["ncpa_coeffs"][0], first[0]["ncpa_coeffs"][0])
+
+
+def test_episode_file_layout_round_trips_with_plain_h5py(static_eval):
+    _, eval_dir, summary = static_eval
+    path = eval_dir / "episodes_fitting.h5"
+    episodes, attrs = read_episodes(path)
+    assert attrs["schema"] == "po4ncpa-episodes" and attrs["schema_version"] == 1
+    assert attrs["controller"] == "fitting" and attrs["kind"] == "evaluation" and attrs["seed"] == 0
+    assert json.loads(attrs["protocol"]) == summary["protocol"]
+    assert OmegaConf.create(attrs["config_yaml"]).telescope.pupil_pixels == 48
+    assert "numpy" in json.loads(attrs["packages"])
+    with h5py.File(path, "r") as f:
+        assert sorted(f["episodes"]) == ["100000", "100001", "100002"]
+        g = f["episodes/100001"]
+        assert (g.attrs["episode"], g.attrs["controller"], g.attrs["seed"]) == (100001, "fitting", 0)
+        shapes = {k: g[k].shape for k in g}
+        assert shapes["images"] == (8, 33, 33) and g["images"].dtype == np.float32
+        assert shapes["dm_coeffs"] == shapes["ncpa_coeffs"] == (8, 6)
+        for key in ("strehl", "reward", "residual_rms", "time"):
+            assert shapes[key] == (8,), key
+        for key in ("mean_psf", "mean_image_noiseless", "final_psf", "final_image_noiseless"):
+            assert shapes[key] == (33, 33), key
+        np.testing.assert_array_equal(g["images"][()], episodes[1]["images"])
+        np.testing.assert_allclose(g["time"][()], np.arange(8) * 0.1)
+    # The per-episode means are over the retained frames; the PSF peak ratio is their Strehl.
+    ep = episodes[0]
+    ref_peak = summary["reference"]["psf_peak_photons"]
+    assert ep["mean_psf"].max() / ref_peak == pytest.approx(ep["strehl"][2:].mean(), rel=1e-9)
+
+
+def test_dynamic_protocol_and_overrides_of_the_run_config(tmp_path):
+    run = make_dummy_run(tmp_path, agent="fitting")
+    eval_dir, summary = ev.evaluate_run(run, [*QUICK, "ncpa=dynamic", "camera.noise=false", "evaluate.report=false"],
+                                        log=lambda *a: None)
+    cfg = OmegaConf.load(eval_dir / "config.yaml")
+    assert cfg.ncpa.mode == "dynamic" and cfg.camera.noise is False and cfg.agent.name == "fitting"
+    assert summary["protocol"]["steps"] == 12 and summary["protocol"]["discard"] == 3
+    c = summary["controllers"]
+    assert c["fitting"]["retained_frames"] == 2 * 9
+    # Frozen flow: the one-frame delay leaves a modal residual and costs Strehl.
+    assert c["fitting"]["median_rmse_nm"] == pytest.approx(0.0, abs=1e-6)
+    assert c["fitting_delay"]["median_rmse_nm"] > 1.0
+    assert c["fitting"]["strehl_percent"] > c["fitting_delay"]["strehl_percent"] > c["open_loop"]["strehl_percent"]
+    eps = read_episodes(eval_dir / "episodes_fitting_delay.h5")[0]
+    np.testing.assert_allclose(eps[0]["dm_coeffs"][1:], eps[0]["ncpa_coeffs"][:-1])
+
+
+def test_evaluation_config_merges_overrides_into_the_run_config():
+    run_cfg = compose("train", [*TINY, "agent=fitting", "coronagraph=svc"])
+    overrides = ["run=/somewhere", "coronagraph=vvc", "camera.noise=false", "eval=paper", "experiment=paper_svc_static",
+                 "evaluate.batch_episodes=7", "ncpa.target_rms_nm=266"]
+    composed = compose("evaluate", overrides)
+    cfg = ev.evaluation_config(run_cfg, composed, overrides)
+    assert cfg.coronagraph.type == "vvc" and cfg.camera.noise is False
+    assert cfg.telescope.pupil_pixels == 48 and cfg.dm.n_modes == 6  # the run's, not evaluate's defaults
+    assert cfg.agent.name == "fitting" and cfg.eval.static.episodes == 500 and cfg.evaluate.batch_episodes == 7
+    assert cfg.ncpa.target_rms_nm == 266 and cfg.ncpa.mode == "static" and cfg.run == "/somewhere"
+
+
+@pytest.mark.parametrize("make,args,message", [
+    (None, (), "run= is required"),
+    (None, ("run=does/not/exist",), "run=does/not/exist: no such directory"),
+    ("empty", (), "not a train run directory (no .hydra/config.yaml)"),
+    ("po4ncpa", (), "no checkpoint"),
+    ("open_loop", ("eval.static.discard=30",), "eval.static.discard=30 is not allowed"),
+])
+def test_user_errors_are_one_line_exit_2_and_create_nothing(tmp_outputs, capsys, make, args, message):
+    if make == "empty":
+        (tmp_outputs / "empty").mkdir()
+        args = ("run=empty",) + args
+    elif make is not None:
+        args = (f"run={make_dummy_run(tmp_outputs, agent=make).relative_to(tmp_outputs)}",) + args
+    before = sorted(tmp_outputs.rglob("*"))
+    with pytest.raises(SystemExit) as exc:
+        ev.run(compose("evaluate", list(args)))
+    assert exc.value.code == 2
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(lines) == 1 and message in lines[0], lines
+    assert sorted(tmp_outputs.rglob("*")) == before
+
+
+def test_cli_run_pointing_nowhere_is_one_line_and_creates_nothing(tmp_path):
+    res = po4ncpa("evaluate", "run=no/such/run", cwd=tmp_path)
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert [line for line in res.stderr.splitlines() if line.strip()] == ["po4ncpa: error: run=no/such/run: no such directory"]
+    assert list(tmp_path.iterdir()) == []
+
+
+def _leftovers(eval_root: Path) -> list[Path]:
+    return sorted(p for p in eval_root.rglob("*") if p.is_file() and (".tmp-" in p.name or p.suffix in (".h5", ".json")))
+
+
+def test_failure_while_writing_leaves_no_partial_file(tmp_path, monkeypatch):
+    """A crash inside the second episode file: the first stays complete, the second is absent,
+    no temporary file and no summary.json remain."""
+    run = make_dummy_run(tmp_path)
+    calls = {"n": 0}
+    original = h5py.Group.create_dataset
+
+    def flaky(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 20:  # inside the second file (each episode writes 11 datasets)
+            raise KeyboardInterrupt("simulated interrupt while writing")
+        return original(self, *a, **k)
+
+    monkeypatch.setattr(h5py.Group, "create_dataset", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        ev.evaluate_run(run, [*QUICK, "eval.static.episodes=1"], log=lambda *a: None)
+    monkeypatch.undo()
+    (eval_dir,) = list((run / "eval").iterdir())
+    files = sorted(p.name for p in eval_dir.iterdir())
+    assert files == ["episodes_open_loop.h5"], files
+    episodes, _ = read_episodes(eval_dir / "episodes_open_loop.h5")  # complete and readable
+    assert len(episodes) == 1
+
+
+def test_sigterm_during_evaluation_leaves_no_file(tmp_path):
+    run = make_dummy_run(tmp_path)
+    proc = subprocess.Popen([sys.executable, "-m", "po4ncpa_cli.cli", "evaluate", f"run={run}", *QUICK,
+                             "eval.static.episodes=400", "eval.static.steps=20", "evaluate.batch_episodes=50",
+                             "evaluate.progress_every_s=0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ | {"PYTHONUNBUFFERED": "1"})
+    try:
+        deadline = time.time() + 120
+        line = ""
+        while "episodes x 20 frames" not in line:  # the simulation has started
+            line = proc.stdout.readline()
+            assert line or proc.poll() is None, proc.stderr.read()
+            assert time.time() < deadline
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "Traceback" not in err
+    assert _leftovers(run / "eval") == []
+    assert not (run / "eval").exists() or not any((run / "eval").iterdir())
+
+
+@pytest.mark.slow
+def test_fitting_and_fitting_delay_strehl_match_the_paper(tmp_path):
+    """The paper's oracle baselines at the full ELT resolution (N = 128), quick protocol: static
+    fitting (SVC 99.74 %) and dynamic fitting + delay (99.63 %) within 0.1 percentage point."""
+    for mode, ctrl, paper in (("static", "fitting", 99.74), ("dynamic", "fitting_delay", 99.63)):
+        run = make_dummy_run(tmp_path / mode, f"ncpa={mode}", agent="fitting", tiny=False)
+        _, summary = ev.evaluate_run(run, [f"evaluate.controllers=[{ctrl}]", "evaluate.report=false", "camera.noise=false"],
+                                     log=lambda *a: None)
+        assert summary["controllers"][ctrl]["strehl_percent"] == pytest.approx(paper, abs=0.1), mode
