@@ -1,0 +1,12 @@
+# @package _global_
+# The paper's SVC experiment with dynamic NCPA (Sec. 3.2). For both subcommands:
+#   po4ncpa train experiment=paper_svc_dynamic       # the run's config records the system
+#   po4ncpa evaluate run=<that run directory>          # rebuilt from the run, eval=quick | paper
+# `make paper-figures` trains, evaluates and reports all four experiments. The budget below is
+# the default scale (a few minutes of CPU per experiment); SCALE=paper replaces it (Makefile).
+defaults:
+  - override /coronagraph: svc
+  - override /ncpa: dynamic
+
+train:
+  episodes: 60

@@ -1,0 +1,17 @@
+# `po4ncpa report run=<dir>`: the paper's figures and report.md.
+#   run=<eval dir>         (holds summary.json): report of that evaluation;
+#   run=<train run dir>    report of its latest evaluation (<run>/eval/<time>/);
+#   run=<directory of runs> (e.g. outputs/paper): a report per run and an index.md beside them.
+# Only reads the evaluation's files: no system config is needed.
+defaults:
+  - override hydra/job_logging: stdout
+  - _self_
+
+# Required: the directory to report on.
+run: ???
+
+# The report is written beside the evaluation's files; Hydra writes nothing of its own.
+hydra:
+  output_subdir: null
+  run:
+    dir: .

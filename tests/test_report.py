@@ -1,0 +1,118 @@
+"""``po4ncpa report``: figures and report.md from a tiny evaluation, index.md over several runs,
+the paper's numbers as typed in (issue 4)."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+from pathlib import Path
+
+import pytest
+
+from po4ncpa_cli import evaluate as ev
+from po4ncpa_cli import report as rp
+from po4ncpa_cli.config import compose
+from tests.test_evaluate import QUICK, make_dummy_run
+
+PAPER_TEX = Path(__file__).resolve().parents[2] / "shared" / "paper" / "taskin2026_spie_po4ncpa_vortex.tex"
+
+
+@pytest.fixture(scope="module")
+def tiny_runs(tmp_path_factory):
+    """Two evaluated dummy runs under one root: SVC static (with a training CSV) and VVC dynamic."""
+    root = tmp_path_factory.mktemp("runs")
+    svc = make_dummy_run(root / "svc_static", agent="fitting_delay")
+    (svc / "train_log.csv").write_text("episode,reward,strehl,dynamics_loss\n0,-3.0,0.9,1.0\n1,-2.0,0.95,0.5\n2,-1.5,0.97,0.2\n")
+    vvc = make_dummy_run(root / "vvc_dynamic", "coronagraph=vvc", "ncpa=dynamic", agent="fitting_delay")
+    out = {}
+    for run in (svc, vvc):
+        eval_dir, summary = ev.evaluate_run(run, [*QUICK, "evaluate.report=false"], log=lambda *a: None)
+        out[run.parent.name] = (run, eval_dir, summary)
+    return root, out
+
+
+def _links(markdown: str) -> list[str]:
+    return re.findall(r"\]\(([^)]+)\)", markdown)
+
+
+def test_report_renders_figures_and_table_from_a_tiny_run(tiny_runs):
+    _, runs = tiny_runs
+    run, eval_dir, summary = runs["svc_static"]
+    (path,) = rp.report_path(run)  # a train run directory: its latest evaluation
+    assert path == eval_dir / "report.md"
+    text = path.read_text()
+    for fig in rp.FIGURES:  # the training curve too: the run has a CSV log
+        assert (eval_dir / fig).stat().st_size > 5000, fig
+        assert f"]({fig})" in text
+    for link in _links(text):
+        assert (eval_dir / link).is_file(), link  # relative links that resolve
+    # The table: this run's Strehl and RMSE beside the paper's (SVC static: fitting 99.74 %).
+    fd = summary["controllers"]["fitting_delay"]
+    row = next(line for line in text.splitlines() if line.startswith("| fitting + delay |"))
+    assert f"{fd['strehl_percent']:.2f}" in row
+    row = next(line for line in text.splitlines() if line.startswith("| fitting |"))
+    assert "| 99.74 |" in row
+    row = next(line for line in text.splitlines() if line.startswith("| open loop |"))
+    assert "| 98.85 |" in row
+    assert "266 ± 9 nm" in text and "3 episodes x 8 frames" in text and "paper: 500 x 20" in text
+
+
+def test_report_of_a_dynamic_run_uses_the_dynamic_paper_values(tiny_runs):
+    _, runs = tiny_runs
+    _, eval_dir, _ = runs["vvc_dynamic"]
+    text = rp.write_report(eval_dir).read_text()
+    assert text.startswith("# VVC, dynamic NCPA")
+    row = next(line for line in text.splitlines() if line.startswith("| fitting + delay |"))
+    assert "| 99.62 |" in row
+    assert not (eval_dir / "training_curve.png").exists()  # no CSV log in this run
+    assert "training_curve.png" not in text
+
+
+def test_index_over_a_directory_of_runs(tiny_runs):
+    root, runs = tiny_runs
+    paths = rp.report_path(root)
+    assert paths[-1] == root / "index.md" and len(paths) == 3
+    text = (root / "index.md").read_text()
+    # SVC static first, then VVC dynamic (the paper's order); links relative to the root.
+    assert text.index("SVC static") < text.index("VVC dynamic")
+    for link in _links(text):
+        assert (root / link).is_file(), link
+    assert "99.74" in text and "99.62" in text
+
+
+def test_report_cli_errors_are_one_line(tmp_outputs, capsys):
+    (tmp_outputs / "nothing").mkdir()
+    run = make_dummy_run(tmp_outputs)  # a run without evaluation
+    for target, message in [("", "run= is required"), ("nowhere", "run=nowhere: no such directory"),
+                            ("nothing", "neither an evaluation"), (str(run), "no evaluation yet")]:
+        with pytest.raises(SystemExit) as exc:
+            rp.run(compose("report", [f"run={target}"] if target else []))
+        assert exc.value.code == 2
+        lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+        assert len(lines) == 1 and message in lines[0], lines
+
+
+def test_report_is_rebuilt_from_copied_eval_directory(tiny_runs, tmp_path):
+    """An eval directory is self-contained: a copy elsewhere renders (no training curve then)."""
+    _, runs = tiny_runs
+    _, eval_dir, _ = runs["svc_static"]
+    copy = shutil.copytree(eval_dir, tmp_path / "copy")
+    for png in copy.glob("*.png"):
+        png.unlink()
+    text = rp.write_report(copy).read_text()
+    assert (copy / "psf_contrast.png").is_file() and "modal_rms.png" in text
+    json.loads((copy / "summary.json").read_text())
+
+
+@pytest.mark.skipif(not PAPER_TEX.is_file(), reason="the paper's .tex is not beside the repository")
+def test_paper_numbers_are_those_of_the_paper_text():
+    tex = PAPER_TEX.read_text()
+    for (cor, mode), controllers in rp.PAPER.items():
+        for name, values in controllers.items():
+            for key, value in values.items():
+                text = f"{value:g}" if key != "rmse_std_nm" else f"{value:.0f}"
+                assert re.search(rf"(?<![\d.]){re.escape(text)}(?![\d])", tex), (cor, mode, name, key, value)
+    assert "74.9~$\\pm$~33" in tex and "131.2~$\\pm$~49" in tex and "67.6~$\\pm$~22" in tex and "105.8~$\\pm$~17" in tex
+    assert "266 $\\pm$ 9" in tex
+    assert "x=500$ episodes of $t=20$" in tex and "first 500 timesteps" in tex
