@@ -200,6 +200,34 @@ def load_bad_checkpoint(tmp: Path) -> None:
     load_checkpoint(tmp / "run" / "checkpoints" / "latest.pt")
 
 
+def train_run_dir(tmp: Path) -> Path:
+    """A train run directory (``.hydra/config.yaml`` of a tiny config) without checkpoints."""
+    from po4ncpa_cli.config import compose, to_yaml
+
+    run = tmp / "run"
+    (run / ".hydra").mkdir(parents=True, exist_ok=True)
+    (run / ".hydra" / "config.yaml").write_text(to_yaml(compose("train", TINY)))
+    return run
+
+
+def yaml_code_run(tmp: Path) -> None:
+    run = train_run_dir(tmp)
+    (run / ".hydra" / "config.yaml").write_text(f"seed: !!python/object/apply:builtins.open ['{canary(tmp)}', 'w']\n")
+
+
+def run_with(checkpoint_setup: Callable[[Path], None], name: str = "best.pt") -> Callable[[Path], None]:
+    """A train run directory whose ``checkpoints/<name>`` is made by ``checkpoint_setup``."""
+
+    def setup(tmp: Path) -> None:
+        train_run_dir(tmp)
+        checkpoint_setup(tmp)
+        latest = tmp / "run" / "checkpoints" / "latest.pt"
+        if name != "latest.pt":
+            latest.rename(latest.with_name(name))
+
+    return setup
+
+
 def full_disk_on_replace(monkeypatch, tmp: Path) -> None:
     """Every atomic rename fails as on a full disk (the temporary file is written, then lost)."""
 
@@ -278,6 +306,29 @@ CASES: list[Case] = [
     Case("unwritable-output", "output directory that cannot be created",
          ["inspect", *TINY, "inspect.screens=1", "hydra.run.dir=/proc/po4ncpa/x"],
          "po4ncpa: error: /proc/po4ncpa: No such file or directory", exit=1),
+    # ---- run directories and checkpoints given to po4ncpa evaluate
+    Case("run-missing", "`run=` pointing nowhere", ["evaluate", "run={tmp}/nowhere"],
+         "po4ncpa: error: run={tmp}/nowhere: no such directory"),
+    Case("run-not-a-run", "`run=` a directory that is not a train run", ["evaluate", "run={tmp}"],
+         "po4ncpa: error: run={tmp}: not a train run directory (no .hydra/config.yaml)"),
+    Case("run-no-checkpoint", "`run=` a train run without checkpoint", ["evaluate", "run={tmp}/run"],
+         "po4ncpa: error: run={tmp}/run: no checkpoint {tmp}/run/checkpoints/best.pt "
+         "(evaluate.checkpoint=latest picks latest.pt)", setup=train_run_dir),
+    Case("run-yaml-code", "run config carrying a YAML python tag (would create a file)", ["evaluate", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/.hydra/config.yaml: unreadable config (...)", setup=yaml_code_run, check=no_canary),
+    Case("run-ckpt-pickled-code", "checkpoint carrying pickled code (would create a file)",
+         ["evaluate", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/checkpoints/best.pt: refused: the file holds something other than tensors and "
+         "plain data (possibly code), which is never executed (...)", setup=run_with(pickled_code_checkpoint),
+         check=no_canary),
+    Case("run-ckpt-truncated", "truncated checkpoint", ["evaluate", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/checkpoints/best.pt: truncated or corrupt checkpoint (...)",
+         setup=run_with(truncated_checkpoint)),
+    Case("run-ckpt-foreign", "someone else's torch checkpoint", ["evaluate", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/checkpoints/best.pt: not a po4ncpa checkpoint", setup=run_with(foreign_checkpoint)),
+    Case("run-ckpt-hollow", "po4ncpa checkpoint missing its networks", ["evaluate", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/checkpoints/best.pt: ...", setup=run_with(lambda t: write_checkpoint(t, checkpoint_payload())),
+         marks=[pytest.mark.xfail(reason="load_agent lets a KeyError through (being fixed)", strict=True)]),
     # ---- episode files (HDF5), read by po4ncpa_cli.storage.read_episodes
     Case("h5-missing", "episode file that does not exist", ["read_episodes('bad.h5')  # no such file"],
          "StorageError: {tmp}/bad.h5: no such episode file", kind="api", call=read_bad_h5, exit="StorageError"),
