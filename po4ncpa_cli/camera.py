@@ -25,6 +25,19 @@ class Camera:
         """Mean level a noise-free frame carries on top of the star image (photons)."""
         return 0.0 if self.subtract_background else self.background
 
+    def expose_batch(self, images: np.ndarray, rngs) -> np.ndarray:
+        """:meth:`expose` of a batch ``(B, ny, nx)``, frame ``b`` with its own generator ``rngs[b]``.
+
+        The same numbers as ``np.stack([expose(images[b], rngs[b]) for b ...])``.
+        """
+        flux = np.asarray(images, dtype=float) + self.background
+        if self.noise:
+            flux = np.maximum(flux, 0.0)
+            flux = np.stack([rng.poisson(f) for f, rng in zip(flux, rngs)]).astype(float)
+        if self.subtract_background:
+            flux = flux - self.background
+        return flux.astype(np.float32)
+
     def expose(self, images: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
         flux = np.asarray(images, dtype=float) + self.background
         if self.noise:

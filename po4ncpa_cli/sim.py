@@ -5,6 +5,14 @@ the image is taken. So a command computed from frame t acts on frame t+1 (the pa
 delay). Residual OPD = NCPA - DM (metres).
 
 The Gymnasium environments in :mod:`po4ncpa_cli.env` are thin wrappers around this class.
+
+With ``sim.engine=hcipy`` (the reference) every sub-environment has its own
+:class:`~po4ncpa_cli.ncpa.NcpaScreen` and NumPy arithmetic. With ``sim.engine=torch`` the whole
+frame is batched on the engine's device: the NCPA (:class:`~po4ncpa_cli.torch_engine.TorchNcpa`,
+the same screens for the same seeds in static mode), DM, residual, projections, Strehl and
+images; the photon noise still uses each sub-environment's own NumPy generator (the same streams
+as the reference). Its ``info`` arrays are computed in the engine's real dtype (float32 by
+default: about 1e-7 relative precision) and returned as float64 NumPy arrays.
 """
 
 from __future__ import annotations
@@ -12,7 +20,7 @@ from __future__ import annotations
 from typing import Optional
 
 import numpy as np
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from .camera import Camera
 from .config import ConfigError
@@ -52,7 +60,12 @@ class Simulator:
         self.camera = Camera(cfg.camera)
         self.frame_time_s = 1.0 / float(cfg.camera.frame_rate_hz)
         self.max_command_m = float(cfg.dm.max_command_m)
-        self.screens = [NcpaScreen(self.optics, cfg.ncpa, self.frame_time_s) for _ in range(self.num_envs)]
+        self.batched = hasattr(self.engine, "make_ncpa")
+        if self.batched:
+            self.ncpa = self.engine.make_ncpa(cfg.ncpa, self.num_envs, self.frame_time_s, planned_frames(cfg))
+            self.screens = [_ScreenView(self.ncpa, b) for b in range(self.num_envs)]
+        else:
+            self.screens = [NcpaScreen(self.optics, cfg.ncpa, self.frame_time_s) for _ in range(self.num_envs)]
         self.noise_rngs: list[Optional[np.random.Generator]] = [None] * self.num_envs
         self.dm = np.zeros((self.num_envs, self.optics.n_modes))
         self.episode = np.zeros(self.num_envs, dtype=np.int64)
@@ -64,12 +77,18 @@ class Simulator:
     def reset_one(self, b: int, seed: int, episode: int, ncpa_coeffs: Optional[np.ndarray] = None) -> None:
         """Start episode ``episode`` of base seed ``seed`` in sub-environment ``b`` (DM flat)."""
         self.episode[b] = episode
-        self.screens[b].reset(episode_seed(seed, episode, STREAM_NCPA))
+        if self.batched:
+            self.ncpa.reset(b, episode_seed(seed, episode, STREAM_NCPA))
+        else:
+            self.screens[b].reset(episode_seed(seed, episode, STREAM_NCPA))
         if ncpa_coeffs is not None:
             coeffs = np.asarray(ncpa_coeffs, dtype=float)
             if coeffs.shape != (self.optics.n_modes,):
                 raise ValueError(f"ncpa_coeffs has shape {coeffs.shape}; expected ({self.optics.n_modes},) metres")
-            self.screens[b].set_static(self.optics.opd_from_coeffs(coeffs))
+            if self.batched:
+                self.ncpa.set_static(b, self.engine.opd_from_coeffs(coeffs[None])[0])
+            else:
+                self.screens[b].set_static(self.optics.opd_from_coeffs(coeffs))
         self.noise_rngs[b] = np.random.default_rng(episode_seed(seed, episode, STREAM_NOISE))
         self.dm[b] = 0.0
 
@@ -79,12 +98,17 @@ class Simulator:
         if not np.all(np.isfinite(actions)):
             raise ValueError("DM command contains NaN or inf")
         self.dm[:] = np.clip(actions, -self.max_command_m, self.max_command_m)
+        if self.batched:
+            self.ncpa.advance()
+            return
         for screen in self.screens:
             screen.advance()
 
     # ---- measurement ---------------------------------------------------------------------
     def residual_opd(self) -> np.ndarray:
-        """NCPA - DM, ``(B, npix)`` metres."""
+        """NCPA - DM, ``(B, npix)`` metres (zero outside the aperture with ``sim.engine=torch``)."""
+        if self.batched:
+            return _to_numpy(self.engine.full_opd(self.ncpa.opd - self.engine.opd_from_coeffs(self.dm)))
         ncpa = np.stack([s.opd for s in self.screens])
         return ncpa - self.optics.opd_from_coeffs(self.dm)
 
@@ -96,6 +120,8 @@ class Simulator:
         baselines only), ``dm_coeffs``, ``residual_rms`` (metres, whole residual, piston
         removed), ``strehl`` (exact), ``time`` (s), ``episode``, ``frame``.
         """
+        if self.batched:
+            return self._observe_batched()
         residual = self.residual_opd()
         images = self.engine.science_images(residual)
         obs = np.stack([self.camera.expose(images[b], self.noise_rngs[b]) for b in range(self.num_envs)])
@@ -112,3 +138,70 @@ class Simulator:
             "frame": frames,
         }
         return obs, reward.astype(np.float64), info
+
+    def _observe_batched(self) -> tuple[np.ndarray, np.ndarray, dict]:
+        """:meth:`observe` with the torch engine: the same quantities, computed batched."""
+        eng = self.engine
+        ncpa = self.ncpa.opd                                   # (B, n_support) metres, a tensor
+        residual = ncpa - eng.opd_from_coeffs(self.dm)
+        images = _to_numpy(self.engine.science_images(residual))
+        obs = self.camera.expose_batch(images, self.noise_rngs)
+        reward = -np.sum(((obs - self.reference_obs) * self.reward_scale) ** 2, axis=(-2, -1))
+        coeffs = eng.project(ncpa)
+        next_coeffs = eng.project(self.ncpa.next_opd) if self.ncpa.dynamic.any() else coeffs
+        frames = self.ncpa.frame.copy()
+        info = {
+            "ncpa_coeffs": _to_numpy(coeffs),
+            "next_ncpa_coeffs": _to_numpy(next_coeffs),
+            "dm_coeffs": self.dm.copy(),
+            "residual_rms": _to_numpy(eng.rms(residual)),
+            "strehl": _to_numpy(eng.strehl(residual)),
+            "time": frames * self.frame_time_s,
+            "episode": self.episode.copy(),
+            "frame": frames,
+        }
+        return obs, reward.astype(np.float64), info
+
+
+def planned_frames(cfg: DictConfig) -> int:
+    """Frames a frozen-flow screen is drawn for at reset: the longest episode the config asks for.
+
+    ``sim.episode_steps`` and, where the config has them (``po4ncpa evaluate``), ``eval.static.steps``
+    and ``eval.dynamic.steps``; plus one for the next frame the oracle reads.
+    """
+    steps = [int(cfg.sim.episode_steps)]
+    for key in ("eval.static.steps", "eval.dynamic.steps"):
+        value = OmegaConf.select(cfg, key, default=None)
+        if isinstance(value, int):
+            steps.append(value)
+    return max(steps) + 1
+
+
+def _to_numpy(x) -> np.ndarray:
+    if hasattr(x, "detach"):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x, dtype=np.float64)
+
+
+class _ScreenView:
+    """``sim.screens[b]`` with the torch engine: read-only ``opd`` / ``next_opd`` ``(npix,)`` (NumPy,
+    metres, zero outside the aperture), ``frame``."""
+
+    def __init__(self, ncpa, b: int):
+        self._ncpa, self._b = ncpa, b
+
+    @property
+    def opd(self) -> np.ndarray:
+        return _to_numpy(self._ncpa.engine.full_opd(self._ncpa.opd[self._b:self._b + 1])[0])
+
+    @property
+    def next_opd(self) -> np.ndarray:
+        return _to_numpy(self._ncpa.engine.full_opd(self._ncpa.next_opd[self._b:self._b + 1])[0])
+
+    @property
+    def frame(self) -> int:
+        return int(self._ncpa.frame[self._b])
+
+    @property
+    def dynamic(self) -> bool:
+        return bool(self._ncpa.dynamic[self._b])

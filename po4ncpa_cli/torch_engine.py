@@ -1,0 +1,657 @@
+"""Batched PyTorch optics (``sim.engine=torch``), built from the HCIPy objects of an OpticalSystem.
+
+HCIPy (:class:`po4ncpa_cli.optics.HcipyEngine`) stays the reference; this engine reproduces its
+images for a batch of wavefronts at once, on CPU or GPU, in complex64 by default.
+
+What is computed (same interface as ``HcipyEngine``)
+-----------------------------------------------------
+* ``science_images(opd)``: residual OPD ``(B, npix)`` metres -> detector images ``(B, ny, nx)``
+  photons per pixel: pupil -> vortex (HCIPy's multi-scale ``VortexCoronagraph``) -> Lyot stop ->
+  Fraunhofer propagation to the detector. VVC: the mean of the charge +l and -l images
+  (unpolarised light, the two circular polarisations). ``none``: plain imaging.
+* ``psf_images(opd)``: plain imaging, no focal mask and no Lyot stop.
+* ``offaxis_psf_images(opd)``: through the Lyot stop, no focal mask.
+
+All three accept a NumPy array (and return one) or a torch tensor (and return a tensor on the
+engine's device).
+
+How
+---
+The coronagraph is linear in the pupil field ``E = a A exp(2 pi i OPD / lambda)`` (``a`` the
+photometric amplitude, ``A`` the aperture). The pupil-to-detector map of each charge,
+``M = D L V`` (``V`` the multi-scale vortex, ``L`` the Lyot stop, ``D`` the detector MFT), is
+assembled once from HCIPy's own matrices and masks (:class:`MultiScaleVortex` holds them and
+applies them batched, forward and adjoint), restricted to the pixels where ``A > 0`` and with
+``a A`` and the detector pixel area folded in, so that ``image = |M exp(i phi)|^2`` in photons.
+``M`` has rank far below its 1089 rows (the detector field is band-limited by the Lyot stop), so
+the default ``method="lowrank"`` keeps its singular vectors down to ``rank_rtol`` of the largest
+singular value: ``M ~= U_r (S_r V_r^H)`` and a frame costs ``r (n_support + n_det)`` complex
+multiply-adds per charge instead of ``n_det n_support`` (``"dense"``) or HCIPy's multi-scale
+transforms (``"transforms"``, the batched transforms themselves). Without coronagraph the plain
+and Lyot images use the separable detector MFT directly, which is cheapest.
+
+Also here, for the batched simulator: :class:`TorchNcpa` (static and frozen-flow von Karman
+screens for B sub-environments, the same spectral model and random numbers as HCIPy's
+``FiniteAtmosphericLayer``).
+
+Units: OPD in metres, phase in radians, images in photons per pixel per frame.
+"""
+
+from __future__ import annotations
+
+import math
+from contextlib import contextmanager
+from typing import Optional
+
+import hcipy
+import numpy as np
+import torch
+
+#: Complex dtype of the per-frame arithmetic (operator construction is done in complex128).
+DEFAULT_DTYPE = torch.complex64
+#: Default relative singular-value cut-off of the low-rank operator (see ``TorchEngine``).
+DEFAULT_RANK_RTOL = 1e-7
+
+_REAL_OF = {torch.complex64: torch.float32, torch.complex128: torch.float64}
+
+
+def _as_tensor(x, device, dtype) -> torch.Tensor:
+    if isinstance(x, torch.Tensor):
+        return x.to(device=device, dtype=dtype)
+    return torch.as_tensor(np.asarray(x), dtype=dtype, device=device)
+
+
+@contextmanager
+def _threads(n: Optional[int]):
+    """Temporarily run torch's CPU kernels on ``n`` threads (``None``: leave as is)."""
+    before = torch.get_num_threads()
+    if n is not None:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _sep(E: torch.Tensor, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+    """``left @ E @ right`` for a batch ``E (B, ny, nx)``, ``left (Ky, ny)``, ``right (nx, Kx)``.
+
+    Written as two flat 2-D matmuls (fastest on CPU BLAS); returns ``(B, Ky, Kx)``.
+    """
+    B, ny, nx = E.shape
+    t = (E.reshape(B * ny, nx) @ right).reshape(B, ny, -1)             # (B, ny, Kx)
+    kx = t.shape[-1]
+    t = t.transpose(1, 2).reshape(B * kx, ny) @ left.transpose(0, 1)  # (B*Kx, Ky)
+    return t.reshape(B, kx, -1).transpose(1, 2)
+
+
+class SeparableMft:
+    """HCIPy's ``MatrixFourierTransform`` as torch matrices: ``forward(E) = w_in M1 E M2``.
+
+    ``E`` is ``(B, ny, nx)`` (HCIPy's ``shaped`` order, y first); ``backward(G)`` is HCIPy's
+    ``w_out M1^H G M2^H``; ``adjoint(G)`` the exact adjoint of ``forward``.
+    """
+
+    def __init__(self, mft: "hcipy.MatrixFourierTransform", device, dtype):
+        mft._compute_matrices(np.complex128)
+        w_in, w_out = np.asarray(mft.weights_input), np.asarray(mft.weights_output)
+        if w_in.ndim or w_out.ndim:
+            raise ValueError("only grids with uniform weights are supported")
+        self.w_in, self.w_out = float(w_in), float(w_out)
+        self.M1 = torch.as_tensor(np.array(mft.M1), dtype=dtype, device=device)
+        self.M2 = torch.as_tensor(np.array(mft.M2), dtype=dtype, device=device)
+        self.M1h = self.M1.conj().T.contiguous()
+        self.M2h = self.M2.conj().T.contiguous()
+        self.shape_in = tuple(int(s) for s in mft.input_grid.shape)
+        self.shape_out = tuple(int(s) for s in mft.output_grid.shape)
+
+    def forward(self, E, scale=1.0):
+        return _sep(E, self.M1, self.M2) * (scale * self.w_in)
+
+    def adjoint(self, G, scale=1.0):
+        return _sep(G, self.M1h, self.M2h) * (np.conj(scale) * self.w_in)
+
+    def backward(self, G, scale=1.0):
+        return _sep(G, self.M1h, self.M2h) * (scale * self.w_out)
+
+
+class MultiScaleVortex:
+    """HCIPy's multi-scale ``VortexCoronagraph`` (pupil -> Lyot plane), batched in torch.
+
+    Level 0 is HCIPy's ``FourierFilter`` (zero-padded FFT, focal mask, inverse FFT, crop); each
+    further level ``i`` is the MFT to HCIPy's finer focal grid, the windowed focal mask, and the
+    MFT back (HCIPy's ``FraunhoferPropagator`` at wavelength 1, whose ``1/(i f lambda)`` factors
+    cancel between its forward and backward). ``forward`` and ``adjoint`` act on pupil fields
+    ``(B, N, N)``; the adjoint is exact (tested), which builds the dense operator cheaply.
+    """
+
+    def __init__(self, vortex: "hcipy.VortexCoronagraph", pupil_grid, device, dtype):
+        self.shape = tuple(int(s) for s in pupil_grid.shape)
+        ff = vortex.props[0]
+        self.internal_shape = tuple(int(s) for s in ff.internal_grid.shape)
+        self.cutout = ff.cutout
+        tf0 = np.fft.ifftshift(np.asarray(vortex.focal_masks[0]).reshape(self.internal_shape))
+        self.tf0 = torch.as_tensor(tf0, dtype=dtype, device=device)
+        self.levels = []
+        for prop, mask in zip(vortex.props[1:], vortex.focal_masks[1:]):
+            inst = prop.get_instance_data(pupil_grid, None, 1.0)
+            ft = inst.fourier_transform
+            if not isinstance(ft, hcipy.MatrixFourierTransform):
+                ft = hcipy.MatrixFourierTransform(pupil_grid, inst.uv_grid)
+            mft = SeparableMft(ft, device, dtype)
+            m = torch.as_tensor(np.asarray(mask).reshape(mft.shape_out), dtype=dtype, device=device)
+            self.levels.append((mft, m))
+
+    def _filter(self, E, tf):
+        B = E.shape[0]
+        pad = torch.zeros((B,) + self.internal_shape, dtype=E.dtype, device=E.device)
+        pad[(slice(None),) + tuple(self.cutout)] = E
+        f = torch.fft.ifft2(torch.fft.fft2(pad) * tf)
+        return f[(slice(None),) + tuple(self.cutout)]
+
+    def forward(self, E: torch.Tensor) -> torch.Tensor:
+        """Lyot-plane field ``(B, N, N)`` (before the stop) of pupil fields ``E (B, N, N)``."""
+        out = self._filter(E, self.tf0)
+        for mft, m in self.levels:
+            out = out + mft.backward(mft.forward(E) * m)
+        return out
+
+    def adjoint(self, G: torch.Tensor) -> torch.Tensor:
+        """Exact adjoint of :meth:`forward` (Lyot plane -> pupil), ``(B, N, N)``."""
+        out = self._filter(G, self.tf0.conj())
+        for mft, m in self.levels:
+            c = mft.w_in * mft.w_out
+            out = out + _sep(_sep(G, mft.M1, mft.M2) * m.conj(), mft.M1h, mft.M2h) * c
+        return out
+
+
+#: Operators built in this process, keyed by the optical configuration (a few seconds each at
+#: N = 128, tens of MB): engines of the same system share them.
+_OPERATORS: dict = {}
+_OPERATOR_CACHE_SIZE = 4
+
+
+def _fingerprint(cfg) -> str:
+    """The config sections that determine the optics (telescope, coronagraph, camera, dm)."""
+    from omegaconf import OmegaConf
+
+    return "\n".join(OmegaConf.to_yaml(cfg[k], resolve=True) for k in ("telescope", "coronagraph", "camera", "dm")
+                     if k in cfg)
+
+
+def _charges(cor) -> list[int]:
+    return {"svc": [int(cor.charge)], "vvc": [int(cor.charge), -int(cor.charge)], "none": []}[str(cor.type)]
+
+
+class TorchEngine:
+    """Batched propagation engine; see the module docstring.
+
+    OPD inputs are ``(B, npix)`` metres on the pupil grid or ``(B, n_support)`` on the aperture
+    support only (``support``: the pixels where the aperture transmits; nothing outside it reaches
+    the detector or enters the aperture-weighted figures). The batched simulator keeps its state on
+    the support.
+
+    Parameters
+    ----------
+    optics : OpticalSystem
+        The HCIPy system whose objects (grids, aperture, Lyot stop, vortices, detector
+        propagator, modes) define everything computed here.
+    device : str or torch.device
+        Where tensors live (``"cpu"``, ``"cuda"``; see :func:`po4ncpa_cli.devices.resolve_device`).
+    dtype : torch.dtype
+        Complex dtype of the per-frame arithmetic (``torch.complex64`` default, or complex128);
+        the real dtype (OPD, modes, screens) follows it (float32 or float64).
+    method : {"lowrank", "dense", "transforms"}
+        How the coronagraphic image is computed (identical physics, different cost).
+    rank_rtol : float
+        ``lowrank`` keeps the detector-field basis vectors whose singular value is at least
+        ``rank_rtol`` times the largest. The discarded field is below ``rank_rtol`` times the
+        unaberrated PSF-peak field, so images change by at most ~``2 rank_rtol`` of the PSF peak.
+    """
+
+    def __init__(self, optics, device="cpu", dtype=DEFAULT_DTYPE, method: str = "lowrank",
+                 rank_rtol: float = DEFAULT_RANK_RTOL):
+        if method not in ("lowrank", "dense", "transforms"):
+            raise ValueError(f"method={method!r} is not allowed: must be one of lowrank, dense, transforms")
+        self.optics = optics
+        self.device = torch.device(device)
+        self.dtype = dtype
+        self.rdtype = _REAL_OF[dtype]
+        self.method = method
+        self.rank_rtol = float(rank_rtol)
+        cor = optics.cfg.coronagraph
+        self.kind = str(cor.type)
+        self.charges = _charges(cor)
+        self.shape = tuple(int(s) for s in optics.pupil_grid.shape)
+        self.npix = int(optics.pupil_grid.size)
+        self.image_shape = optics.image_shape
+        self.wavelength_m = optics.wavelength_m
+        self.phase_per_m = 2 * math.pi / self.wavelength_m
+
+        aperture = np.asarray(optics.aperture, dtype=float)
+        self.support = np.flatnonzero(aperture > 0)
+        self.n_support = int(self.support.size)
+        self.support_t = torch.as_tensor(self.support, device=self.device)
+        # Field amplitude on the support, sqrt(photons) per pupil pixel (HCIPy Wavefront units).
+        self._amp_np = optics.field_amplitude * aperture[self.support]
+        self.amp_t = torch.as_tensor(self._amp_np, dtype=self.rdtype, device=self.device)
+        self.lyot_t = torch.as_tensor(np.asarray(optics.lyot_stop, dtype=float).reshape(self.shape), dtype=dtype,
+                                      device=self.device)
+        modes = np.asarray(optics.modes)[:, self.support]
+        weights = np.asarray(optics.pupil_weights)[self.support]
+        self.modes_t = torch.as_tensor(modes, dtype=self.rdtype, device=self.device)            # (n_modes, n_sup)
+        self._proj_t = torch.as_tensor((modes * weights).T.copy(), dtype=self.rdtype, device=self.device)
+        self.weights_t = torch.as_tensor(weights, dtype=self.rdtype, device=self.device)
+
+        # Detector: HCIPy's FraunhoferPropagator at the science wavelength. Power = |E|^2 times
+        # the detector pixel area (rad^2), whose square root is folded into the field scale.
+        inst = hcipy.FraunhoferPropagator(optics.pupil_grid, optics.focal_grid).get_instance_data(
+            optics.pupil_grid, None, self.wavelength_m)
+        ft = inst.fourier_transform
+        if not isinstance(ft, hcipy.MatrixFourierTransform):
+            ft = hcipy.MatrixFourierTransform(optics.pupil_grid, inst.uv_grid)
+        self._det_mft = ft
+        area = np.asarray(optics.focal_grid.weights)
+        area = float(area if area.ndim == 0 else area.mean())
+        self._det_scale = complex(inst.norm_factor) * math.sqrt(area)
+        self._det = SeparableMft(ft, self.device, dtype)
+
+        self.vortices = [self._vortex(c, dtype) for c in self.charges] if method == "transforms" else []
+        self.rank = None
+        if self.charges and method != "transforms":
+            key = (_fingerprint(optics.cfg), str(self.device), str(dtype), method, self.rank_rtol)
+            if key not in _OPERATORS:
+                while len(_OPERATORS) >= _OPERATOR_CACHE_SIZE:
+                    _OPERATORS.pop(next(iter(_OPERATORS)))
+                _OPERATORS[key] = self._build_operators()
+            self.rank, self.singular_values, self._right, self._left = _OPERATORS[key]
+
+    def _vortex(self, charge: int, dtype) -> MultiScaleVortex:
+        q = int(self.optics.cfg.coronagraph.vortex_q)
+        return MultiScaleVortex(hcipy.VortexCoronagraph(self.optics.pupil_grid, charge, q=q), self.optics.pupil_grid,
+                                self.device, dtype)
+
+    # ---- OPD, pupil field -----------------------------------------------------------------
+    def support_opd(self, opd) -> torch.Tensor:
+        """OPD ``(B, npix)`` or ``(B, n_support)`` metres -> ``(B, n_support)`` tensor (real dtype)."""
+        t = _as_tensor(opd, self.device, self.rdtype)
+        t = t.reshape(-1, t.shape[-1]) if t.ndim != 2 else t
+        if t.shape[-1] == self.n_support:
+            return t
+        if t.shape[-1] != self.npix:
+            raise ValueError(f"OPD has {t.shape[-1]} pixels; expected {self.npix} (pupil grid) or {self.n_support} (support)")
+        return t.index_select(1, self.support_t)
+
+    def full_opd(self, opd_support: torch.Tensor) -> torch.Tensor:
+        """Support OPD ``(B, n_support)`` -> pupil grid ``(B, npix)``, zero where the aperture is 0."""
+        out = torch.zeros((opd_support.shape[0], self.npix), dtype=opd_support.dtype, device=opd_support.device)
+        return out.index_copy_(1, self.support_t, opd_support)
+
+    def unit_phasor(self, opd_s: torch.Tensor) -> torch.Tensor:
+        """``exp(2 pi i OPD / lambda)`` of support OPDs ``(B, n_support)`` -> complex ``(B, n_support)``."""
+        phase = opd_s * self.phase_per_m
+        return torch.complex(torch.cos(phase), torch.sin(phase)).to(self.dtype)
+
+    def pupil_field(self, opd) -> torch.Tensor:
+        """Pupil field ``(B, N, N)`` complex, sqrt(photons) per pixel (as ``optics.pupil_field``)."""
+        u = self.unit_phasor(self.support_opd(opd)) * self.amp_t
+        E = torch.zeros((u.shape[0], self.npix), dtype=self.dtype, device=self.device)
+        return E.index_copy_(1, self.support_t, u).reshape((-1,) + self.shape)
+
+    # ---- modal algebra and per-frame figures (tensors, batch first) ------------------------
+    def opd_from_coeffs(self, coeffs) -> torch.Tensor:
+        """Modal coefficients ``(B, n_modes)`` metres -> support OPD ``(B, n_support)`` metres."""
+        return _as_tensor(coeffs, self.device, self.rdtype) @ self.modes_t
+
+    def project(self, opd) -> torch.Tensor:
+        """Weighted least-squares modal fit of an OPD -> ``(B, n_modes)`` metres."""
+        return self.support_opd(opd) @ self._proj_t
+
+    def rms(self, opd) -> torch.Tensor:
+        """Piston-removed aperture-weighted RMS of an OPD -> ``(B,)`` metres."""
+        opd = self.support_opd(opd)
+        mean = opd @ self.weights_t
+        return torch.sqrt(torch.clamp(((opd - mean[:, None]) ** 2) @ self.weights_t, min=0))
+
+    def strehl(self, opd) -> torch.Tensor:
+        """Exact Strehl ``|sum A e^{i phi}|^2 / (sum A)^2`` of an OPD -> ``(B,)``."""
+        u = self.unit_phasor(self.support_opd(opd))
+        # torch's pairwise sum: ~1e-7 relative in complex64 (a BLAS dot product is ~1e-6 here).
+        s = (u * self.amp_t).sum(dim=-1)
+        return s.abs() ** 2 / self.amp_t.sum() ** 2
+
+    def make_ncpa(self, ncpa_cfg, num_envs: int, frame_time_s: float, plan_frames: int) -> "TorchNcpa":
+        """The batched NCPA screens of ``num_envs`` sub-environments (support OPD) on this device."""
+        return TorchNcpa(self, ncpa_cfg, frame_time_s, num_envs, plan_frames)
+
+    # ---- detector ------------------------------------------------------------------------
+    def _detect(self, E: torch.Tensor) -> torch.Tensor:
+        """Photons per detector pixel ``(B, ny, nx)`` of pupil-grid fields ``E (B, N, N)``."""
+        f = self._det.forward(E, self._det_scale)
+        return f.real ** 2 + f.imag ** 2
+
+    # ---- operators -----------------------------------------------------------------------
+    def _build_operators(self):
+        """Assemble the per-charge pupil-to-detector operators (in complex128).
+
+        ``G = D L`` (Lyot plane -> detector) is common to all charges and ``M_l = G V_l``, so
+        the range of every ``M_l`` lies in that of ``G``. Its Gram matrix ``G G^H``
+        ``(n_det, n_det)`` is cheap from the separable detector MFT; its eigenvectors ``U`` with
+        ``sigma >= rank_rtol sigma_1`` (all of them for ``dense``) span the detector fields, and
+        ``W_l = U^H M_l`` follows from ``r`` adjoint propagations ``V_l^H G^H U``. A frame is then
+        ``f_l = U (W_l a exp(i phi))``.
+        """
+        c128 = torch.complex128
+        det = SeparableMft(self._det_mft, self.device, c128)
+        s = self._det_scale * det.w_in
+        L = self.lyot_t.to(c128)
+        L2 = (L.real ** 2).to(c128)
+        T = torch.einsum("yx,xq,xr->yqr", L2, det.M2, det.M2.conj())
+        gram = torch.einsum("py,sy,yqr->pqsr", det.M1, det.M1.conj(), T) * abs(s) ** 2
+        n_det = self.image_shape[0] * self.image_shape[1]
+        with _threads(1 if self.device.type == "cpu" else None):
+            # One thread: LAPACK's Hermitian eigensolver is several times slower with two
+            # threads on a shared 2-core machine, and barely faster on an idle one.
+            evals, evecs = torch.linalg.eigh(gram.reshape(n_det, n_det))
+        evals, evecs = evals.flip(0), evecs.flip(1)
+        sigma = evals.clamp(min=0).sqrt()
+        r = n_det if self.method == "dense" else int((sigma >= self.rank_rtol * sigma[0]).sum())
+        U = evecs[:, :r]                                                        # (n_det, r)
+        lyot_fields = det.adjoint(U.T.reshape((r,) + self.image_shape), self._det_scale) * L
+        amp = torch.as_tensor(self._amp_np, dtype=torch.float64, device=self.device)
+        rights = []
+        for c in self.charges:
+            vortex = self._vortex(c, c128)
+            Z = torch.cat([vortex.adjoint(lyot_fields[k:k + 64]) for k in range(0, r, 64)])  # (r, N, N) = W^H
+            rights.append(Z.reshape(r, -1).index_select(1, self.support_t).conj().T * amp[:, None])  # (n_sup, r)
+        right = torch.cat(rights, dim=1).to(self.dtype).contiguous()                       # (n_sup, n_c r)
+        left = U.T.to(self.dtype).contiguous()                                              # (r, n_det)
+        return r, sigma.cpu().numpy(), right, left
+
+    def _coronagraph_images(self, opd_s: torch.Tensor) -> torch.Tensor:
+        B, nc = opd_s.shape[0], len(self.charges)
+        if self.method == "transforms":
+            E = self.pupil_field(opd_s)
+            img = sum(self._detect(v.forward(E) * self.lyot_t) for v in self.vortices)
+        else:
+            y = self.unit_phasor(opd_s) @ self._right                         # (B, n_c r)
+            f = y.reshape(B * nc, self.rank) @ self._left                     # (B n_c, n_det)
+            img = (f.real ** 2 + f.imag ** 2).reshape(B, nc, -1).sum(dim=1)
+        return (img / nc).reshape((B,) + self.image_shape)
+
+    # ---- public interface ----------------------------------------------------------------
+    def _run(self, fn, residual_opd):
+        as_numpy = not isinstance(residual_opd, torch.Tensor)
+        with torch.no_grad():
+            out = fn(self.support_opd(residual_opd))
+        return out.cpu().numpy().astype(np.float64) if as_numpy else out
+
+    def science_images(self, residual_opd):
+        """Detector images ``(B, ny, nx)`` photons of residual OPDs (metres)."""
+        if not self.charges:
+            return self.psf_images(residual_opd)
+        return self._run(self._coronagraph_images, residual_opd)
+
+    def psf_images(self, residual_opd):
+        """Plain images (no focal mask, no Lyot stop), ``(B, ny, nx)`` photons."""
+        return self._run(lambda o: self._detect(self.pupil_field(o)), residual_opd)
+
+    def offaxis_psf_images(self, residual_opd):
+        """Images through the Lyot stop without focal mask, ``(B, ny, nx)`` photons."""
+        if not self.charges:
+            return self.psf_images(residual_opd)
+        return self._run(lambda o: self._detect(self.pupil_field(o) * self.lyot_t), residual_opd)
+
+
+# ============================================================================================
+# NCPA screens, batched
+# ============================================================================================
+def _keys_weights(f: float) -> tuple[float, float, float, float]:
+    """Keys cubic-convolution weights (a = -1/2) of taps ``i-1, i, i+1, i+2`` at ``i + f``."""
+    f2, f3 = f * f, f * f * f
+    return (-0.5 * f3 + f2 - 0.5 * f, 1.5 * f3 - 2.5 * f2 + 1.0, -1.5 * f3 + 2.0 * f2 + 0.5 * f, 0.5 * f3 - 0.5 * f2)
+
+
+class SpectralScreenBox:
+    """Von Karman OPD screens on a box of pupil-sized pixels, HCIPy's two-band spectral model.
+
+    This is HCIPy's ``SpectralNoiseFactoryMultiscale`` (what ``FiniteAtmosphericLayer`` uses)
+    generalised to a rectangular box ``dims = (Mx, My)`` pixels: spatial frequencies
+    ``|k| >= pi / (oversampling dx)`` on the FFT grid of the box (period = the box), lower ones on
+    a finer grid of period ``max(oversampling N, M) dx`` per axis (``N`` pupil pixels), evaluated
+    by an MFT. For the ``N x N`` pupil grid itself it is exactly HCIPy's generator and, fed the same
+    ``numpy.random.Generator``, gives the same screen (tested). Screens come out as OPD in metres,
+    HCIPy's ``shaped`` order ``(My, Mx)``, before piston removal.
+    """
+
+    def __init__(self, grid, cn_squared: float, L0: float, oversampling: int, n_pupil: int, device, rdtype):
+        self.grid = grid
+        self.dims = tuple(int(d) for d in grid.dims)          # (Mx, My)
+        self.shape = self.dims[::-1]                           # (My, Mx)
+        self.device, self.rdtype = device, rdtype
+        psd = hcipy.power_spectral_density_von_karman(hcipy.fried_parameter_from_Cn_squared(cn_squared, 1), L0)
+        delta = np.asarray(grid.delta, dtype=float)
+        boundary = np.pi / (oversampling * delta[0])
+        # High band: the FFT grid of the box.
+        fft = hcipy.FastFourierTransform(grid)
+        g1 = fft.output_grid
+        c1 = np.sqrt(psd(g1) / g1.weights * (2 * np.pi) ** 2)
+        c1[g1.as_('polar').r < boundary] = 0
+        # HCIPy's backward FFT: ifftn(field / shift_input) / shift_output.
+        c1 = c1 / fft.shift_input
+        self.n1 = g1.size
+        self.c1 = torch.as_tensor(np.asarray(c1).reshape(self.shape), dtype=torch.complex128, device=device)
+        post = 1.0 if fft.shift_output is None else 1.0 / np.asarray(fft.shift_output).reshape(self.shape)
+        self.post = torch.as_tensor(np.broadcast_to(post, self.shape).copy(), dtype=torch.complex128, device=device)
+        # Low band: a finer grid covering |k| < boundary.
+        period = np.maximum(oversampling * n_pupil, np.asarray(self.dims)) * delta
+        d2 = 2 * np.pi / period
+        k = np.ceil(2 * boundary / d2 - 1e-9).astype(int)
+        k += k % 2
+        g2 = hcipy.CartesianGrid(hcipy.RegularCoords(d2, k, d2 * (-k / 2)))
+        c2 = np.sqrt(psd(g2) / g2.weights * (2 * np.pi) ** 2)
+        c2[g2.as_('polar').r >= boundary] = 0
+        self.n2 = g2.size
+        self.shape2 = tuple(int(s) for s in g2.shape)
+        self.c2 = torch.as_tensor(np.asarray(c2).reshape(self.shape2), dtype=torch.complex128, device=device)
+        self.mft = SeparableMft(hcipy.MatrixFourierTransform(grid, g2), device, torch.complex128)
+
+    def draw(self, rngs) -> torch.Tensor:
+        """One screen per ``numpy.random.Generator`` in ``rngs``: ``(len(rngs), My, Mx)`` OPD metres.
+
+        Each generator is used exactly as HCIPy's ``SpectralNoiseFactoryMultiscale.make_random``
+        uses it (high-band real, imaginary, then low-band real, imaginary normal deviates).
+        """
+        z1, z2 = [], []
+        for rng in rngs:
+            z1.append(rng.standard_normal(self.n1) + 1j * rng.standard_normal(self.n1))
+            z2.append(rng.standard_normal(self.n2) + 1j * rng.standard_normal(self.n2))
+        z1 = torch.as_tensor(np.stack(z1).reshape((-1,) + self.shape), device=self.device)
+        z2 = torch.as_tensor(np.stack(z2).reshape((-1,) + self.shape2), device=self.device)
+        hi = (torch.fft.ifft2(self.c1 * z1) * self.post).real
+        lo = self.mft.backward(self.c2 * z2).real
+        # HCIPy's phase at a wavelength of 1 m is 2 pi OPD.
+        return ((hi + lo) / (2 * np.pi)).to(self.rdtype)
+
+
+class TorchNcpa:
+    """The NCPA of ``B`` sub-environments as tensors: the batched counterpart of ``NcpaScreen``.
+
+    ``opd`` / ``next_opd``: ``(B, n_support)`` OPD in metres on the engine's aperture support (its
+    real dtype) of the current and the next frame; ``frame``: ``(B,)`` frame index within the episode. Piston removed
+    (aperture-weighted) and rescaled to ``ncpa.target_rms_nm`` if set (one factor per episode,
+    fixed at frame 0), exactly as :class:`po4ncpa_cli.ncpa.NcpaScreen`.
+
+    * static: :class:`SpectralScreenBox` on the pupil grid with the episode's generator, i.e. the
+      very screen HCIPy's ``FiniteAtmosphericLayer`` gives for the same seed (to float rounding).
+    * dynamic (frozen flow at ``ncpa.wind_speed_m_s`` towards ``ncpa.wind_direction_deg``): at
+      reset, one long screen ("strip") covering the pupil's path over ``plan_frames`` frames is
+      drawn with the same spectral model (low band of period ``oversampling D`` or the strip,
+      whichever is longer); frame ``t`` is the strip at ``x - v t`` with sub-pixel shifts by
+      Keys cubic convolution (the fraction is the same for every pixel, so it is four shifted
+      slices per axis). HCIPy's ``InfiniteAtmosphericLayer`` instead extrudes rows
+      autoregressively with a 5th-order spline shift; both have the static screens' statistics
+      (validated in the tests). A sub-environment stepped beyond ``plan_frames`` continues on a
+      fresh, independent strip (a jump; warned once): size ``plan_frames`` to the episode.
+
+    Resets are queued and drawn in one batch when a screen is next read. Seeds: reset ``b`` with
+    ``episode_seed(seed, episode, STREAM_NCPA)``, as ``NcpaScreen``.
+    """
+
+    def __init__(self, engine: TorchEngine, ncpa_cfg, frame_time_s: float, num_envs: int, plan_frames: int):
+        from .ncpa import cn_squared
+
+        optics = engine.optics
+        self.engine, self.optics, self.cfg = engine, optics, ncpa_cfg
+        self.B = int(num_envs)
+        self.device, self.rdtype = engine.device, engine.rdtype
+        self.frame_time_s = float(frame_time_s)
+        self.plan_frames = max(int(plan_frames), 1)
+        self.N = int(optics.pupil_grid.shape[0])
+        self.weights_t = engine.weights_t
+        self._opd = torch.zeros((self.B, engine.n_support), dtype=self.rdtype, device=self.device)
+        self._next = torch.zeros_like(self._opd)
+        self.frame = np.zeros(self.B, dtype=np.int64)
+        self.dynamic = np.zeros(self.B, dtype=bool)
+        self.scale = np.ones(self.B)
+        self._pending: dict[int, np.random.Generator] = {}
+        self._cn2, self._L0, self._os = cn_squared(ncpa_cfg), float(ncpa_cfg.L0_m), int(ncpa_cfg.oversampling)
+        self._static_box = None
+        self._strip_box = None
+        self._strips = None          # (B, My, Mx) strips of the dynamic sub-environments
+        self._strip_t0 = np.zeros(self.B, dtype=np.int64)
+        self._strip_rng: list = [None] * self.B
+        self._warned = False
+        # Frozen flow: pupil shift per frame in pixels (x, y) and the strip layout.
+        angle = math.radians(float(ncpa_cfg.wind_direction_deg))
+        dx = np.asarray(optics.pupil_grid.delta, dtype=float)
+        v = float(ncpa_cfg.wind_speed_m_s) * self.frame_time_s
+        self.shift_px = np.array([v * math.cos(angle), v * math.sin(angle)]) / dx
+        self.shift_px[np.abs(self.shift_px) < 1e-12] = 0.0
+        travel = self.shift_px * self.plan_frames
+        self._lead = np.ceil(np.maximum(travel, 0)).astype(int) + 2      # margin before the pupil (x, y)
+        trail = np.ceil(np.maximum(-travel, 0)).astype(int) + 3
+        self._strip_dims = (self.N + self._lead + trail).astype(int)     # (Mx, My)
+
+    # ---- reading -------------------------------------------------------------------------
+    @property
+    def opd(self) -> torch.Tensor:
+        self._flush()
+        return self._opd
+
+    @property
+    def next_opd(self) -> torch.Tensor:
+        self._flush()
+        return self._next
+
+    # ---- episodes ------------------------------------------------------------------------
+    def reset(self, b: int, seed) -> None:
+        """Queue a new independent screen for sub-environment ``b`` (frame 0)."""
+        self._pending[b] = np.random.default_rng(seed)
+        self.frame[b] = 0
+        self.dynamic[b] = self.cfg.mode == "dynamic"
+
+    def set_static(self, b: int, opd) -> None:
+        """Fix sub-environment ``b``'s NCPA to ``opd`` (``(npix,)`` or ``(n_support,)`` metres)."""
+        self._pending.pop(b, None)
+        self.dynamic[b] = False
+        self.frame[b] = 0
+        self._opd[b] = self._next[b] = self.engine.support_opd(_as_tensor(opd, self.device, self.rdtype)[None])[0]
+
+    def advance(self) -> None:
+        """Every sub-environment moves to its next frame."""
+        self._flush()
+        self.frame += 1
+        self._opd.copy_(self._next)
+        idx = np.flatnonzero(self.dynamic)
+        if idx.size:
+            self._next[idx] = self._sample(idx, self.frame[idx] + 1)
+
+    # ---- internals -----------------------------------------------------------------------
+    def _remove_piston(self, opd: torch.Tensor) -> torch.Tensor:
+        return opd - (opd @ self.weights_t)[:, None]
+
+    def _rms(self, opd: torch.Tensor) -> torch.Tensor:
+        return torch.sqrt(((opd - (opd @ self.weights_t)[:, None]) ** 2) @ self.weights_t)
+
+    def _flush(self) -> None:
+        if not self._pending:
+            return
+        items = sorted(self._pending.items())
+        self._pending = {}
+        idx = np.array([b for b, _ in items])
+        rngs = [r for _, r in items]
+        dyn = self.dynamic[idx]
+        if (~dyn).any():
+            if self._static_box is None:
+                self._static_box = SpectralScreenBox(self.optics.pupil_grid, self._cn2, self._L0, self._os, self.N,
+                                                     self.device, self.rdtype)
+            sidx = idx[~dyn]
+            full = self._static_box.draw([rngs[i] for i in np.flatnonzero(~dyn)]).reshape(len(sidx), -1)
+            opd = self._remove_piston(full.index_select(1, self.engine.support_t))
+            self._set_scaled(sidx, opd, opd)
+        if dyn.any():
+            didx = idx[dyn]
+            self._new_strips(didx, [rngs[i] for i in np.flatnonzero(dyn)], np.zeros(len(didx), dtype=np.int64))
+            opd = self._sample(didx, np.zeros(len(didx), dtype=np.int64), scaled=False)
+            nxt = self._sample(didx, np.ones(len(didx), dtype=np.int64), scaled=False)
+            self._set_scaled(didx, opd, nxt)
+
+    def _set_scaled(self, idx, opd, nxt) -> None:
+        scale = np.ones(len(idx))
+        if self.cfg.target_rms_nm is not None:
+            scale = float(self.cfg.target_rms_nm) * 1e-9 / self._rms(opd).double().cpu().numpy()
+        self.scale[idx] = scale
+        s = torch.as_tensor(scale, dtype=self.rdtype, device=self.device)[:, None]
+        self._opd[idx] = opd * s
+        self._next[idx] = nxt * s
+
+    def _new_strips(self, idx, rngs, t0) -> None:
+        if self._strip_box is None:
+            mx, my = (int(d) for d in self._strip_dims)
+            delta = np.asarray(self.optics.pupil_grid.delta, dtype=float)
+            grid = hcipy.make_uniform_grid([mx, my], [mx * delta[0], my * delta[1]])
+            self._strip_box = SpectralScreenBox(grid, self._cn2, self._L0, self._os, self.N, self.device, self.rdtype)
+            self._strips = torch.zeros((self.B,) + self._strip_box.shape, dtype=self.rdtype, device=self.device)
+        self._strips[idx] = self._strip_box.draw(rngs)
+        self._strip_t0[idx] = t0
+        for b, r in zip(idx, rngs):
+            self._strip_rng[b] = r
+
+    def _sample(self, idx, frames, scaled: bool = True) -> torch.Tensor:
+        """Piston-removed (and, if ``scaled``, rescaled) OPD ``(len(idx), npix)`` at ``frames``."""
+        idx, frames = np.asarray(idx), np.asarray(frames)
+        rel = frames - self._strip_t0[idx]
+        over = rel > self.plan_frames
+        if over.any():
+            if not self._warned:
+                import warnings
+                warnings.warn(f"frozen-flow NCPA stepped beyond its planned {self.plan_frames} frames: continuing on "
+                              "a new independent screen (set sim.episode_steps to the episode length)", stacklevel=3)
+                self._warned = True
+            oidx = idx[over]
+            self._new_strips(oidx, [self._strip_rng[b] for b in oidx], frames[over])
+            rel = frames - self._strip_t0[idx]
+        out = torch.empty((len(idx), self._opd.shape[1]), dtype=self.rdtype, device=self.device)
+        for t in np.unique(rel):
+            sel = np.flatnonzero(rel == t)
+            out[sel] = self._window(idx[sel], int(t)).reshape(len(sel), -1).index_select(1, self.engine.support_t)
+        out = self._remove_piston(out)
+        if scaled:
+            out = out * torch.as_tensor(self.scale[idx], dtype=self.rdtype, device=self.device)[:, None]
+        return out
+
+    def _window(self, idx, t: int) -> torch.Tensor:
+        """Strip values at the pupil pixels shifted by ``-t shift_px``: ``(len(idx), N, N)``."""
+        s = self._strips[torch.as_tensor(idx, device=self.device)]              # (b, My, Mx)
+        N = self.N
+        pos = self._lead - self.shift_px * t                                     # strip index of pupil pixel 0 (x, y)
+        for axis, p in ((2, pos[0]), (1, pos[1])):
+            i0 = int(math.floor(p + 1e-9))
+            f = float(p - i0)
+            if f < 1e-9:
+                s = s.narrow(axis, i0, N)
+            else:
+                w = _keys_weights(f)
+                s = sum(wk * s.narrow(axis, i0 - 1 + k, N) for k, wk in enumerate(w))
+        return s
