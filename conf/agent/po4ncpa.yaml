@@ -1,2 +1,74 @@
-# PO4NCPA (placeholder until the agent lands).
+# PO4NCPA (paper Sec. 2.3, Table 1): model-based RL with a CNN dynamics ensemble and a CNN policy
+# trained by backpropagation through the frozen ensemble. See po4ncpa_cli/agents/po4ncpa.py.
 name: po4ncpa
+
+# ---- Paper, Table 1 ---------------------------------------------------------------------------
+# Members of the dynamics ensemble.
+ensemble_size: 5
+# Imagined horizon H of each policy step, drawn uniformly in [h_min, h_max] (steps).
+h_min: 2
+h_max: 4
+# Adam steps per collected episode (each member of the ensemble on its own minibatch).
+dynamics_iters: 8
+policy_iters: 5
+# Minibatch size of both (samples per member for the ensemble).
+minibatch: 64
+
+# ---- Observation: o = obs_scale * T((I - I_ref) / P_offaxis) * mask ---------------------------
+# T: linear (identity) or cbrt (signed cube root, reported for the paper; compresses the range).
+obs_transform: linear
+# Multiplies T(...) so that network inputs are O(1) (open-loop |I - I_ref| / P is ~1e-2).
+obs_scale: 100.0
+# Focal-plane mask radius in units of the image half width (1: inscribed disc, i.e. 5.5 lambda/D
+# by default; pixels outside are zeroed in observations and predictions). null: no mask.
+obs_mask_radius: 1.0
+
+# ---- Actions ------------------------------------------------------------------------------------
+# per_mode: command unit of mode i = RMS of its NCPA coefficient over action_scale_screens seeded
+# screens. uniform: one unit for all modes (their RMS), the ablation reported to collapse.
+action_scale: per_mode
+action_scale_screens: 64
+# The policy outputs an increment: a_t = leak * a_{t-1} + scale * delta, |delta_i| <= max_increment.
+max_increment: 3.0
+leak: 1.0
+# DM commands the networks read: 1 = paper's state (o_t, o_{t-1}, a_{t-1}) and dynamics
+# inputs (a_t, a_{t-1}); 2 = also a_{t-2}, the command during o_{t-1} (completes the
+# sequential phase diversity: both images then come with their commands).
+action_history: 1
+
+# ---- Exploration ----------------------------------------------------------------------------------
+# First warmup_episodes training episodes: random absolute commands scale * N(0, warmup_std^2).
+warmup_episodes: 10
+warmup_std: 0.5
+# Afterwards: policy + scale * N(0, sigma^2) on the increment, sigma decaying linearly from
+# explore_std to 0 over explore_decay_episodes episodes.
+explore_std: 0.1
+explore_decay_episodes: 200
+
+# ---- Learning -------------------------------------------------------------------------------------
+# Dynamics loss: mse (PO4AO) or relative (||pred - y||^2 / (||y||^2 + relative_loss_eps), per sample).
+dynamics_loss: mse
+relative_loss_eps: 1.0e-3
+# The dynamics net predicts o_{t+1} - o_t (true) or o_{t+1} itself (false).
+residual_dynamics: true
+dynamics_lr: 1.0e-3
+dynamics_weight_decay: 0.0
+policy_lr: 3.0e-4
+# Gradient-norm clip (per ensemble member; PO4AO: 0.5). 0 or null: no clipping.
+grad_clip: 0.5
+# Imagined rollouts feed forward: mean (ensemble mean, PO4AO) or random_member (one member per step).
+rollout_model: mean
+# Weight of sum_h ||delta_h||^2 (action-scale units) in the policy loss (PO4AO: 1e-3 in simulation).
+action_penalty: 0.0
+# Episodes the replay buffer holds (oldest replaced first); 90 kB per 20-step episode.
+replay_capacity: 1000
+
+# ---- Networks (dynamics members and policy share this shape, not weights) -------------------------
+network:
+  # 3x3 conv layers: output channels and strides (33 x 33 -> 17 x 17 -> 9 x 9 with [2, 2]).
+  channels: [16, 32]
+  strides: [2, 2]
+  # Width of the fully connected bottleneck, where the command vectors join the image features.
+  hidden: 128
+  # Further hidden FC layers after the bottleneck.
+  hidden_layers: 1

@@ -1,0 +1,196 @@
+"""Neural networks of PO4NCPA: the CNN dynamics ensemble and the CNN policy.
+
+Both networks read two focal-plane observations as image channels and the DM commands as
+vectors. The commands are modal coefficients, related to the image by a Fourier transform, not
+pixels of it, so they enter at the fully connected bottleneck (after the convolutional encoder),
+never painted onto an image channel.
+
+Units and shapes
+----------------
+* observations ``o``: ``(..., ny, nx)`` float32, the agent's normalised observation (see
+  :mod:`po4ncpa_cli.agents.po4ncpa`); pixels outside ``mask`` are exactly zero.
+* commands ``a``: ``(..., n_modes)`` float32, DM modal commands divided by the per-mode action
+  scale (dimensionless: 1 = one per-mode NCPA standard deviation).
+
+The ensemble is one module whose parameters carry a leading member axis (``E``): every member
+has its own weights, initialisation and minibatch, and a forward pass of all members is one
+grouped convolution / batched matrix product (much faster on a CPU than ``E`` separate models).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional, Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def _uniform_(t: torch.Tensor, fan_in: int) -> None:
+    """PyTorch's default Linear/Conv initialisation: U(-1/sqrt(fan_in), 1/sqrt(fan_in))."""
+    bound = 1.0 / math.sqrt(fan_in)
+    with torch.no_grad():
+        t.uniform_(-bound, bound)
+
+
+class EnsembleLinear(nn.Module):
+    """``E`` independent affine maps: ``(E, B, n_in) -> (E, B, n_out)``; or one member's ``(B, n_in)``."""
+
+    def __init__(self, n_members: int, n_in: int, n_out: int, init_scale: float = 1.0):
+        super().__init__()
+        self.n_members, self.n_in, self.n_out = n_members, n_in, n_out
+        self.weight = nn.Parameter(torch.empty(n_members, n_in, n_out))
+        self.bias = nn.Parameter(torch.empty(n_members, 1, n_out))
+        _uniform_(self.weight, n_in)
+        _uniform_(self.bias, n_in)
+        if init_scale != 1.0:
+            with torch.no_grad():
+                self.weight.mul_(init_scale)
+                self.bias.mul_(init_scale)
+
+    def forward(self, x: torch.Tensor, member: Optional[int] = None) -> torch.Tensor:
+        if member is None:
+            return torch.baddbmm(self.bias, x, self.weight)
+        return torch.addmm(self.bias[member], x, self.weight[member])
+
+
+class EnsembleConv2d(nn.Module):
+    """``E`` independent 2-D convolutions as one grouped convolution.
+
+    ``(E, B, C_in, H, W) -> (E, B, C_out, H', W')``; with ``member`` given, ``(B, C_in, H, W)``.
+    """
+
+    def __init__(self, n_members: int, c_in: int, c_out: int, kernel: int = 3, stride: int = 1):
+        super().__init__()
+        self.n_members, self.c_in, self.c_out = n_members, c_in, c_out
+        self.stride, self.padding = stride, kernel // 2
+        self.weight = nn.Parameter(torch.empty(n_members * c_out, c_in, kernel, kernel))
+        self.bias = nn.Parameter(torch.empty(n_members * c_out))
+        fan_in = c_in * kernel * kernel
+        _uniform_(self.weight, fan_in)
+        _uniform_(self.bias, fan_in)
+
+    def forward(self, x: torch.Tensor, member: Optional[int] = None) -> torch.Tensor:
+        if member is not None:
+            sl = slice(member * self.c_out, (member + 1) * self.c_out)
+            return F.conv2d(x, self.weight[sl], self.bias[sl], self.stride, self.padding)
+        e, b, c, h, w = x.shape
+        y = F.conv2d(x.transpose(0, 1).reshape(b, e * c, h, w), self.weight, self.bias, self.stride, self.padding,
+                     groups=self.n_members)
+        return y.reshape(b, e, self.c_out, y.shape[-2], y.shape[-1]).transpose(0, 1)
+
+
+def conv_output_size(size: int, strides: Sequence[int], kernel: int = 3) -> int:
+    for s in strides:
+        size = (size + 2 * (kernel // 2) - kernel) // s + 1
+    return size
+
+
+class EnsembleCnn(nn.Module):
+    """Shared trunk: conv encoder of the image channels, then an FC bottleneck where the command
+    vectors enter, then FC layers.
+
+    ``forward(images (E, B, C, ny, nx), vectors (E, B, n_vec)) -> (E, B, n_out)`` (or without the
+    ``E`` axis when ``member`` is given). LeakyReLU activations (as PO4AO).
+    """
+
+    def __init__(self, n_members: int, image_shape: tuple[int, int], n_channels: int, n_vec: int, n_out: int,
+                 channels: Sequence[int], strides: Sequence[int], hidden: int, n_hidden_layers: int,
+                 out_init_scale: float = 1.0, negative_slope: float = 0.01):
+        super().__init__()
+        if len(channels) != len(strides) or not channels:
+            raise ValueError("channels and strides must be non-empty lists of the same length")
+        self.slope = negative_slope
+        convs, c_prev = [], n_channels
+        for c, s in zip(channels, strides):
+            convs.append(EnsembleConv2d(n_members, c_prev, int(c), 3, int(s)))
+            c_prev = int(c)
+        self.convs = nn.ModuleList(convs)
+        ny = conv_output_size(image_shape[0], strides)
+        nx = conv_output_size(image_shape[1], strides)
+        self.n_features = c_prev * ny * nx
+        self.fc_image = EnsembleLinear(n_members, self.n_features, hidden)
+        self.fc_vec = EnsembleLinear(n_members, n_vec, hidden)
+        self.fc_hidden = nn.ModuleList(EnsembleLinear(n_members, hidden, hidden) for _ in range(n_hidden_layers))
+        self.fc_out = EnsembleLinear(n_members, hidden, n_out, init_scale=out_init_scale)
+
+    def forward(self, images: torch.Tensor, vectors: torch.Tensor, member: Optional[int] = None) -> torch.Tensor:
+        x = images
+        for conv in self.convs:
+            x = F.leaky_relu(conv(x, member), self.slope)
+        x = x.flatten(-3)
+        # FC bottleneck: the command vectors join the image features here.
+        h = F.leaky_relu(self.fc_image(x, member) + self.fc_vec(vectors, member), self.slope)
+        for layer in self.fc_hidden:
+            h = F.leaky_relu(layer(h, member), self.slope)
+        return self.fc_out(h, member)
+
+
+class DynamicsEnsemble(nn.Module):
+    """Ensemble of ``E`` CNN models of the next observation.
+
+    Member ``m`` predicts ``o_{t+1}`` from the images ``(o_t, o_{t-1})`` and the commands
+    ``(a_t, a_{t-1}[, a_{t-2}])`` (``a_t`` is the command on the DM during ``o_{t+1}``):
+    ``o_hat_{t+1} = mask * (o_t + f_m(...))`` if ``residual`` (the net predicts the change), else
+    ``mask * f_m(...)``. The returned prediction is always the masked one.
+    """
+
+    def __init__(self, n_members: int, image_shape: tuple[int, int], n_modes: int, n_actions: int,
+                 mask: torch.Tensor, channels: Sequence[int], strides: Sequence[int], hidden: int,
+                 n_hidden_layers: int, residual: bool = True):
+        super().__init__()
+        self.n_members, self.image_shape, self.n_modes, self.n_actions = n_members, tuple(image_shape), n_modes, n_actions
+        self.residual = residual
+        self.register_buffer("mask", mask.to(torch.float32).reshape(self.image_shape))
+        self.net = EnsembleCnn(n_members, self.image_shape, 2, n_actions * n_modes, self.image_shape[0] * self.image_shape[1],
+                               channels, strides, hidden, n_hidden_layers, out_init_scale=0.1)
+
+    def forward(self, obs_now: torch.Tensor, obs_prev: torch.Tensor, actions: torch.Tensor,
+                member: Optional[int] = None) -> torch.Tensor:
+        """``obs_*``: ``(E, B, ny, nx)`` (or ``(B, ny, nx)`` with ``member``); ``actions``:
+        ``(E, B, n_actions * n_modes)`` concatenated ``[a_t, a_{t-1}, ...]``. Returns ``o_hat_{t+1}``
+        with the shape of ``obs_now``."""
+        images = torch.stack([obs_now, obs_prev], dim=-3)
+        out = self.net(images, actions, member).reshape(obs_now.shape)
+        if self.residual:
+            out = obs_now + out
+        return out * self.mask
+
+    def predict_mean(self, obs_now: torch.Tensor, obs_prev: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Ensemble mean of ``o_hat_{t+1}`` for one batch ``(B, ...)`` fed to every member."""
+        e = self.n_members
+        expand = lambda t: t.unsqueeze(0).expand((e,) + tuple(t.shape))  # noqa: E731
+        return self(expand(obs_now), expand(obs_prev), expand(actions)).mean(0)
+
+
+class Policy(nn.Module):
+    """CNN policy: ``(o_t, o_{t-1})`` images and ``(a_{t-1}[, a_{t-2}])`` vectors -> increment.
+
+    Returns the command increment in action-scale units, ``(B, n_modes)``, bounded by
+    ``max_increment`` through a tanh. The output layer starts small, so the untrained policy
+    nearly holds the DM.
+    """
+
+    def __init__(self, image_shape: tuple[int, int], n_modes: int, n_actions: int, channels: Sequence[int],
+                 strides: Sequence[int], hidden: int, n_hidden_layers: int, max_increment: float):
+        super().__init__()
+        self.n_modes, self.n_actions, self.max_increment = n_modes, n_actions, float(max_increment)
+        self.net = EnsembleCnn(1, tuple(image_shape), 2, n_actions * n_modes, n_modes, channels, strides, hidden,
+                               n_hidden_layers, out_init_scale=0.01)
+
+    def forward(self, obs_now: torch.Tensor, obs_prev: torch.Tensor, past_actions: torch.Tensor) -> torch.Tensor:
+        images = torch.stack([obs_now, obs_prev], dim=-3)
+        raw = self.net(images, past_actions, member=0)
+        return self.max_increment * torch.tanh(raw)
+
+
+def per_member_clip_(ensemble: nn.Module, n_members: int, max_norm: float) -> torch.Tensor:
+    """Clip the gradient norm of each ensemble member separately (every parameter has a leading
+    member axis, possibly merged with the channel axis). Returns the ``(E,)`` norms before clipping."""
+    grads = [p.grad.reshape(n_members, -1) for p in ensemble.parameters() if p.grad is not None]
+    norms = torch.sqrt(sum((g ** 2).sum(1) for g in grads))
+    factor = torch.clamp(max_norm / (norms + 1e-12), max=1.0)
+    for g in grads:
+        g.mul_(factor[:, None])
+    return norms

@@ -1,0 +1,421 @@
+"""PO4NCPA: model-based RL (policy optimisation through a learned dynamics ensemble).
+
+The loop (paper Sec. 2.3, Table 1; PO4AO, Nousiainen et al. 2022):
+
+1. The policy runs the control loop for one episode; its frames and commands go into a replay
+   buffer of whole episodes (:mod:`.replay`).
+2. ``dynamics_iters`` Adam steps train an ensemble of ``ensemble_size`` CNN models of
+   ``o_{t+1}`` given ``(o_t, o_{t-1}, a_t, a_{t-1})``, each member on its own minibatch.
+3. ``policy_iters`` Adam steps train the CNN policy ``pi(o_t, o_{t-1}, a_{t-1}) -> a_t`` by
+   backpropagation through the frozen ensemble over an imagined rollout of ``H`` steps, ``H``
+   drawn uniformly in ``[h_min, h_max]``, from real start states; loss
+   ``sum_h ||o_hat_{t+h}||^2 + action_penalty * sum_h ||delta_a||^2`` (reward ``-||o||^2``).
+   The loss is taken on exactly the predictions the rollout feeds forward (:func:`imagine`).
+
+Observation
+-----------
+``o = obs_scale * T((I - I_ref) / P) * M`` with ``I`` the observed frame (photons per pixel,
+background subtracted by the camera), ``I_ref`` = ``spec.reference_obs`` the unaberrated
+noise-free frame, ``P`` = ``spec.offaxis_peak_photons`` the off-axis PSF peak, ``T`` the identity
+(``obs_transform: linear``) or the signed cube root ``sign(x) |x|^(1/3)`` (``cbrt``), and ``M``
+the focal-plane mask (1 for pixel centres within ``obs_mask_radius`` times the half width of
+the image, else 0; ``null``: no mask). Float32, ``(ny, nx)``.
+
+Actions
+-------
+Commands are handled in units of a per-mode scale ``s`` (metres, ``(n_modes,)``): the RMS of
+each mode's NCPA coefficient over ``action_scale_screens`` seeded screens
+(:func:`estimate_mode_std`). The policy outputs an *increment*:
+``a_t = leak * a_{t-1} + s * delta``, ``|delta_i| <= max_increment`` (tanh). Why increments:
+the image depends on the residual ``NCPA - a_{t-1}`` only, so the best increment is a function
+of the images alone, whatever the absolute command is (an absolute-command policy must also learn
+to copy ``a_{t-1}`` through, exactly); PO4AO uses the same form.
+
+Exploration: the first ``warmup_episodes`` training episodes use random absolute commands
+``s * N(0, warmup_std^2)``; afterwards the policy plus ``s * N(0, sigma_k^2)`` noise on the
+increment, ``sigma_k`` decaying linearly from ``explore_std`` to 0 over ``explore_decay_episodes``.
+Evaluation (``explore = False``) uses the policy alone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+
+from ..ncpa import NcpaScreen
+from .base import Agent, AgentSpec
+from .models import DynamicsEnsemble, Policy, per_member_clip_
+from .replay import EpisodeReplay
+
+# Random streams of the agent, derived from the one user seed (the simulator uses 1 and 2).
+STREAM_ACTION_SCALE = 101
+STREAM_AGENT = 102
+
+CHECKPOINT_AGENT_VERSION = 1
+
+_pos_int = lambda v, c: isinstance(v, int) and not isinstance(v, bool) and v >= 1  # noqa: E731
+_nonneg_int = lambda v, c: isinstance(v, int) and not isinstance(v, bool) and v >= 0  # noqa: E731
+_po4 = lambda test: (lambda v, c: c.agent.name != "po4ncpa" or test(v, c))  # noqa: E731
+
+#: Range checks of ``conf/agent/po4ncpa.yaml`` for :func:`po4ncpa_cli.config.validate`.
+AGENT_CHECKS = [(f"agent.{key}", _po4(test), allowed) for key, test, allowed in [
+    ("ensemble_size", _pos_int, "an integer >= 1"),
+    ("h_min", _pos_int, "an integer >= 1"),
+    ("h_max", lambda v, c: _pos_int(v, c) and v >= c.agent.h_min, "an integer >= agent.h_min"),
+    ("dynamics_iters", _nonneg_int, "an integer >= 0"),
+    ("policy_iters", _nonneg_int, "an integer >= 0"),
+    ("minibatch", _pos_int, "an integer >= 1"),
+    ("obs_transform", lambda v, c: v in ("linear", "cbrt"), "one of linear, cbrt"),
+    ("obs_scale", lambda v, c: v > 0, "> 0"),
+    ("obs_mask_radius", lambda v, c: v is None or v > 0, "null or > 0 (units of the image half width)"),
+    ("action_scale", lambda v, c: v in ("per_mode", "uniform"), "one of per_mode, uniform"),
+    ("action_scale_screens", lambda v, c: _pos_int(v, c) and v >= 2, "an integer >= 2"),
+    ("max_increment", lambda v, c: v > 0, "> 0 (action-scale units)"),
+    ("leak", lambda v, c: 0 < v <= 1, "in (0, 1]"),
+    ("action_history", lambda v, c: v in (1, 2), "1 or 2"),
+    ("warmup_episodes", _nonneg_int, "an integer >= 0"),
+    ("warmup_std", lambda v, c: v >= 0, ">= 0"),
+    ("explore_std", lambda v, c: v >= 0, ">= 0"),
+    ("explore_decay_episodes", _nonneg_int, "an integer >= 0"),
+    ("dynamics_loss", lambda v, c: v in ("mse", "relative"), "one of mse, relative"),
+    ("relative_loss_eps", lambda v, c: v > 0, "> 0"),
+    ("dynamics_lr", lambda v, c: v > 0, "> 0"),
+    ("dynamics_weight_decay", lambda v, c: v >= 0, ">= 0"),
+    ("policy_lr", lambda v, c: v > 0, "> 0"),
+    ("grad_clip", lambda v, c: v is None or v >= 0, "null or >= 0"),
+    ("rollout_model", lambda v, c: v in ("mean", "random_member"), "one of mean, random_member"),
+    ("action_penalty", lambda v, c: v >= 0, ">= 0"),
+    ("replay_capacity", _pos_int, "an integer >= 1"),
+    ("network.channels", lambda v, c: len(v) >= 1 and all(_pos_int(x, c) for x in v), "a non-empty list of integers >= 1"),
+    ("network.strides", lambda v, c: len(v) == len(c.agent.network.channels) and all(x in (1, 2, 3) for x in v),
+     "a list of strides in {1, 2, 3}, as long as agent.network.channels"),
+    ("network.hidden", _pos_int, "an integer >= 1"),
+    ("network.hidden_layers", _nonneg_int, "an integer >= 0"),
+]]
+
+
+# ------------------------------------------------------------------------------------------------
+# Observation and action scaling
+# ------------------------------------------------------------------------------------------------
+def focal_mask(image_shape: tuple[int, int], radius: Optional[float]) -> np.ndarray:
+    """Boolean ``(ny, nx)`` mask: pixel centres within ``radius`` times the image half width
+    (``radius = 1``: the disc inscribed in the image; ``None``: all pixels)."""
+    ny, nx = image_shape
+    if radius is None:
+        return np.ones((ny, nx), dtype=bool)
+    y = np.arange(ny) - (ny - 1) / 2
+    x = np.arange(nx) - (nx - 1) / 2
+    r = np.hypot(*np.meshgrid(x, y))
+    return r <= float(radius) * min(nx, ny) / 2
+
+
+class ObsTransform:
+    """The agent's observation (module docstring): photons ``(..., ny, nx)`` -> float32."""
+
+    def __init__(self, spec: AgentSpec, transform: str, scale: float, mask: np.ndarray):
+        if transform not in ("linear", "cbrt"):
+            raise ValueError(f"obs_transform={transform!r}: must be linear or cbrt")
+        self.reference = np.asarray(spec.reference_obs, dtype=np.float64)
+        self.peak = float(spec.offaxis_peak_photons)
+        self.transform, self.scale = transform, float(scale)
+        self.mask = np.asarray(mask, dtype=bool)
+
+    def __call__(self, images: np.ndarray) -> np.ndarray:
+        x = (np.asarray(images, dtype=np.float64) - self.reference) / self.peak
+        if self.transform == "cbrt":
+            x = np.cbrt(x)
+        return (self.scale * x * self.mask).astype(np.float32)
+
+
+def estimate_mode_std(optics, cfg, n_screens: int, seed: int) -> np.ndarray:
+    """Per-mode RMS (metres, ``(n_modes,)``) of the NCPA modal coefficients over ``n_screens``
+    screens of ``cfg.ncpa`` drawn from their own seed stream (independent of training and
+    evaluation screens). Zero-mean by symmetry, so the RMS about zero is the standard deviation."""
+    screen = NcpaScreen(optics, cfg.ncpa, 1.0 / float(cfg.camera.frame_rate_hz))
+    coeffs = []
+    for k in range(int(n_screens)):
+        screen.reset(np.random.SeedSequence([int(seed), STREAM_ACTION_SCALE, k]))
+        coeffs.append(optics.project(screen.opd))
+    return np.sqrt(np.mean(np.square(coeffs), axis=0))
+
+
+# ------------------------------------------------------------------------------------------------
+# Imagined rollouts
+# ------------------------------------------------------------------------------------------------
+@dataclass
+class Rollout:
+    """An imagined rollout: ``predictions[h]`` ``(B, ny, nx)`` = o_hat after step h, fed forward as
+    the next step's ``o_t``; ``increments[h]`` ``(B, n_modes)`` the policy's output; ``members[h]``
+    the ensemble member used (``-1``: ensemble mean)."""
+
+    predictions: list[torch.Tensor] = field(default_factory=list)
+    increments: list[torch.Tensor] = field(default_factory=list)
+    members: list[int] = field(default_factory=list)
+
+
+def dynamics_actions(a_t: torch.Tensor, a_tm1: torch.Tensor, a_tm2: torch.Tensor, history: int) -> torch.Tensor:
+    """Command vector the dynamics model reads: ``[a_t, a_{t-1}]`` (+ ``a_{t-2}`` if history 2)."""
+    return torch.cat([a_t, a_tm1] + ([a_tm2] if history == 2 else []), dim=-1)
+
+
+def policy_actions(a_tm1: torch.Tensor, a_tm2: torch.Tensor, history: int) -> torch.Tensor:
+    """Command vector the policy reads: ``[a_{t-1}]`` (+ ``a_{t-2}`` if history 2)."""
+    return torch.cat([a_tm1] + ([a_tm2] if history == 2 else []), dim=-1)
+
+
+def imagine(policy: Policy, dynamics: DynamicsEnsemble, state: dict[str, torch.Tensor], horizon: int,
+            history: int, leak: float, model: str, rng: np.random.Generator) -> Rollout:
+    """Roll the policy forward ``horizon`` steps on the learned dynamics from real ``state``
+    (``o_t``, ``o_tm1`` ``(B, ny, nx)``; ``a_tm1``, ``a_tm2`` ``(B, n_modes)``, normalised).
+
+    ``model``: ``mean`` feeds forward the ensemble mean (PO4AO); ``random_member`` one member
+    drawn per step (PETS-style, resists exploiting one model's errors, and costs one member).
+    """
+    o_t, o_tm1, a_tm1, a_tm2 = state["o_t"], state["o_tm1"], state["a_tm1"], state["a_tm2"]
+    out = Rollout()
+    for _ in range(int(horizon)):
+        delta = policy(o_t, o_tm1, policy_actions(a_tm1, a_tm2, history))
+        a_t = leak * a_tm1 + delta
+        acts = dynamics_actions(a_t, a_tm1, a_tm2, history)
+        if model == "mean":
+            member = -1
+            o_next = dynamics.predict_mean(o_t, o_tm1, acts)
+        else:
+            member = int(rng.integers(dynamics.n_members))
+            o_next = dynamics(o_t, o_tm1, acts, member=member)
+        out.predictions.append(o_next)
+        out.increments.append(delta)
+        out.members.append(member)
+        o_tm1, o_t = o_t, o_next
+        a_tm2, a_tm1 = a_tm1, a_t
+    return out
+
+
+def rollout_loss(rollout: Rollout, action_penalty: float) -> torch.Tensor:
+    """``mean_b [sum_h ||o_hat_h||^2 + action_penalty sum_h ||delta_h||^2]`` of this very rollout."""
+    loss = sum((p ** 2).sum(dim=(-2, -1)).mean() for p in rollout.predictions)
+    if action_penalty:
+        loss = loss + action_penalty * sum((d ** 2).sum(-1).mean() for d in rollout.increments)
+    return loss
+
+
+# ------------------------------------------------------------------------------------------------
+# The agent
+# ------------------------------------------------------------------------------------------------
+class Po4ncpaAgent(Agent):
+    """PO4NCPA behind the common :class:`~.base.Agent` interface (see the module docstring).
+
+    ``cfg`` is the ``agent`` config group (``conf/agent/po4ncpa.yaml``). Networks are initialised
+    from ``seed`` (``torch.manual_seed`` inside a forked RNG, so the global torch state is left
+    alone); replay sampling, horizons and exploration use a NumPy Generator seeded from ``seed``.
+    Call :meth:`set_action_scale` (training) or :meth:`load_state_dict` (evaluation) before use.
+    """
+
+    name = "po4ncpa"
+
+    def __init__(self, spec: AgentSpec, cfg, device=None, seed: int = 0, n_frames: Optional[int] = None):
+        super().__init__(spec, cfg)
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.seed = int(seed)
+        self.n_modes = int(spec.n_modes)
+        self.history = int(cfg.action_history)
+        if self.history not in (1, 2):
+            raise ValueError("agent.action_history must be 1 or 2")
+        self.leak = float(cfg.leak)
+        self.mask = focal_mask(tuple(spec.image_shape), None if cfg.obs_mask_radius is None else float(cfg.obs_mask_radius))
+        self.transform = ObsTransform(spec, str(cfg.obs_transform), float(cfg.obs_scale), self.mask)
+        net = cfg.network
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.seed)
+            self.dynamics = DynamicsEnsemble(int(cfg.ensemble_size), tuple(spec.image_shape), self.n_modes,
+                                             2 + (self.history == 2), torch.from_numpy(self.mask), list(net.channels),
+                                             list(net.strides), int(net.hidden), int(net.hidden_layers),
+                                             residual=bool(cfg.residual_dynamics)).to(self.device)
+            self.policy = Policy(tuple(spec.image_shape), self.n_modes, self.history, list(net.channels), list(net.strides),
+                                 int(net.hidden), int(net.hidden_layers), float(cfg.max_increment)).to(self.device)
+        fused = self.device.type in ("cpu", "cuda")
+        self.dyn_opt = torch.optim.Adam(self.dynamics.parameters(), lr=float(cfg.dynamics_lr),
+                                        weight_decay=float(cfg.dynamics_weight_decay), fused=fused)
+        self.pol_opt = torch.optim.Adam(self.policy.parameters(), lr=float(cfg.policy_lr), fused=fused)
+        self.rng = np.random.default_rng(np.random.SeedSequence([self.seed, STREAM_AGENT]))
+        self.n_frames = n_frames
+        self.replay: Optional[EpisodeReplay] = None
+        self.action_scale = np.ones(self.n_modes) * float(spec.max_command_m) / 10.0
+        self.scale_set = False
+        self.explore = False
+        self.episodes_seen = 0  # training episodes added to the replay buffer
+        self.counters = {"dynamics_steps": 0, "policy_steps": 0}
+        self._prev_obs: Optional[np.ndarray] = None
+        self._prev_dm: Optional[np.ndarray] = None
+
+    # ---- scaling -------------------------------------------------------------------------------
+    def set_action_scale(self, mode_std_m: np.ndarray) -> None:
+        """Per-mode NCPA RMS (metres, ``(n_modes,)``). ``action_scale: uniform`` replaces it by
+        its RMS over the modes (one scale for all, the ablation reported to collapse)."""
+        s = np.asarray(mode_std_m, dtype=float).reshape(self.n_modes)
+        if not np.all(np.isfinite(s)) or np.any(s <= 0):
+            raise ValueError("per-mode action scale must be finite and > 0")
+        if self.cfg.action_scale == "uniform":
+            s = np.full_like(s, np.sqrt(np.mean(s ** 2)))
+        self.action_scale = s
+        self.scale_set = True
+
+    def _to_norm(self, dm_m: np.ndarray) -> np.ndarray:
+        return (np.asarray(dm_m, dtype=np.float64) / self.action_scale).astype(np.float32)
+
+    def _tensor(self, x: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float32, device=self.device)
+
+    # ---- acting --------------------------------------------------------------------------------
+    @property
+    def in_warmup(self) -> bool:
+        return self.explore and self.episodes_seen < int(self.cfg.warmup_episodes)
+
+    def exploration_std(self) -> float:
+        """Std of the increment noise (action-scale units) for the next training episode."""
+        if not self.explore:
+            return 0.0
+        k = self.episodes_seen - int(self.cfg.warmup_episodes)
+        decay = int(self.cfg.explore_decay_episodes)
+        frac = 0.0 if decay <= 0 else max(0.0, 1.0 - k / decay)
+        return float(self.cfg.explore_std) * frac
+
+    def begin_episode(self, obs: np.ndarray, info: dict) -> None:
+        self._prev_obs = self.transform(obs)
+        self._prev_dm = np.array(info["dm_coeffs"], dtype=float)
+
+    def act(self, obs: np.ndarray, info: dict) -> np.ndarray:
+        o_t = self.transform(obs)
+        dm = np.asarray(info["dm_coeffs"], dtype=float)
+        b = len(o_t)
+        if self.in_warmup:
+            a_norm = self.rng.normal(0.0, float(self.cfg.warmup_std), (b, self.n_modes))
+        else:
+            a_tm1 = self._to_norm(dm)
+            past = np.concatenate([a_tm1] + ([self._to_norm(self._prev_dm)] if self.history == 2 else []), axis=-1)
+            with torch.no_grad():
+                delta = self.policy(self._tensor(o_t), self._tensor(self._prev_obs), self._tensor(past))
+            delta = delta.cpu().numpy().astype(np.float64)
+            sigma = self.exploration_std()
+            if sigma > 0:
+                delta = delta + self.rng.normal(0.0, sigma, delta.shape)
+            a_norm = self.leak * a_tm1 + delta
+        self._prev_obs, self._prev_dm = o_t, dm
+        return np.clip(a_norm * self.action_scale, -self.spec.max_command_m, self.spec.max_command_m)
+
+    # ---- learning ------------------------------------------------------------------------------
+    def add_episodes(self, images: np.ndarray, dm_coeffs: np.ndarray) -> None:
+        """Store episodes: ``images`` ``(N, T + 1, ny, nx)`` photons as observed, ``dm_coeffs``
+        ``(N, T + 1, n_modes)`` metres, the command on the DM during each frame (frame 0 flat)."""
+        images, dm_coeffs = np.asarray(images), np.asarray(dm_coeffs)
+        if self.replay is None:
+            self.n_frames = images.shape[1]
+            self.replay = EpisodeReplay(int(self.cfg.replay_capacity), self.n_frames, tuple(self.spec.image_shape), self.n_modes)
+        for img, dm in zip(images, dm_coeffs):
+            self.replay.add(self.transform(img), self._to_norm(dm))
+            self.episodes_seen += 1
+
+    def _batch(self, arrays: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        return {k: self._tensor(v) for k, v in arrays.items()}
+
+    def dynamics_step(self) -> float:
+        """One Adam step of every ensemble member on its own minibatch. Returns the mean loss."""
+        e, m = self.dynamics.n_members, int(self.cfg.minibatch)
+        b = self._batch(self.replay.sample_transitions(self.rng, (e, m)))
+        pred = self.dynamics(b["o_t"], b["o_tm1"], dynamics_actions(b["a_t"], b["a_tm1"], b["a_tm2"], self.history))
+        err = ((pred - b["o_tp1"]) ** 2).sum(dim=(-2, -1))  # (E, M); masked pixels are 0 in both
+        if self.cfg.dynamics_loss == "relative":
+            err = err / ((b["o_tp1"] ** 2).sum(dim=(-2, -1)) + float(self.cfg.relative_loss_eps))
+        elif self.cfg.dynamics_loss != "mse":
+            raise ValueError("agent.dynamics_loss must be mse or relative")
+        loss = err.mean(1).sum()  # members are independent: sum of per-member means
+        self.dyn_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.cfg.grad_clip:
+            per_member_clip_(self.dynamics, e, float(self.cfg.grad_clip))
+        self.dyn_opt.step()
+        self.counters["dynamics_steps"] += 1
+        return float(loss.detach()) / e
+
+    def policy_step(self) -> tuple[float, Rollout]:
+        """One Adam step of the policy through the frozen ensemble. Returns the loss per imagined
+        step (batch mean of ``||o_hat||^2`` + penalty) and the rollout it was computed on."""
+        horizon = int(self.rng.integers(int(self.cfg.h_min), int(self.cfg.h_max) + 1))
+        state = self._batch(self.replay.sample_states(self.rng, int(self.cfg.minibatch)))
+        self.dynamics.requires_grad_(False)
+        try:
+            rollout = imagine(self.policy, self.dynamics, state, horizon, self.history, self.leak,
+                              str(self.cfg.rollout_model), self.rng)
+            loss = rollout_loss(rollout, float(self.cfg.action_penalty))
+            self.pol_opt.zero_grad(set_to_none=True)
+            loss.backward()
+        finally:
+            self.dynamics.requires_grad_(True)
+        if self.cfg.grad_clip:
+            torch.nn.utils.clip_grad_norm_(self.policy.parameters(), float(self.cfg.grad_clip))
+        self.pol_opt.step()
+        self.counters["policy_steps"] += 1
+        return float(loss.detach()) / horizon, rollout
+
+    def update(self, n_episodes: int = 1) -> dict[str, float]:
+        """Training after ``n_episodes`` new episodes: ``dynamics_iters`` then ``policy_iters``
+        steps per episode. Returns mean ``dynamics_loss`` and ``policy_loss`` (NaN if none ran)."""
+        if self.replay is None or len(self.replay) == 0:
+            raise RuntimeError("update() before any episode was added")
+        self.dynamics.train()
+        self.policy.train()
+        dyn = [self.dynamics_step() for _ in range(int(self.cfg.dynamics_iters) * n_episodes)]
+        pol = [self.policy_step()[0] for _ in range(int(self.cfg.policy_iters) * n_episodes)]
+        return {"dynamics_loss": float(np.mean(dyn)) if dyn else float("nan"),
+                "policy_loss": float(np.mean(pol)) if pol else float("nan")}
+
+    # ---- checkpointing -------------------------------------------------------------------------
+    def state_dict(self, include_replay: bool = True, include_optimizers: bool = True) -> dict[str, Any]:
+        """Everything needed to continue training bit-for-bit: tensors, numbers, strings only.
+        Without replay buffer and optimisers it is what evaluation needs (a few MB)."""
+        state = {
+            "version": CHECKPOINT_AGENT_VERSION,
+            "agent_config_yaml": OmegaConf.to_yaml(self.cfg, resolve=True),
+            "n_modes": self.n_modes,
+            "image_shape": list(self.spec.image_shape),
+            "action_scale": torch.from_numpy(np.asarray(self.action_scale, dtype=np.float64)),
+            "scale_set": bool(self.scale_set),
+            "dynamics": self.dynamics.state_dict(),
+            "policy": self.policy.state_dict(),
+            "rng": self.rng.bit_generator.state,
+            "episodes_seen": int(self.episodes_seen),
+            "counters": dict(self.counters),
+            "n_frames": -1 if self.n_frames is None else int(self.n_frames),
+        }
+        if include_optimizers:
+            state["dynamics_optimizer"] = self.dyn_opt.state_dict()
+            state["policy_optimizer"] = self.pol_opt.state_dict()
+        if include_replay and self.replay is not None:
+            state["replay"] = self.replay.state_dict()
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if int(state.get("version", -1)) != CHECKPOINT_AGENT_VERSION:
+            raise ValueError(f"agent state version {state.get('version')!r}; this po4ncpa reads {CHECKPOINT_AGENT_VERSION}")
+        if int(state["n_modes"]) != self.n_modes or tuple(state["image_shape"]) != tuple(self.spec.image_shape):
+            raise ValueError(f"checkpoint is for {state['n_modes']} modes and {tuple(state['image_shape'])} images, "
+                             f"not {self.n_modes} and {tuple(self.spec.image_shape)}")
+        self.dynamics.load_state_dict(state["dynamics"])
+        self.policy.load_state_dict(state["policy"])
+        if "dynamics_optimizer" in state:
+            self.dyn_opt.load_state_dict(state["dynamics_optimizer"])
+            self.pol_opt.load_state_dict(state["policy_optimizer"])
+        self.action_scale = state["action_scale"].numpy().astype(np.float64)
+        self.scale_set = bool(state["scale_set"])
+        self.rng.bit_generator.state = state["rng"]
+        self.episodes_seen = int(state["episodes_seen"])
+        self.counters = {k: int(v) for k, v in state["counters"].items()}
+        self.n_frames = None if int(state["n_frames"]) < 0 else int(state["n_frames"])
+        if "replay" in state:
+            r = state["replay"]
+            self.replay = EpisodeReplay(int(self.cfg.replay_capacity), int(r["n_frames"]), tuple(self.spec.image_shape), self.n_modes)
+            self.replay.load_state_dict(r)

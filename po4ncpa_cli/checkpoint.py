@@ -1,0 +1,108 @@
+"""Training checkpoints: written atomically, read without executing any pickled code.
+
+A checkpoint is one ``torch.save`` file holding only tensors, numbers, strings, lists and dicts,
+and is read back with ``torch.load(weights_only=True)``, whose unpickler refuses anything else
+(a file carrying pickled code is rejected, never run). Layout (``FORMAT``, ``VERSION``)::
+
+    format        "po4ncpa-checkpoint"
+    version       1
+    kind          "latest" (everything to resume) | "best" (networks and scales for evaluation)
+    config_yaml   the run's resolved config (str)
+    packages      JSON of package versions (str)
+    agent         Po4ncpaAgent.state_dict(): dynamics and policy weights, both Adam states,
+                  per-mode action scale (metres), agent NumPy Generator state, counters,
+                  replay buffer (latest only)
+    trainer       next episode index, frames, best score, elapsed seconds, the per-episode log
+                  rows, and the training episodes not yet written to HDF5 (latest only)
+    rng           {"torch": torch CPU RNG state (ByteTensor)}
+
+The simulator needs no RNG state: every episode's screen and noise are seeded by
+``(seed, episode)``, so resuming at episode ``k`` replays exactly what an uninterrupted run sees.
+
+Files: ``<run>/checkpoints/latest.pt`` and ``<run>/checkpoints/best.pt``.
+"""
+
+from __future__ import annotations
+
+import json
+import pickle
+import zipfile
+from pathlib import Path
+from typing import Any, Optional
+
+import torch
+
+from .cli import UserError
+from .storage import atomic_path, package_versions
+
+FORMAT = "po4ncpa-checkpoint"
+VERSION = 1
+LATEST = "latest.pt"
+BEST = "best.pt"
+
+
+class CheckpointError(UserError):
+    """A checkpoint that is missing, truncated, corrupt, foreign or unsafe (one-line message)."""
+
+
+def checkpoint_dir(run_dir: Path | str) -> Path:
+    return Path(run_dir) / "checkpoints"
+
+
+def save_checkpoint(path: Path | str, kind: str, config_yaml: str, agent_state: dict[str, Any],
+                    trainer_state: Optional[dict[str, Any]] = None) -> Path:
+    """Write a checkpoint atomically (temporary file, fsync, rename): complete or absent."""
+    payload = {"format": FORMAT, "version": VERSION, "kind": str(kind), "config_yaml": str(config_yaml),
+               "packages": json.dumps(package_versions()), "agent": agent_state, "trainer": trainer_state or {},
+               "rng": {"torch": torch.get_rng_state()}}
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+    return path
+
+
+def load_checkpoint(path: Path | str) -> dict[str, Any]:
+    """Read a checkpoint with ``weights_only=True`` onto the CPU; :class:`CheckpointError` on any problem."""
+    path = Path(path)
+    if path.is_dir():
+        candidate = checkpoint_dir(path) / LATEST
+        if not candidate.is_file():
+            raise CheckpointError(f"{path}: no checkpoint found (expected {candidate})")
+        path = candidate
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CheckpointError(f"{path}: refused: the file holds something other than tensors and plain data "
+                              f"(possibly code), which is never executed ({first[:160]})") from None
+    except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CheckpointError(f"{path}: truncated or corrupt checkpoint ({first[:160]})") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a po4ncpa checkpoint")
+    if int(payload.get("version", -1)) != VERSION:
+        raise CheckpointError(f"{path}: checkpoint version {payload.get('version')!r}, this po4ncpa reads {VERSION}")
+    return payload
+
+
+def load_agent(path: Path | str, spec, device=None):
+    """Rebuild a trained :class:`~po4ncpa_cli.agents.po4ncpa.Po4ncpaAgent` from a checkpoint file
+    (or a run directory: its latest checkpoint) for the system described by ``spec``. The agent
+    comes back in evaluation mode (no exploration)."""
+    from omegaconf import OmegaConf
+
+    from .agents.po4ncpa import Po4ncpaAgent
+
+    payload = load_checkpoint(path)
+    state = payload["agent"]
+    cfg = OmegaConf.create(payload["config_yaml"])
+    agent_cfg = OmegaConf.create(state["agent_config_yaml"])
+    agent = Po4ncpaAgent(spec, agent_cfg, device=device, seed=int(cfg.seed))
+    try:
+        agent.load_state_dict({k: v for k, v in state.items() if k != "replay"})
+    except (KeyError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(f"{path}: checkpoint does not fit this configuration ({str(exc).splitlines()[0][:200]})") from None
+    agent.explore = False
+    return agent

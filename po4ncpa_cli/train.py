@@ -1,0 +1,291 @@
+"""``po4ncpa train``: train PO4NCPA by interacting with the simulation.
+
+The run directory (Hydra's output directory, ``outputs/train/<coronagraph>_<ncpa>/<time>``, or
+``train.run_dir``) receives::
+
+    .hydra/                   resolved config and overrides (written by Hydra)
+    checkpoints/latest.pt     everything to resume (see po4ncpa_cli.checkpoint)
+    checkpoints/best.pt       networks of the best smoothed training Strehl so far
+    train_log.csv             one row per episode (columns: LOG_COLUMNS)
+    training_curve.png        Strehl, residual RMS and losses against episode, redrawn as it runs
+    episodes/train_<first>-<last>.h5   training episodes (po4ncpa_cli.storage layout); the
+                              train.keep_episode_files most recent files are kept
+
+Budget: ``train.episodes`` episodes or ``train.max_minutes`` of wall time, whichever ends first.
+``train.resume=<run dir>`` continues that run from its latest checkpoint, in that directory.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from .agents import AgentSpec, make_agent
+from .agents.po4ncpa import AGENT_CHECKS, estimate_mode_std
+from .agents.rollout import run_episodes, to_storage
+from .checkpoint import BEST, LATEST, CheckpointError, checkpoint_dir, load_checkpoint, save_checkpoint
+from .cli import UserError
+from .config import ConfigError, to_yaml, validate
+from .devices import resolve_device
+from .sim import Simulator
+from .storage import atomic_path, run_metadata, write_episodes, write_text_atomic
+
+LOG_COLUMNS = ("episode", "frames", "phase", "mean_strehl", "mean_reward", "mean_residual_rms_nm", "dynamics_loss",
+               "policy_loss", "wall_time_s", "episode_sim_s", "episode_agent_s", "episode_train_s", "episode_io_s")
+
+TRAIN_CHECKS = [
+    ("train.episodes", lambda v, c: isinstance(v, int) and v >= 1, "an integer >= 1"),
+    ("train.max_minutes", lambda v, c: v is None or v > 0, "null or > 0 minutes"),
+    ("train.keep_episode_files", lambda v, c: isinstance(v, int) and v >= 0, "an integer >= 0"),
+    ("train.episodes_per_file", lambda v, c: isinstance(v, int) and v >= 1, "an integer >= 1"),
+    ("train.checkpoint_every", lambda v, c: isinstance(v, int) and v >= 1, "an integer >= 1"),
+    ("train.num_envs", lambda v, c: isinstance(v, int) and v >= 1, "an integer >= 1"),
+    ("train.plot_every", lambda v, c: isinstance(v, int) and v >= 1, "an integer >= 1"),
+    ("train.best_window", lambda v, c: isinstance(v, int) and v >= 1, "an integer >= 1"),
+    ("train.torch_threads", lambda v, c: v is None or (isinstance(v, int) and v >= 1), "null or an integer >= 1"),
+    ("train.progress", lambda v, c: v in ("auto", "bar", "lines", "none"), "one of auto, bar, lines, none"),
+    ("train.progress_every", lambda v, c: isinstance(v, int) and v >= 1, "an integer >= 1"),
+]
+
+
+def output_dir(cfg: DictConfig) -> Path:
+    """The run directory: ``train.resume`` if resuming, else ``train.run_dir``, else Hydra's."""
+    if cfg.train.get("resume"):
+        return Path(str(cfg.train.resume))
+    if cfg.train.get("run_dir"):
+        return Path(str(cfg.train.run_dir))
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return Path(HydraConfig.get().runtime.output_dir)
+    except ValueError:
+        raise UserError("no run directory: set train.run_dir=<dir> when calling po4ncpa_cli.train.run outside Hydra") from None
+
+
+# ------------------------------------------------------------------------------------------------
+# Files of the run
+# ------------------------------------------------------------------------------------------------
+def write_log(path: Path, rows: list[dict[str, Any]]) -> None:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=LOG_COLUMNS, extrasaction="ignore", lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+    write_text_atomic(path, buf.getvalue())
+
+
+def write_curve(path: Path, rows: list[dict[str, Any]], title: str) -> None:
+    """Training curve PNG (written atomically): Strehl and residual RMS, and the two losses."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = np.array([r["episode"] for r in rows])
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    axes[0].plot(ep, [r["mean_strehl"] for r in rows], lw=0.8)
+    axes[0].set_ylabel("mean Strehl (training episode)")
+    axes[1].plot(ep, [r["mean_residual_rms_nm"] for r in rows], lw=0.8)
+    axes[1].set_ylabel("mean residual RMS (nm)")
+    axes[1].set_yscale("log")
+    for key, label in (("dynamics_loss", "dynamics"), ("policy_loss", "policy")):
+        vals = np.array([r[key] for r in rows], dtype=float)
+        ok = np.isfinite(vals) & (vals > 0)
+        axes[2].plot(ep[ok], vals[ok], lw=0.8, label=label)
+    axes[2].set_yscale("log")
+    axes[2].set_ylabel("loss per sample")
+    axes[2].legend()
+    warm = [r["episode"] for r in rows if r["phase"] == "warmup"]
+    for ax in axes:
+        ax.set_xlabel("episode")
+        if warm:
+            ax.axvspan(min(warm) - 0.5, max(warm) + 0.5, color="0.9", zorder=0)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
+    plt.close(fig)
+
+
+def _episodes_to_tensors(episodes: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    return [{k: (torch.from_numpy(np.ascontiguousarray(v)) if isinstance(v, np.ndarray) else v) for k, v in ep.items()}
+            for ep in episodes]
+
+
+def _episodes_from_tensors(episodes: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    return [{k: (v.numpy() if isinstance(v, torch.Tensor) else v) for k, v in ep.items()} for ep in episodes]
+
+
+class Progress:
+    """tqdm bar on a terminal; on a non-interactive stream, one line every ``every`` episodes."""
+
+    def __init__(self, mode: str, total: int, initial: int, every: int):
+        if mode == "auto":
+            mode = "bar" if sys.stderr.isatty() else "lines"
+        self.mode, self.every, self.bar = mode, every, None
+        if mode == "bar":
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, initial=initial, unit="ep", dynamic_ncols=True, desc="po4ncpa train")
+
+    def update(self, n: int, row: dict[str, Any]) -> None:
+        text = (f"Strehl={row['mean_strehl']:.4f} rms={row['mean_residual_rms_nm']:.0f}nm "
+                f"dyn={row['dynamics_loss']:.3g} pol={row['policy_loss']:.3g} [{row['phase']}]")
+        if self.bar is not None:
+            self.bar.set_postfix_str(text, refresh=False)
+            self.bar.update(n)
+        elif self.mode == "lines" and (row["episode"] + 1) % self.every == 0:
+            print(f"po4ncpa train: episode {row['episode'] + 1} ({row['frames']} frames, {row['wall_time_s']:.0f} s): {text}",
+                  file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+# ------------------------------------------------------------------------------------------------
+# The training loop
+# ------------------------------------------------------------------------------------------------
+def run(cfg: DictConfig) -> Path:
+    """Train the agent of ``cfg`` (must be ``agent=po4ncpa``); returns the run directory."""
+    validate(cfg, TRAIN_CHECKS + AGENT_CHECKS)
+    if cfg.agent.name != "po4ncpa":
+        raise ConfigError(f"agent={cfg.agent.name} does not learn: po4ncpa train needs agent=po4ncpa "
+                          "(baselines are run by po4ncpa evaluate)")
+    tc = cfg.train
+    run_dir = output_dir(cfg)
+    resume: Optional[dict[str, Any]] = None
+    if tc.get("resume"):
+        resume = load_checkpoint(checkpoint_dir(run_dir) / LATEST)
+        saved = OmegaConf.create(resume["config_yaml"])
+        if OmegaConf.to_container(saved.agent) != OmegaConf.to_container(cfg.agent) or saved.seed != cfg.seed:
+            raise ConfigError(f"train.resume={run_dir}: that run used a different seed or agent config; resume with "
+                              "the same overrides")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    device = resolve_device(str(cfg.device))
+    if tc.torch_threads is not None:
+        torch.set_num_threads(int(tc.torch_threads))
+    seed = int(cfg.seed)
+    torch.manual_seed(seed)
+
+    t_start = time.perf_counter()
+    sim = Simulator(cfg, num_envs=int(tc.num_envs))
+    spec = AgentSpec.from_simulator(sim)
+    agent = make_agent(cfg.agent, spec, device=device, seed=seed)
+    config_yaml = to_yaml(cfg)
+    state: dict[str, Any] = {"episode": 0, "frames": 0, "best_score": -math.inf, "elapsed_s": 0.0, "log": [],
+                             "pending": [], "files": []}
+    if resume is not None:
+        try:
+            agent.load_state_dict(resume["agent"])
+        except (KeyError, ValueError, RuntimeError) as exc:
+            raise CheckpointError(f"{run_dir}: latest checkpoint does not fit this configuration ({str(exc).splitlines()[0]})") from None
+        t = resume["trainer"]
+        state = {"episode": int(t["episode"]), "frames": int(t["frames"]), "best_score": float(t["best_score"]),
+                 "elapsed_s": float(t["elapsed_s"]), "log": [dict(r) for r in t["log"]],
+                 "pending": _episodes_from_tensors(list(t["pending"])), "files": [str(f) for f in t["files"]]}
+        torch.set_rng_state(resume["rng"]["torch"])
+    else:
+        agent.set_action_scale(estimate_mode_std(sim.optics, cfg, int(cfg.agent.action_scale_screens), seed))
+    agent.explore = True
+    elapsed0 = state["elapsed_s"] - (time.perf_counter() - t_start)  # setup time counts in the budget
+
+    ckpt_dir = checkpoint_dir(run_dir)
+    episodes_dir = run_dir / "episodes"
+    attrs = run_metadata(cfg)
+    attrs["kind"] = "training"
+    title = f"PO4NCPA training: {cfg.coronagraph.type} {cfg.ncpa.mode}, {cfg.dm.n_modes} modes, seed {seed}"
+
+    def flush_episodes() -> None:
+        if not state["pending"] or int(tc.keep_episode_files) == 0:
+            state["pending"] = []
+            return
+        first, last = state["pending"][0]["episode"], state["pending"][-1]["episode"]
+        name = f"train_{first:06d}-{last:06d}.h5"
+        write_episodes(episodes_dir / name, state["pending"], attrs)
+        state["files"] = [f for f in state["files"] if f != name] + [name]
+        while len(state["files"]) > int(tc.keep_episode_files):
+            (episodes_dir / state["files"].pop(0)).unlink(missing_ok=True)
+        state["pending"] = []
+
+    def trainer_state(full: bool) -> dict[str, Any]:
+        out = {"episode": state["episode"], "frames": state["frames"], "best_score": state["best_score"],
+               "elapsed_s": elapsed(), "log": state["log"], "files": state["files"]}
+        out["pending"] = _episodes_to_tensors(state["pending"]) if full else []
+        return out
+
+    def elapsed() -> float:
+        return elapsed0 + time.perf_counter() - t_start
+
+    budget_s = None if tc.max_minutes is None else 60.0 * float(tc.max_minutes)
+    progress = Progress(str(tc.progress), int(tc.episodes), state["episode"], int(tc.progress_every))
+    n_env = int(tc.num_envs)
+    last_plot = state["episode"]
+    try:
+        while state["episode"] < int(tc.episodes) and (budget_s is None or elapsed() < budget_s):
+            ks = list(range(state["episode"], min(state["episode"] + n_env, int(tc.episodes))))
+            phase = "warmup" if agent.in_warmup else ("explore" if agent.exploration_std() > 0 else "policy")
+            t0 = time.perf_counter()
+            res = run_episodes(sim, agent, seed, ks)
+            t1 = time.perf_counter()
+            agent.add_episodes(res["images"], res["dm_coeffs"])
+            losses = agent.update(len(ks))
+            t2 = time.perf_counter()
+            for name, value in losses.items():
+                if not math.isfinite(value) and agent.counters[name.replace("_loss", "_steps")] > 0:
+                    raise UserError(f"training diverged: {name.replace('_', ' ')} is {value} at episode {ks[-1]}; "
+                                    f"the last good checkpoint is {ckpt_dir / LATEST}")
+            for i, k in enumerate(ks):
+                state["frames"] += int(res["strehl"].shape[1] - 1)
+                row = {"episode": k, "frames": state["frames"], "phase": phase,
+                       "mean_strehl": float(res["strehl"][i, 1:].mean()), "mean_reward": float(res["reward"][i, 1:].mean()),
+                       "mean_residual_rms_nm": float(res["residual_rms"][i, 1:].mean() * 1e9), **losses,
+                       "wall_time_s": 0.0, "episode_sim_s": res["timing"]["simulation_s"] / len(ks),
+                       "episode_agent_s": res["timing"]["agent_s"] / len(ks), "episode_train_s": (t2 - t1) / len(ks),
+                       "episode_io_s": 0.0}
+                state["log"].append(row)
+            state["pending"].extend(to_storage(res, "po4ncpa", seed))
+            state["episode"] = ks[-1] + 1
+            done = state["episode"] >= int(tc.episodes) or (budget_s is not None and elapsed() >= budget_s)
+
+            # Files: HDF5 chunk, best and latest checkpoints, log, curve.
+            t3 = time.perf_counter()
+            if len(state["pending"]) >= int(tc.episodes_per_file) or done:
+                flush_episodes()
+            post = [r["mean_strehl"] for r in state["log"] if r["phase"] != "warmup"]
+            if len(post) >= int(tc.best_window):
+                score = float(np.mean(post[-int(tc.best_window):]))
+                if score > state["best_score"]:
+                    state["best_score"] = score
+                    save_checkpoint(ckpt_dir / BEST, "best", config_yaml,
+                                    agent.state_dict(include_replay=False, include_optimizers=False),
+                                    trainer_state(full=False))
+            if state["episode"] % int(tc.checkpoint_every) < len(ks) or done:
+                save_checkpoint(ckpt_dir / LATEST, "latest", config_yaml, agent.state_dict(), trainer_state(full=True))
+            for row in state["log"][-len(ks):]:
+                row["episode_io_s"] = (time.perf_counter() - t3) / len(ks)
+                row["wall_time_s"] = elapsed()
+            write_log(run_dir / "train_log.csv", state["log"])
+            if state["episode"] - last_plot >= int(tc.plot_every) or done:
+                write_curve(run_dir / "training_curve.png", state["log"], title)
+                last_plot = state["episode"]
+            progress.update(len(ks), state["log"][-1])
+    finally:
+        progress.close()
+    if not state["log"]:
+        raise UserError("no episode ran: the budget was spent before the first episode (raise train.max_minutes)")
+    last = state["log"][-1]
+    best = ckpt_dir / BEST if (ckpt_dir / BEST).is_file() else None
+    print(f"po4ncpa train: {state['episode']} episodes ({state['frames']} frames) in {elapsed():.0f} s; "
+          f"last Strehl {last['mean_strehl']:.4f}; run written to {run_dir}"
+          + (f" (best checkpoint {best})" if best else ""), flush=True)
+    return run_dir
