@@ -137,6 +137,17 @@ def hydra_task(run: Callable) -> Callable:
     return task
 
 
+def _submitit_job_line(text: str) -> str:
+    """The one line of a failed submitit job: its own ``po4ncpa: error:`` line if it printed one."""
+    prefix = "po4ncpa: error: "
+    lines = [line.strip() for line in text.splitlines()]
+    own = [line[len(prefix):] for line in lines if line.startswith(prefix)]
+    job = next((line.split(" with path ")[0] for line in lines if line.startswith("Job ")), "a submitit job")
+    if own:
+        return f"{own[0]} ({job} of the sweep)"
+    return f"{job} of the sweep failed without a message; see its log under the sweep's .submitit/ folder"
+
+
 def _guard_hydra_os_errors() -> None:
     """Make OS errors in Hydra's own steps (creating the run directory, writing ``.hydra/`` and
     the log) one line too: Hydra would print a traceback. Wraps Hydra 1.3's ``run_and_report``."""
@@ -154,6 +165,10 @@ def _guard_hydra_os_errors() -> None:
                 return func()
             except OSError as exc:
                 fail(os_error_line(exc), EXIT_FAILURE)
+            except Exception as exc:
+                if type(exc).__name__ == "UncompletedJobError":  # a submitit job that exited
+                    fail(_submitit_job_line(str(exc)), EXIT_FAILURE)
+                raise
 
         return original(guarded)
 

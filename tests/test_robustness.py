@@ -329,6 +329,12 @@ CASES: list[Case] = [
     Case("run-ckpt-hollow", "po4ncpa checkpoint missing its networks", ["evaluate", "run={tmp}/run"],
          "po4ncpa: error: {tmp}/run/checkpoints/best.pt: ...", setup=run_with(lambda t: write_checkpoint(t, checkpoint_payload())),
          marks=[pytest.mark.xfail(reason="load_agent lets a KeyError through (being fixed)", strict=True)]),
+    Case("sweep-job-fails-joblib", "a job of a multirun (joblib) fails at run time",
+         ["evaluate", "-m", "run={tmp}/nowhere", "hydra/launcher=joblib", "hydra.sweep.dir={tmp}/sweep"],
+         "po4ncpa: error: run={tmp}/nowhere: no such directory"),
+    Case("sweep-job-fails-submitit", "a job of a multirun (submitit) fails at run time",
+         ["evaluate", "-m", "run={tmp}/nowhere", "hydra/launcher=submitit_local", "hydra.sweep.dir={tmp}/sweep"],
+         "po4ncpa: error: run={tmp}/nowhere: no such directory (Job ... (task: 0) of the sweep)", exit=1),
     # ---- episode files (HDF5), read by po4ncpa_cli.storage.read_episodes
     Case("h5-missing", "episode file that does not exist", ["read_episodes('bad.h5')  # no such file"],
          "StorageError: {tmp}/bad.h5: no such episode file", kind="api", call=read_bad_h5, exit="StorageError"),
@@ -405,11 +411,11 @@ def expected_pattern(case: Case, tmp: Path) -> re.Pattern:
     return re.compile("^" + ".*".join(re.escape(part) for part in text.split("...")) + "$")
 
 
-def run_cli(args: list[str], capsys) -> tuple[int, str, str]:
+def run_cli(args: list[str], capfd) -> tuple[int, str, str]:
     from po4ncpa_cli.cli import main
 
     argv = sys.argv[:]
-    capsys.readouterr()
+    capfd.readouterr()
     try:
         main(args)
         code = 0
@@ -417,7 +423,7 @@ def run_cli(args: list[str], capsys) -> tuple[int, str, str]:
         code = exc.code if isinstance(exc.code, int) else 1
     finally:
         sys.argv = argv
-    out = capsys.readouterr()
+    out = capfd.readouterr()
     return code, out.out, out.err
 
 
@@ -426,7 +432,7 @@ def _params():
 
 
 @pytest.mark.parametrize("case", _params())
-def test_bad_input(case: Case, tmp_path, monkeypatch, capsys):
+def test_bad_input(case: Case, tmp_path, monkeypatch, capfd):
     monkeypatch.chdir(tmp_path)
     if case.setup:
         case.setup(tmp_path)
@@ -444,7 +450,7 @@ def test_bad_input(case: Case, tmp_path, monkeypatch, capsys):
             assert type(exc).__name__ == case.exit
     else:
         args = [a.replace("{tmp}", str(tmp_path)) for a in case.args]
-        code, out, err = run_cli(args, capsys)
+        code, out, err = run_cli(args, capfd)
         assert code == case.exit, (code, err[-2000:])
         assert "Traceback" not in out + err
         lines = [line for line in err.splitlines() if line.strip()]
