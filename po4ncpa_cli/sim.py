@@ -112,69 +112,88 @@ class Simulator:
         ncpa = np.stack([s.opd for s in self.screens])
         return ncpa - self.optics.opd_from_coeffs(self.dm)
 
-    def observe(self) -> tuple[np.ndarray, np.ndarray, dict]:
+    def observe(self, envs: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray, dict]:
         """Take the images of the current frame: ``(obs (B, ny, nx), reward (B,), info)``.
 
         ``info`` holds arrays with a leading batch axis: ``ncpa_coeffs`` (projection of the
         current NCPA, metres), ``next_ncpa_coeffs`` (the next frame's; privileged, for oracle
         baselines only), ``dm_coeffs``, ``residual_rms`` (metres, whole residual, piston
         removed), ``strehl`` (exact), ``time`` (s), ``episode``, ``frame``.
+
+        ``envs``: indices of the sub-environments to observe (default all); the batch axis then
+        has ``len(envs)`` entries, and only their noise streams advance.
         """
+        envs = np.arange(self.num_envs) if envs is None else np.asarray(envs, dtype=np.int64).reshape(-1)
         if self.batched:
-            return self._observe_batched()
-        residual = self.residual_opd()
+            return self._observe_batched(envs)
+        screens = [self.screens[b] for b in envs]
+        ncpa = np.stack([s.opd for s in screens])
+        residual = ncpa - self.optics.opd_from_coeffs(self.dm[envs])
         images = self.engine.science_images(residual)
-        obs = np.stack([self.camera.expose(images[b], self.noise_rngs[b]) for b in range(self.num_envs)])
+        obs = np.stack([self.camera.expose(images[i], self.noise_rngs[b]) for i, b in enumerate(envs)])
         reward = -np.sum(((obs - self.reference_obs) * self.reward_scale) ** 2, axis=(-2, -1))
-        frames = np.array([s.frame for s in self.screens])
+        frames = np.array([s.frame for s in screens])
         info = {
-            "ncpa_coeffs": self.optics.project(np.stack([s.opd for s in self.screens])),
-            "next_ncpa_coeffs": self.optics.project(np.stack([s.next_opd for s in self.screens])),
-            "dm_coeffs": self.dm.copy(),
+            "ncpa_coeffs": self.optics.project(ncpa),
+            "next_ncpa_coeffs": self.optics.project(np.stack([s.next_opd for s in screens])),
+            "dm_coeffs": self.dm[envs].copy(),
             "residual_rms": self.optics.rms(residual),
             "strehl": self.optics.strehl(residual),
             "time": frames * self.frame_time_s,
-            "episode": self.episode.copy(),
+            "episode": self.episode[envs].copy(),
             "frame": frames,
         }
         return obs, reward.astype(np.float64), info
 
-    def _observe_batched(self) -> tuple[np.ndarray, np.ndarray, dict]:
+    def _observe_batched(self, envs: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
         """:meth:`observe` with the torch engine: the same quantities, computed batched."""
         eng = self.engine
-        ncpa = self.ncpa.opd                                   # (B, n_support) metres, a tensor
-        residual = ncpa - eng.opd_from_coeffs(self.dm)
+        every = len(envs) == self.num_envs and np.array_equal(envs, np.arange(self.num_envs))
+        sel = None if every else torch_index(envs, eng.device)
+        ncpa = self.ncpa.opd if every else self.ncpa.opd.index_select(0, sel)   # (b, n_support) metres
+        residual = ncpa - eng.opd_from_coeffs(self.dm[envs])
         images = _to_numpy(self.engine.science_images(residual))
-        obs = self.camera.expose_batch(images, self.noise_rngs)
+        obs = self.camera.expose_batch(images, [self.noise_rngs[b] for b in envs])
         reward = -np.sum(((obs - self.reference_obs) * self.reward_scale) ** 2, axis=(-2, -1))
         coeffs = eng.project(ncpa)
-        next_coeffs = eng.project(self.ncpa.next_opd) if self.ncpa.dynamic.any() else coeffs
-        frames = self.ncpa.frame.copy()
+        if self.ncpa.dynamic[envs].any():
+            nxt = self.ncpa.next_opd if every else self.ncpa.next_opd.index_select(0, sel)
+            next_coeffs = eng.project(nxt)
+        else:
+            next_coeffs = coeffs
+        frames = self.ncpa.frame[envs].copy()
         info = {
             "ncpa_coeffs": _to_numpy(coeffs),
             "next_ncpa_coeffs": _to_numpy(next_coeffs),
-            "dm_coeffs": self.dm.copy(),
+            "dm_coeffs": self.dm[envs].copy(),
             "residual_rms": _to_numpy(eng.rms(residual)),
             "strehl": _to_numpy(eng.strehl(residual)),
             "time": frames * self.frame_time_s,
-            "episode": self.episode.copy(),
+            "episode": self.episode[envs].copy(),
             "frame": frames,
         }
         return obs, reward.astype(np.float64), info
+
+
+def torch_index(idx: np.ndarray, device):
+    import torch
+
+    return torch.as_tensor(np.asarray(idx, dtype=np.int64), device=device)
 
 
 def planned_frames(cfg: DictConfig) -> int:
     """Frames a frozen-flow screen is drawn for at reset: the longest episode the config asks for.
 
     ``sim.episode_steps`` and, where the config has them (``po4ncpa evaluate``), ``eval.static.steps``
-    and ``eval.dynamic.steps``; plus one for the next frame the oracle reads.
+    and ``eval.dynamic.steps``; plus one for the next frame the oracle reads and one for the step
+    on which a vector environment autoresets (the finished episode's screen advances once more).
     """
     steps = [int(cfg.sim.episode_steps)]
     for key in ("eval.static.steps", "eval.dynamic.steps"):
         value = OmegaConf.select(cfg, key, default=None)
         if isinstance(value, int):
             steps.append(value)
-    return max(steps) + 1
+    return max(steps) + 2
 
 
 def _to_numpy(x) -> np.ndarray:

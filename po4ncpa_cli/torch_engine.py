@@ -455,12 +455,20 @@ class SpectralScreenBox:
         self.shape2 = tuple(int(s) for s in g2.shape)
         self.c2 = torch.as_tensor(np.asarray(c2).reshape(self.shape2), dtype=torch.complex128, device=device)
         self.mft = SeparableMft(hcipy.MatrixFourierTransform(grid, g2), device, torch.complex128)
+        self.g1, self.g2 = g1, g2
 
-    def draw(self, rngs) -> torch.Tensor:
+    def _phase(self, g, shift_m) -> torch.Tensor:
+        kx, ky = g.separated_coords
+        ph = np.exp(-1j * (np.asarray(ky)[:, None] * shift_m[1] + np.asarray(kx)[None, :] * shift_m[0]))
+        return torch.as_tensor(ph, dtype=torch.complex128, device=self.device)
+
+    def draw(self, rngs, shift_m=None) -> torch.Tensor:
         """One screen per ``numpy.random.Generator`` in ``rngs``: ``(len(rngs), My, Mx)`` OPD metres.
 
         Each generator is used exactly as HCIPy's ``SpectralNoiseFactoryMultiscale.make_random``
         uses it (high-band real, imaginary, then low-band real, imaginary normal deviates).
+        ``shift_m`` ``(x, y)`` metres: the same screens translated by it (exact, by Fourier phases,
+        as HCIPy's ``SpectralNoiseMultiscale.shift``), the reference for the frozen-flow tests.
         """
         z1, z2 = [], []
         for rng in rngs:
@@ -468,8 +476,12 @@ class SpectralScreenBox:
             z2.append(rng.standard_normal(self.n2) + 1j * rng.standard_normal(self.n2))
         z1 = torch.as_tensor(np.stack(z1).reshape((-1,) + self.shape), device=self.device)
         z2 = torch.as_tensor(np.stack(z2).reshape((-1,) + self.shape2), device=self.device)
-        hi = (torch.fft.ifft2(self.c1 * z1) * self.post).real
-        lo = self.mft.backward(self.c2 * z2).real
+        c1, c2 = self.c1, self.c2
+        if shift_m is not None:
+            c1 = c1 * self._phase(self.g1, shift_m)
+            c2 = c2 * self._phase(self.g2, shift_m)
+        hi = (torch.fft.ifft2(c1 * z1) * self.post).real
+        lo = self.mft.backward(c2 * z2).real
         # HCIPy's phase at a wavelength of 1 m is 2 pi OPD.
         return ((hi + lo) / (2 * np.pi)).to(self.rdtype)
 
