@@ -50,3 +50,36 @@ wheel-check: install
 
 clean:
 	rm -rf build dist *.egg-info .pytest_cache
+
+# ---- make paper-figures (issue 4) -------------------------------------------------------------
+# The paper's four experiments (SVC / VVC x static / dynamic NCPA): one Hydra multirun trains them
+# (experiment=paper_*, run directories $(PAPER_DIR)/paper_<cor>_<mode>), a second evaluates them
+# (each writes <run>/eval/<time>/ with summary.json and report.md), then `po4ncpa report` writes
+# $(PAPER_DIR)/index.md beside them, every figure next to the paper's.
+#   SCALE=default  the presets' small training budgets, eval=quick (measured time: README)
+#   SCALE=paper    train.episodes=$(PAPER_TRAIN_EPISODES) per experiment and eval=paper (days on a CPU)
+#   LAUNCHER=joblib  run each multirun's jobs in parallel (hydra/launcher=<LAUNCHER>)
+#   PAPER_TRAIN_ARGS="..." / PAPER_EVAL_ARGS="sim.engine=torch ..."  more overrides for each step
+SCALE ?= default
+LAUNCHER ?=
+PAPER_DIR ?= outputs/paper
+PAPER_TRAIN_ARGS ?=
+PAPER_EVAL_ARGS ?=
+PAPER_TRAIN_EPISODES ?= 2000
+PAPER_EXPERIMENTS := paper_svc_static,paper_vvc_static,paper_svc_dynamic,paper_vvc_dynamic
+PAPER_TRAIN_default :=
+PAPER_EVAL_default := eval=quick
+PAPER_TRAIN_paper := train.episodes=$(PAPER_TRAIN_EPISODES) train.max_minutes=null
+PAPER_EVAL_paper := eval=paper
+PAPER_LAUNCH = $(if $(LAUNCHER),hydra/launcher=$(LAUNCHER),)
+
+.PHONY: paper-figures
+paper-figures: install
+	@case "$(SCALE)" in default|paper) ;; *) echo "paper-figures: SCALE=$(SCALE): must be default or paper" >&2; exit 2;; esac
+	@start=$$(date +%s); \
+	$(VENV)/bin/po4ncpa train -m experiment=$(PAPER_EXPERIMENTS) $(PAPER_TRAIN_$(SCALE)) train.progress=lines \
+	  hydra.sweep.dir=$(PAPER_DIR) 'hydra.sweep.subdir=$${hydra.runtime.choices.experiment}' $(PAPER_LAUNCH) $(PAPER_TRAIN_ARGS) && \
+	$(VENV)/bin/po4ncpa evaluate -m experiment=$(PAPER_EXPERIMENTS) 'run=$(PAPER_DIR)/$${hydra:runtime.choices.experiment}' \
+	  $(PAPER_EVAL_$(SCALE)) $(PAPER_LAUNCH) $(PAPER_EVAL_ARGS) && \
+	$(VENV)/bin/po4ncpa report run=$(PAPER_DIR) && \
+	echo "paper-figures: $(PAPER_DIR)/index.md ($$(( $$(date +%s) - start )) s, SCALE=$(SCALE))"

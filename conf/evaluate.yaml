@@ -35,8 +35,12 @@ evaluate:
 
 # Everything an evaluation writes goes to <run>/eval/<time>/ (its merged config.yaml and
 # overrides.yaml included), so Hydra itself writes nothing: no run directory of its own, no
-# .hydra/, logs to stdout. A mistyped run= thus creates nothing.
+# .hydra/, logs to stdout. A mistyped run= thus creates nothing. A multirun (-m) leaves only
+# Hydra's multirun.yaml (the sweep) and one empty folder per job under sweep.dir.
 hydra:
   output_subdir: null
   run:
     dir: .
+  sweep:
+    dir: outputs/multirun/evaluate/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}

@@ -50,11 +50,6 @@ BASELINE_NAMES = ("open_loop", "fitting", "fitting_delay")
 EVAL_KEYS = ("run", "eval", "evaluate")
 
 
-def is_run_dir(path) -> bool:
-    """A train run directory: holds ``.hydra/config.yaml``."""
-    return bool(path) and (Path(str(path)) / ".hydra" / "config.yaml").is_file()
-
-
 def new_eval_dir(run_dir: Path) -> Path:
     """A fresh ``<run>/eval/<time>`` (``_1``, ``_2``, ... appended if that second is taken)."""
     base = Path(run_dir) / "eval" / datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
@@ -91,7 +86,11 @@ EXTRA_CHECKS = [
 
 
 def load_run_config(run_dir) -> DictConfig:
-    """The resolved config a train run saved, ``<run>/.hydra/config.yaml``; one-line errors."""
+    """The resolved config a train run saved; one-line :class:`UserError` otherwise.
+
+    ``<run>/.hydra/config.yaml`` (Hydra's record of the job), or, for a run written elsewhere
+    (``train.run_dir``), the config recorded in its checkpoint (``best.pt``, else ``latest.pt``).
+    """
     if run_dir is None or str(run_dir) in ("", "???", "None"):
         raise UserError("run= is required: the train run directory to evaluate, "
                         "e.g. po4ncpa evaluate run=outputs/train/svc_static/<time>")
@@ -99,12 +98,19 @@ def load_run_config(run_dir) -> DictConfig:
     if not path.is_dir():
         raise UserError(f"run={run_dir}: no such directory")
     cfg_path = path / ".hydra" / "config.yaml"
-    if not cfg_path.is_file():
-        raise UserError(f"run={run_dir}: not a train run directory (no .hydra/config.yaml)")
-    try:
-        cfg = OmegaConf.load(cfg_path)
-    except Exception as exc:  # YAML errors come in several types
-        raise UserError(f"{cfg_path}: unreadable config ({str(exc).splitlines()[0]})") from None
+    if cfg_path.is_file():
+        try:
+            cfg = OmegaConf.load(cfg_path)
+        except Exception as exc:  # YAML errors come in several types
+            raise UserError(f"{cfg_path}: unreadable config ({str(exc).splitlines()[0]})") from None
+    else:
+        found = [path / "checkpoints" / name for name in ("best.pt", "latest.pt") if (path / "checkpoints" / name).is_file()]
+        if not found:
+            raise UserError(f"run={run_dir}: not a train run directory (no .hydra/config.yaml)")
+        from .checkpoint import load_checkpoint
+
+        cfg_path = found[0]
+        cfg = OmegaConf.create(load_checkpoint(cfg_path)["config_yaml"])
     if not isinstance(cfg, DictConfig) or "coronagraph" not in cfg or "ncpa" not in cfg:
         raise UserError(f"{cfg_path}: not a po4ncpa train config (no coronagraph / ncpa sections)")
     return cfg

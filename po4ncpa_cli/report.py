@@ -91,7 +91,9 @@ def is_eval_dir(path: Path) -> bool:
 
 
 def is_run_dir(path: Path) -> bool:
-    return (Path(path) / ".hydra" / "config.yaml").is_file()
+    """A train run directory: Hydra's ``.hydra/config.yaml``, checkpoints or evaluations."""
+    path = Path(path)
+    return (path / ".hydra" / "config.yaml").is_file() or (path / "checkpoints").is_dir() or (path / "eval").is_dir()
 
 
 def latest_eval_dir(run_dir: Path) -> Optional[Path]:
@@ -465,8 +467,8 @@ def report_path(target: Path) -> list[Path]:
             raise UserError(f"run={target}: no evaluation yet (no eval/<time>/summary.json); "
                             f"run `po4ncpa evaluate run={target}` first")
         return [write_report(latest)]
-    runs = sorted(p for p in target.rglob(".hydra") if is_run_dir(p.parent) and "eval" not in p.parent.parts[len(target.parts):])
-    evals = [e for e in (latest_eval_dir(p.parent) for p in runs) if e is not None]
+    runs = sorted({p.parent.parent.parent for p in target.rglob("eval/*/summary.json")})
+    evals = [e for e in (latest_eval_dir(r) for r in runs) if e is not None]
     if not evals:
         raise UserError(f"run={target}: neither an evaluation, a train run, nor a directory of evaluated runs")
     reports = [write_report(e) for e in evals]

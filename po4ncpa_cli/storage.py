@@ -13,6 +13,11 @@ Layout (schema version :data:`SCHEMA_VERSION`), readable with plain h5py::
         strehl       (T,)         float64 exact Strehl of each frame
         reward       (T,)         float64 the environment's reward
         (optional extra (T, ...) datasets, e.g. residual_rms)
+        evaluation files (po4ncpa evaluate; root attrs also kind = "evaluation", controller,
+        protocol JSON) add: residual_rms (T,) metres, time (T,) s, and noise-free images
+        (ny, nx) float64 photons: mean_psf / mean_image_noiseless (non-coronagraphic PSF /
+        science image, means over the retained frames t >= protocol discard), final_psf /
+        final_image_noiseless (frame T - 1)
 
 Files are written atomically: to ``<name>.tmp-<pid>`` in the same directory, flushed, fsynced,
 then renamed, so a file is either complete or absent. A write failure (e.g. a full disk) leaves
