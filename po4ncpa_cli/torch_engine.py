@@ -256,6 +256,8 @@ class TorchEngine:
         self._det_scale = complex(inst.norm_factor) * math.sqrt(area)
         self._det = SeparableMft(ft, self.device, dtype)
 
+        self._last_phasor = None
+        self._ones_buf = None
         self.vortices = [self._vortex(c, dtype) for c in self.charges] if method == "transforms" else []
         self.rank = None
         if self.charges and method != "transforms":
@@ -288,9 +290,23 @@ class TorchEngine:
         return out.index_copy_(1, self.support_t, opd_support)
 
     def unit_phasor(self, opd_s: torch.Tensor) -> torch.Tensor:
-        """``exp(2 pi i OPD / lambda)`` of support OPDs ``(B, n_support)`` -> complex ``(B, n_support)``."""
+        """``exp(2 pi i OPD / lambda)`` of support OPDs ``(B, n_support)`` -> complex ``(B, n_support)``.
+
+        The last result is kept: the simulator asks for the image, the Strehl and (in the
+        evaluation) the PSF of the same residual tensor, which then costs one phasor, not three.
+        """
+        last = self._last_phasor
+        if last is not None and last[0] is opd_s and last[1] == opd_s._version:
+            return last[2]
         phase = opd_s * self.phase_per_m
-        return torch.complex(torch.cos(phase), torch.sin(phase)).to(self.dtype)
+        u = torch.polar(self._ones(phase.shape), phase).to(self.dtype)
+        self._last_phasor = (opd_s, opd_s._version, u)
+        return u
+
+    def _ones(self, shape) -> torch.Tensor:
+        if self._ones_buf is None or self._ones_buf.numel() < math.prod(shape):
+            self._ones_buf = torch.ones(math.prod(shape), dtype=self.rdtype, device=self.device)
+        return self._ones_buf[:math.prod(shape)].view(shape)
 
     def pupil_field(self, opd) -> torch.Tensor:
         """Pupil field ``(B, N, N)`` complex, sqrt(photons) per pixel (as ``optics.pupil_field``)."""
@@ -362,7 +378,7 @@ class TorchEngine:
         rights = []
         for c in self.charges:
             vortex = self._vortex(c, c128)
-            Z = torch.cat([vortex.adjoint(lyot_fields[k:k + 64]) for k in range(0, r, 64)])  # (r, N, N) = W^H
+            Z = torch.cat([vortex.adjoint(lyot_fields[k:k + 16]) for k in range(0, r, 16)])  # (r, N, N) = W^H
             rights.append(Z.reshape(r, -1).index_select(1, self.support_t).conj().T * amp[:, None])  # (n_sup, r)
         right = torch.cat(rights, dim=1).to(self.dtype).contiguous()                       # (n_sup, n_c r)
         left = U.T.to(self.dtype).contiguous()                                              # (r, n_det)
@@ -420,7 +436,8 @@ class SpectralScreenBox:
     ``|k| >= pi / (oversampling dx)`` on the FFT grid of the box (period = the box), lower ones on
     a finer grid of period ``max(oversampling N, M) dx`` per axis (``N`` pupil pixels), evaluated
     by an MFT. For the ``N x N`` pupil grid itself it is exactly HCIPy's generator and, fed the same
-    ``numpy.random.Generator``, gives the same screen (tested). Screens come out as OPD in metres,
+    ``numpy.random.Generator``, gives the same screen (tested; computed in the complex dtype that
+    matches ``rdtype``: to ~1e-6 of the screen peak in complex64, ~1e-15 in complex128). Screens come out as OPD in metres,
     HCIPy's ``shaped`` order ``(My, Mx)``, before piston removal.
     """
 
@@ -429,6 +446,7 @@ class SpectralScreenBox:
         self.dims = tuple(int(d) for d in grid.dims)          # (Mx, My)
         self.shape = self.dims[::-1]                           # (My, Mx)
         self.device, self.rdtype = device, rdtype
+        self.cdtype = torch.complex64 if rdtype == torch.float32 else torch.complex128
         psd = hcipy.power_spectral_density_von_karman(hcipy.fried_parameter_from_Cn_squared(cn_squared, 1), L0)
         delta = np.asarray(grid.delta, dtype=float)
         boundary = np.pi / (oversampling * delta[0])
@@ -440,9 +458,9 @@ class SpectralScreenBox:
         # HCIPy's backward FFT: ifftn(field / shift_input) / shift_output.
         c1 = c1 / fft.shift_input
         self.n1 = g1.size
-        self.c1 = torch.as_tensor(np.asarray(c1).reshape(self.shape), dtype=torch.complex128, device=device)
+        self.c1 = torch.as_tensor(np.asarray(c1).reshape(self.shape), dtype=self.cdtype, device=device)
         post = 1.0 if fft.shift_output is None else 1.0 / np.asarray(fft.shift_output).reshape(self.shape)
-        self.post = torch.as_tensor(np.broadcast_to(post, self.shape).copy(), dtype=torch.complex128, device=device)
+        self.post = torch.as_tensor(np.broadcast_to(post, self.shape).copy(), dtype=self.cdtype, device=device)
         # Low band: a finer grid covering |k| < boundary.
         period = np.maximum(oversampling * n_pupil, np.asarray(self.dims)) * delta
         d2 = 2 * np.pi / period
@@ -453,14 +471,14 @@ class SpectralScreenBox:
         c2[g2.as_('polar').r >= boundary] = 0
         self.n2 = g2.size
         self.shape2 = tuple(int(s) for s in g2.shape)
-        self.c2 = torch.as_tensor(np.asarray(c2).reshape(self.shape2), dtype=torch.complex128, device=device)
-        self.mft = SeparableMft(hcipy.MatrixFourierTransform(grid, g2), device, torch.complex128)
+        self.c2 = torch.as_tensor(np.asarray(c2).reshape(self.shape2), dtype=self.cdtype, device=device)
+        self.mft = SeparableMft(hcipy.MatrixFourierTransform(grid, g2), device, self.cdtype)
         self.g1, self.g2 = g1, g2
 
     def _phase(self, g, shift_m) -> torch.Tensor:
         kx, ky = g.separated_coords
         ph = np.exp(-1j * (np.asarray(ky)[:, None] * shift_m[1] + np.asarray(kx)[None, :] * shift_m[0]))
-        return torch.as_tensor(ph, dtype=torch.complex128, device=self.device)
+        return torch.as_tensor(ph, dtype=self.cdtype, device=self.device)
 
     def draw(self, rngs, shift_m=None) -> torch.Tensor:
         """One screen per ``numpy.random.Generator`` in ``rngs``: ``(len(rngs), My, Mx)`` OPD metres.
@@ -474,8 +492,8 @@ class SpectralScreenBox:
         for rng in rngs:
             z1.append(rng.standard_normal(self.n1) + 1j * rng.standard_normal(self.n1))
             z2.append(rng.standard_normal(self.n2) + 1j * rng.standard_normal(self.n2))
-        z1 = torch.as_tensor(np.stack(z1).reshape((-1,) + self.shape), device=self.device)
-        z2 = torch.as_tensor(np.stack(z2).reshape((-1,) + self.shape2), device=self.device)
+        z1 = torch.as_tensor(np.stack(z1).reshape((-1,) + self.shape), dtype=self.cdtype, device=self.device)
+        z2 = torch.as_tensor(np.stack(z2).reshape((-1,) + self.shape2), dtype=self.cdtype, device=self.device)
         c1, c2 = self.c1, self.c2
         if shift_m is not None:
             c1 = c1 * self._phase(self.g1, shift_m)
@@ -577,9 +595,13 @@ class TorchNcpa:
         self._opd.copy_(self._next)
         idx = np.flatnonzero(self.dynamic)
         if idx.size:
-            self._next[idx] = self._sample(idx, self.frame[idx] + 1)
+            self._next[self._ix(idx)] = self._sample(idx, self.frame[idx] + 1)
 
     # ---- internals -----------------------------------------------------------------------
+    def _ix(self, idx) -> torch.Tensor:
+        """Sub-environment indices as a tensor on the device (for indexing device tensors)."""
+        return torch.as_tensor(np.asarray(idx, dtype=np.int64).reshape(-1), device=self.device)
+
     def _remove_piston(self, opd: torch.Tensor) -> torch.Tensor:
         return opd - (opd @ self.weights_t)[:, None]
 
@@ -615,8 +637,8 @@ class TorchNcpa:
             scale = float(self.cfg.target_rms_nm) * 1e-9 / self._rms(opd).double().cpu().numpy()
         self.scale[idx] = scale
         s = torch.as_tensor(scale, dtype=self.rdtype, device=self.device)[:, None]
-        self._opd[idx] = opd * s
-        self._next[idx] = nxt * s
+        self._opd[self._ix(idx)] = opd * s
+        self._next[self._ix(idx)] = nxt * s
 
     def _new_strips(self, idx, rngs, t0) -> None:
         if self._strip_box is None:
@@ -625,7 +647,7 @@ class TorchNcpa:
             grid = hcipy.make_uniform_grid([mx, my], [mx * delta[0], my * delta[1]])
             self._strip_box = SpectralScreenBox(grid, self._cn2, self._L0, self._os, self.N, self.device, self.rdtype)
             self._strips = torch.zeros((self.B,) + self._strip_box.shape, dtype=self.rdtype, device=self.device)
-        self._strips[idx] = self._strip_box.draw(rngs)
+        self._strips[self._ix(idx)] = self._strip_box.draw(rngs)
         self._strip_t0[idx] = t0
         for b, r in zip(idx, rngs):
             self._strip_rng[b] = r
@@ -647,7 +669,7 @@ class TorchNcpa:
         out = torch.empty((len(idx), self._opd.shape[1]), dtype=self.rdtype, device=self.device)
         for t in np.unique(rel):
             sel = np.flatnonzero(rel == t)
-            out[sel] = self._window(idx[sel], int(t)).reshape(len(sel), -1).index_select(1, self.engine.support_t)
+            out[self._ix(sel)] = self._window(idx[sel], int(t)).reshape(len(sel), -1).index_select(1, self.engine.support_t)
         out = self._remove_piston(out)
         if scaled:
             out = out * torch.as_tensor(self.scale[idx], dtype=self.rdtype, device=self.device)[:, None]
@@ -655,7 +677,7 @@ class TorchNcpa:
 
     def _window(self, idx, t: int) -> torch.Tensor:
         """Strip values at the pupil pixels shifted by ``-t shift_px``: ``(len(idx), N, N)``."""
-        s = self._strips[torch.as_tensor(idx, device=self.device)]              # (b, My, Mx)
+        s = self._strips[self._ix(idx)]                                          # (b, My, Mx)
         N = self.N
         pos = self._lead - self.shift_px * t                                     # strip index of pupil pixel 0 (x, y)
         for axis, p in ((2, pos[0]), (1, pos[1])):

@@ -214,8 +214,9 @@ def test_static_screens_are_hcipys_for_the_same_seed():
     for b in range(3):
         ref.reset(episode_seed(7, b, STREAM_NCPA))
         sup = engine.support
-        # float32 storage: ~1e-7 relative.
-        np.testing.assert_allclose(got[b, sup], ref.opd[sup], rtol=0, atol=1e-6 * np.abs(ref.opd).max())
+        # complex64 FFT / MFT of the raw screen, whose piston and low orders are several times
+        # the piston-removed amplitude: ~1e-6 of the screen's peak measured (complex128: 2e-15).
+        np.testing.assert_allclose(got[b, sup], ref.opd[sup], rtol=0, atol=1e-5 * np.abs(ref.opd).max())
 
 
 def test_target_rms_rescales_each_screen():
@@ -255,8 +256,9 @@ def test_frozen_flow_is_the_exactly_shifted_screen(direction_deg):
         ref = exact - exact.mean(dim=(1, 2), keepdim=True)
         rel = (err.pow(2).mean() / ref.pow(2).mean()).sqrt().item()
         # Cubic convolution smooths only pixel-scale structure: measured 0.4-1.2 % RMS at 48 px
-        # (0.3-0.5 % at 128 px along x) and a variance loss below 5e-4; exact at integer shifts.
-        assert rel <= (1e-12 if t == 0 else 2e-2)
+        # (0.3-0.5 % at 128 px along x) and a variance loss below 5e-4; at t = 0 (no shift) only
+        # complex64 rounding of the two syntheses differs (~5e-7 measured).
+        assert rel <= (1e-5 if t == 0 else 2e-2)
 
 
 def test_frozen_flow_integer_shift_moves_the_screen_by_whole_pixels():
