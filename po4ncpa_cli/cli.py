@@ -221,4 +221,8 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    main()
+    # `python -m po4ncpa_cli.cli`: run the imported module's main, whose UserError (and the other
+    # classes) are the ones the subcommands raise; this file run as __main__ has copies of its own.
+    from po4ncpa_cli.cli import main as _main
+
+    _main()
