@@ -14,6 +14,12 @@ Prints, in one run, at ``telescope.pupil_pixels`` = 128 (default):
    real ``Po4ncpaAgent`` (its configured networks, untrained weights: the cost of a forward
    pass does not depend on the weights).
 
+Threads: both engines get ``--threads`` threads (torch's and the BLAS / OpenMP / numexpr pools of
+NumPy, SciPy and HCIPy). The default is 1: on this shared 2-core machine two threads per process
+make both engines slower (measured: HCIPy's VVC 4 frames/s with two threads against 19 with
+one, torch's 132 against 153, under a load average of ~7), and one thread gives the fairer,
+more repeatable ratio. ``--threads 2`` measures the other case.
+
 ``--quick`` runs shorter versions (fewer frames; the protocol on 1/10 of its episodes and
 a 1000-step dynamic episode, extrapolated and labelled so). The machine's load average is printed: other processes on
 a shared machine slow both engines, so compare figures of one run only.
@@ -180,8 +186,8 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=64, help="torch sub-environments (default 64)")
     p.add_argument("--pixels", type=int, default=128, help="telescope.pupil_pixels (default 128)")
     p.add_argument("--device", default="cpu", help="torch device: cpu | cuda | auto (default cpu)")
-    p.add_argument("--threads", type=int, default=os.cpu_count() or 1,
-                   help="CPU threads of torch and of NumPy/SciPy/HCIPy's BLAS in every measurement (default: all cores)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="CPU threads of torch and of NumPy/SciPy/HCIPy's BLAS in every measurement (default 1)")
     p.add_argument("--no-protocol", action="store_true", help="skip the evaluation-protocol timings")
     p.add_argument("--json", default=None, help="also write all figures to this JSON file")
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
