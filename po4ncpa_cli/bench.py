@@ -40,6 +40,9 @@ from typing import Any
 import numpy as np
 
 BASE = ("seed=0",)
+# The bench's subprocesses share the torch operators through a temporary disk cache (one build
+# per optical system instead of one per subprocess); set in main().
+_CACHE_DIR = ""
 
 
 def _peak_memory() -> dict[str, float]:
@@ -150,7 +153,47 @@ def worker_protocol(job: dict[str, Any]) -> dict[str, Any]:
             "sub_envs": sim.num_envs, **_peak_memory()}
 
 
-WORKERS = {"env": worker_env, "protocol": worker_protocol}
+def worker_method(job: dict[str, Any]) -> dict[str, Any]:
+    """Engine only: ms per frame of ``science_images`` for one method on a batch of screens."""
+    _setup(job)
+    import torch
+
+    from .config import compose
+    from .ncpa import STREAM_NCPA, episode_seed
+    from .optics import OpticalSystem
+    from .torch_engine import TorchEngine
+
+    cfg = compose("system", list(BASE) + [f"coronagraph={job['coronagraph']}", f"telescope.pupil_pixels={job['pixels']}"])
+    optics = OpticalSystem.from_config(cfg)
+    B = int(job["batch"])
+    t0 = time.perf_counter()
+    if job["method"] == "hcipy":
+        eng = TorchEngine(optics, method="transforms")
+    else:
+        eng = TorchEngine(optics, device=job["device"], method=job["method"])
+    build_s = time.perf_counter() - t0
+    ncpa = eng.make_ncpa(cfg.ncpa, B, 0.1, 2)
+    for b in range(B):
+        ncpa.reset(b, episode_seed(0, b, STREAM_NCPA))
+    opd = ncpa.opd
+    if job["method"] == "hcipy":
+        full = eng.full_opd(opd).double().numpy()[:8]
+        optics.engine.science_images(full[:1])
+        t = time.perf_counter()
+        optics.engine.science_images(full)
+        return {"ms_per_frame": (time.perf_counter() - t) / len(full) * 1e3, "build_s": 0.0, **_peak_memory()}
+    with torch.no_grad():
+        eng.science_images(opd)
+        n = 5
+        t = time.perf_counter()
+        for _ in range(n):
+            eng._last_phasor = None
+            eng.science_images(opd)
+        dt = (time.perf_counter() - t) / n
+    return {"ms_per_frame": dt / B * 1e3, "build_s": build_s, "rank": eng.rank, **_peak_memory()}
+
+
+WORKERS = {"env": worker_env, "protocol": worker_protocol, "method": worker_method}
 
 
 def _run(job: dict[str, Any], timeout_s: float) -> dict[str, Any]:
@@ -158,7 +201,8 @@ def _run(job: dict[str, Any], timeout_s: float) -> dict[str, Any]:
     # Both engines get the same number of threads: torch's, and the BLAS / OpenMP / numexpr pools
     # that NumPy, SciPy and HCIPy use.
     n = str(job["threads"])
-    env = dict(os.environ, OMP_NUM_THREADS=n, OPENBLAS_NUM_THREADS=n, MKL_NUM_THREADS=n, NUMEXPR_NUM_THREADS=n)
+    env = dict(os.environ, OMP_NUM_THREADS=n, OPENBLAS_NUM_THREADS=n, MKL_NUM_THREADS=n, NUMEXPR_NUM_THREADS=n,
+               PO4NCPA_OPERATOR_CACHE=_CACHE_DIR)
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=env)
     except subprocess.TimeoutExpired:
@@ -189,6 +233,8 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=1,
                    help="CPU threads of torch and of NumPy/SciPy/HCIPy's BLAS in every measurement (default 1)")
     p.add_argument("--no-protocol", action="store_true", help="skip the evaluation-protocol timings")
+    p.add_argument("--methods", action="store_true",
+                   help="also time the torch engine's three methods (lowrank, dense, transforms) and HCIPy, engine only")
     p.add_argument("--json", default=None, help="also write all figures to this JSON file")
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -200,6 +246,11 @@ def main(argv=None) -> int:
     import hcipy
     import torch
 
+    import tempfile
+
+    global _CACHE_DIR
+    cache = tempfile.TemporaryDirectory(prefix="po4ncpa-bench-")
+    _CACHE_DIR = cache.name
     t_bench = time.perf_counter()
     common = {"pixels": args.pixels, "device": args.device, "threads": args.threads}
     print(f"po4ncpa bench: N = {args.pixels} pupil pixels, torch batch {args.batch}, device {args.device}, "
@@ -213,7 +264,7 @@ def main(argv=None) -> int:
           f" torch: NcpaVectorEnv, {args.batch} sub-environments)")
     print(f"  {'coronagraph':<11} {'NCPA':<8} {'HCIPy fps':>10} {'HCIPy steps/s':>14} {'torch fps':>10} {'ratio':>7}"
           f"   peak memory (HCIPy | torch)")
-    ep_h, ep_t = (1, 1) if args.quick else (3, 3)
+    ep_h, ep_t = (1, 1) if args.quick else (2, 2)
     results["env"] = []
     for cor in ("svc", "vvc"):
         for mode in ("static", "dynamic"):
@@ -264,10 +315,22 @@ def main(argv=None) -> int:
             results["protocol"]["agent"] = r.get("agent")
         print(f"  Agent: {results['protocol'].get('agent', 'po4ncpa_cli.agents.po4ncpa.Po4ncpaAgent')} (real networks,"
               f" untrained weights). Bar (issue 5): static protocol < 300 s on this CPU.")
+    if args.methods:
+        print(f"\n3. Engine only (science_images), ms per frame, batch {args.batch} (HCIPy: one at a time)")
+        results["methods"] = {}
+        for cor in ("svc", "vvc"):
+            cells = []
+            for method in ("hcipy", "transforms", "dense", "lowrank"):
+                r = _run({"kind": "method", "coronagraph": cor, "method": method, "batch": args.batch, **common}, 1800)
+                results["methods"][f"{cor}_{method}"] = r
+                cells.append(f"{method} " + (f"{r['ms_per_frame']:.3f} (build {r['build_s']:.0f} s, {_mem(r)})"
+                                             if "error" not in r else f"failed: {r['error']}"))
+            print(f"  {cor.upper()}: " + "; ".join(cells), flush=True)
     print(f"\nbench finished in {time.perf_counter() - t_bench:.0f} s; load average now {os.getloadavg()[0]:.1f}")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(results, fh, indent=2, default=str)
+    cache.cleanup()
     return 0
 
 

@@ -39,7 +39,9 @@ Units: OPD in metres, phase in radians, images in photons per pixel per frame.
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
 from contextlib import contextmanager
 from typing import Optional
 
@@ -49,6 +51,8 @@ import torch
 
 #: Complex dtype of the per-frame arithmetic (operator construction is done in complex128).
 DEFAULT_DTYPE = torch.complex64
+#: Screens are synthesised in chunks of about this many spectral samples (bounds memory).
+_DRAW_ELEMENTS = 1 << 22
 #: Default relative singular-value cut-off of the low-rank operator (see ``TorchEngine``).
 DEFAULT_RANK_RTOL = 1e-7
 
@@ -169,6 +173,7 @@ class MultiScaleVortex:
 #: N = 128, tens of MB): engines of the same system share them.
 _OPERATORS: dict = {}
 _OPERATOR_CACHE_SIZE = 4
+_CACHE_FORMAT = 1
 
 
 def _fingerprint(cfg) -> str:
@@ -265,7 +270,7 @@ class TorchEngine:
             if key not in _OPERATORS:
                 while len(_OPERATORS) >= _OPERATOR_CACHE_SIZE:
                     _OPERATORS.pop(next(iter(_OPERATORS)))
-                _OPERATORS[key] = self._build_operators()
+                _OPERATORS[key] = self._load_or_build(key)
             self.rank, self.singular_values, self._right, self._left = _OPERATORS[key]
 
     def _vortex(self, charge: int, dtype) -> MultiScaleVortex:
@@ -347,6 +352,29 @@ class TorchEngine:
         return f.real ** 2 + f.imag ** 2
 
     # ---- operators -----------------------------------------------------------------------
+    def _load_or_build(self, key):
+        """Build the operators, or read them from ``$PO4NCPA_OPERATOR_CACHE`` if that is set.
+
+        The disk cache is opt-in (``make bench`` points it at a temporary directory so that its
+        subprocesses build each system once); files are keyed by a hash of the optics config, the
+        method, dtype, rank cut-off and the HCIPy and torch versions.
+        """
+        folder = os.environ.get("PO4NCPA_OPERATOR_CACHE")
+        if not folder:
+            return self._build_operators()
+        digest = hashlib.sha256(repr(key[:1] + key[2:] + (hcipy.__version__, torch.__version__, _CACHE_FORMAT))
+                                .encode()).hexdigest()[:24]
+        path = os.path.join(folder, f"operator-{digest}.pt")
+        if os.path.exists(path):
+            r, sv, right, left = torch.load(path, map_location=self.device, weights_only=False)
+            return r, sv, right, left
+        out = self._build_operators()
+        os.makedirs(folder, exist_ok=True)
+        tmp = f"{path}.{os.getpid()}.tmp"
+        torch.save((out[0], out[1], out[2].cpu(), out[3].cpu()), tmp)
+        os.replace(tmp, path)
+        return out
+
     def _build_operators(self):
         """Assemble the per-charge pupil-to-detector operators (in complex128).
 
@@ -472,7 +500,10 @@ class SpectralScreenBox:
         self.n2 = g2.size
         self.shape2 = tuple(int(s) for s in g2.shape)
         self.c2 = torch.as_tensor(np.asarray(c2).reshape(self.shape2), dtype=self.cdtype, device=device)
-        self.mft = SeparableMft(hcipy.MatrixFourierTransform(grid, g2), device, self.cdtype)
+        # HCIPy's MFT backward from the fine grid to the box, w_out M1^H G M2^H (only this is kept).
+        mft = SeparableMft(hcipy.MatrixFourierTransform(grid, g2), device, self.cdtype)
+        self.lo_left, self.lo_right = mft.M1h * mft.w_out, mft.M2h
+        del mft
         self.g1, self.g2 = g1, g2
 
     def _phase(self, g, shift_m) -> torch.Tensor:
@@ -488,20 +519,24 @@ class SpectralScreenBox:
         ``shift_m`` ``(x, y)`` metres: the same screens translated by it (exact, by Fourier phases,
         as HCIPy's ``SpectralNoiseMultiscale.shift``), the reference for the frozen-flow tests.
         """
-        z1, z2 = [], []
-        for rng in rngs:
-            z1.append(rng.standard_normal(self.n1) + 1j * rng.standard_normal(self.n1))
-            z2.append(rng.standard_normal(self.n2) + 1j * rng.standard_normal(self.n2))
-        z1 = torch.as_tensor(np.stack(z1).reshape((-1,) + self.shape), dtype=self.cdtype, device=self.device)
-        z2 = torch.as_tensor(np.stack(z2).reshape((-1,) + self.shape2), dtype=self.cdtype, device=self.device)
         c1, c2 = self.c1, self.c2
         if shift_m is not None:
             c1 = c1 * self._phase(self.g1, shift_m)
             c2 = c2 * self._phase(self.g2, shift_m)
-        hi = (torch.fft.ifft2(c1 * z1) * self.post).real
-        lo = self.mft.backward(c2 * z2).real
-        # HCIPy's phase at a wavelength of 1 m is 2 pi OPD.
-        return ((hi + lo) / (2 * np.pi)).to(self.rdtype)
+        out = torch.empty((len(rngs),) + self.shape, dtype=self.rdtype, device=self.device)
+        chunk = max(1, _DRAW_ELEMENTS // (self.n1 + self.n2))   # bounds the temporaries of long strips
+        for k0 in range(0, len(rngs), chunk):
+            z1, z2 = [], []
+            for rng in rngs[k0:k0 + chunk]:
+                z1.append(rng.standard_normal(self.n1) + 1j * rng.standard_normal(self.n1))
+                z2.append(rng.standard_normal(self.n2) + 1j * rng.standard_normal(self.n2))
+            z1 = torch.as_tensor(np.stack(z1).reshape((-1,) + self.shape), dtype=self.cdtype, device=self.device)
+            z2 = torch.as_tensor(np.stack(z2).reshape((-1,) + self.shape2), dtype=self.cdtype, device=self.device)
+            hi = (torch.fft.ifft2(c1 * z1) * self.post).real
+            lo = _sep(c2 * z2, self.lo_left, self.lo_right).real
+            # HCIPy's phase at a wavelength of 1 m is 2 pi OPD.
+            out[k0:k0 + len(z1)] = (hi + lo) / (2 * np.pi)
+        return out
 
 
 class TorchNcpa:
@@ -677,15 +712,23 @@ class TorchNcpa:
 
     def _window(self, idx, t: int) -> torch.Tensor:
         """Strip values at the pupil pixels shifted by ``-t shift_px``: ``(len(idx), N, N)``."""
-        s = self._strips[self._ix(idx)]                                          # (b, My, Mx)
         N = self.N
         pos = self._lead - self.shift_px * t                                     # strip index of pupil pixel 0 (x, y)
+        taps = []
+        s = self._strips
         for axis, p in ((2, pos[0]), (1, pos[1])):
             i0 = int(math.floor(p + 1e-9))
             f = float(p - i0)
             if f < 1e-9:
                 s = s.narrow(axis, i0, N)
+                taps.append(None)
             else:
-                w = _keys_weights(f)
-                s = sum(wk * s.narrow(axis, i0 - 1 + k, N) for k, wk in enumerate(w))
+                s = s.narrow(axis, i0 - 1, N + 3)       # a view: only the window is copied below
+                taps.append(_keys_weights(f))
+        idx = np.asarray(idx, dtype=np.int64).reshape(-1)
+        if not (len(idx) == self.B and np.array_equal(idx, np.arange(self.B))):
+            s = s.index_select(0, self._ix(idx))                                 # (b, <= N + 3, <= N + 3)
+        for axis, w in zip((2, 1), taps):
+            if w is not None:
+                s = sum(wk * s.narrow(axis, k, N) for k, wk in enumerate(w))
         return s
