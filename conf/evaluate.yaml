@@ -22,10 +22,13 @@ evaluate:
   # Controllers, in this order: `agent` is the run's trained agent (agent.name of the run);
   # the others are the baselines of conf/agent/.
   controllers: [agent, open_loop, fitting, fitting_delay]
-  # Which checkpoint of the run loads the agent: best | latest, or a path.
+  # Which checkpoint of the run loads the agent: best | latest, or a path. `best` falls back to
+  # latest.pt (with a note) when the run was too short to have a best window.
   checkpoint: best
-  # Propagation engine for the evaluation: null keeps the run's sim.engine; hcipy | torch.
-  engine: null
+  # Propagation engine for the evaluation: torch (batched, the default: 4x faster than HCIPy on a
+  # VVC static evaluation, over 10x on a dynamic one, 2 CPU cores; Strehl within 2e-4 percentage
+  # point of it) | hcipy (the reference) | null (the run's sim.engine). sim.engine=... wins.
+  engine: torch
   # Episodes simulated at once per controller (sub-environments = controllers x batch_episodes).
   batch_episodes: 25
   # Write report.md and its figures into the eval directory at the end.

@@ -147,8 +147,9 @@ def evaluation_config(run_cfg: DictConfig, composed: DictConfig, overrides: Sequ
         cfg[key] = OmegaConf.to_container(composed[key], resolve=True)
     run = OmegaConf.select(composed, "run", throw_on_missing=False)
     cfg.run = None if run is None else str(run)
-    if cfg.evaluate.get("engine") is not None:
-        cfg.sim.engine = cfg.evaluate.engine
+    user_keys = {ov.key_or_group for ov in parsed}
+    if cfg.evaluate.get("engine") is not None and not ({"sim.engine", "sim"} & user_keys):
+        cfg.sim.engine = cfg.evaluate.engine  # an explicit sim.engine= wins
     validate(cfg, EXTRA_CHECKS)
     return cfg
 
@@ -191,8 +192,8 @@ def checkpoint_path(run_dir: Path, which: str) -> Path:
 def load_trained_agent(run_dir: Path, cfg: DictConfig, spec, device, which: str):
     """``(agent, checkpoint path or None)``: the run's trained agent (``agent.name`` of the run).
 
-    PO4NCPA comes from ``evaluate.checkpoint`` (``best`` by default) in evaluation mode (no
-    exploration). A baseline trained "agent" (``agent=open_loop`` and the like) has no
+    PO4NCPA comes from ``evaluate.checkpoint`` (``best`` by default; ``latest`` with a note when
+    the run has no best checkpoint yet) in evaluation mode (no exploration). A baseline trained "agent" (``agent=open_loop`` and the like) has no
     checkpoint and is built from its config. :class:`UserError` when the checkpoint is missing.
     """
     from .agents import BASELINES, make_agent
@@ -202,6 +203,12 @@ def load_trained_agent(run_dir: Path, cfg: DictConfig, spec, device, which: str)
     from .checkpoint import load_agent
 
     path = checkpoint_path(run_dir, which)
+    latest = checkpoint_path(run_dir, "latest")
+    if not path.is_file() and which == "best" and latest.is_file():
+        # A run too short to have a best window (train.best_window post-warm-up episodes).
+        print(f"po4ncpa evaluate: {path} does not exist (run too short for a best window); using {latest}",
+              file=sys.stderr)
+        path = latest
     if not path.is_file():
         hint = " (evaluate.checkpoint=latest picks latest.pt)" if which == "best" else ""
         raise UserError(f"run={run_dir}: no checkpoint {path}{hint}")

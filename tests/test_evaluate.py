@@ -22,9 +22,10 @@ from po4ncpa_cli.storage import read_episodes
 
 #: A tiny system: 48-pixel pupil, 6 modes; fast enough for the default test run.
 TINY = ("telescope=tiny", "dm.n_modes=6")
-#: A short protocol: 3 static episodes of 8 frames (2 left out), 2 dynamic episodes of 12 (3 left out).
+#: A short protocol: 3 static episodes of 8 frames (2 left out), 2 dynamic episodes of 12 (3 left
+#: out), on the reference HCIPy engine (float64: exact equalities hold).
 QUICK = ("eval.static.episodes=3", "eval.static.steps=8", "eval.static.discard=2", "eval.dynamic.episodes=2",
-         "eval.dynamic.steps=12", "eval.dynamic.discard=3", "evaluate.batch_episodes=2")
+         "eval.dynamic.steps=12", "eval.dynamic.discard=3", "evaluate.batch_episodes=2", "evaluate.engine=hcipy")
 SUMMARY_KEYS = {"strehl_percent", "strehl_median_percent", "strehl_mean_percent", "median_rmse_nm", "rmse_std_nm",
                 "rmse_min_nm", "rmse_max_nm", "modal_rms_nm", "modal_mean_nm", "modal_std_nm", "contrast",
                 "contrast_noisy", "median_residual_rms_nm", "episodes", "frames_per_episode", "retained_frames"}
@@ -120,6 +121,19 @@ def test_evaluation_is_reproducible_and_avoids_training_screens(static_eval, tmp
     assert not np.allclose(info["ncpa_coeffs"][0], first[0]["ncpa_coeffs"][0])
 
 
+def test_torch_engine_gives_the_reference_figures(static_eval):
+    """The default evaluation engine (batched torch, float32) against the HCIPy reference."""
+    run, eval_dir, summary = static_eval
+    _, fast = ev.evaluate_run(run, [*QUICK, "evaluate.engine=torch", "evaluate.report=false"], log=lambda *a: None)
+    assert fast["config"]["sim"]["engine"] == "torch"
+    for name, ref in summary["controllers"].items():
+        got = fast["controllers"][name]
+        assert got["strehl_percent"] == pytest.approx(ref["strehl_percent"], abs=1e-3)
+        assert got["median_rmse_nm"] == pytest.approx(ref["median_rmse_nm"], rel=1e-5, abs=1e-3)
+        np.testing.assert_allclose(got["modal_rms_nm"], ref["modal_rms_nm"], rtol=1e-5, atol=1e-3)
+        np.testing.assert_allclose(got["contrast"]["raw_contrast"], ref["contrast"]["raw_contrast"], rtol=1e-4)
+
+
 def test_episode_file_layout_round_trips_with_plain_h5py(static_eval):
     _, eval_dir, summary = static_eval
     path = eval_dir / "episodes_fitting.h5"
@@ -175,6 +189,10 @@ def test_evaluation_config_merges_overrides_into_the_run_config():
     assert cfg.telescope.pupil_pixels == 48 and cfg.dm.n_modes == 6  # the run's, not evaluate's defaults
     assert cfg.agent.name == "fitting" and cfg.eval.static.episodes == 500 and cfg.evaluate.batch_episodes == 7
     assert cfg.ncpa.target_rms_nm == 266 and cfg.ncpa.mode == "static" and cfg.run == "/somewhere"
+    # The evaluation's engine (evaluate.engine, torch by default) unless sim.engine is given.
+    assert run_cfg.sim.engine == "hcipy" and cfg.sim.engine == "torch"
+    for given, expected in ((["sim.engine=hcipy"], "hcipy"), (["evaluate.engine=null"], "hcipy")):
+        assert ev.evaluation_config(run_cfg, compose("evaluate", given), given).sim.engine == expected
 
 
 @pytest.mark.parametrize("make,args,message", [
