@@ -83,3 +83,21 @@ paper-figures: install
 	  $(PAPER_EVAL_$(SCALE)) $(PAPER_LAUNCH) $(PAPER_EVAL_ARGS) && \
 	$(VENV)/bin/po4ncpa report run=$(PAPER_DIR) && \
 	echo "paper-figures: $(PAPER_DIR)/index.md ($$(( $$(date +%s) - start )) s, SCALE=$(SCALE))"
+
+# ---- make bench-learning (issue 3) ------------------------------------------------------------
+# Train PO4NCPA on the default configuration (N = 128, 54 modes, noise on; SVC static) for at most
+# BENCH_MINUTES of wall time, then evaluate the final policy and the three baselines on the same
+# BENCH_EVAL_EPISODES seeded screens and print residual RMS (nm) and Strehl for each.
+# bench-learning-vvc: the same for the VVC. BENCH_ARGS="..." adds overrides.
+BENCH_MINUTES ?= 30
+BENCH_EVAL_EPISODES ?= 40
+BENCH_ARGS ?=
+BENCH_LEARNING = $(PY) -m po4ncpa_cli.bench_learning --minutes $(BENCH_MINUTES) --eval-episodes $(BENCH_EVAL_EPISODES) \
+  ncpa=static sim.engine=torch train.num_envs=8 train.progress=lines $(BENCH_ARGS)
+
+.PHONY: bench-learning bench-learning-vvc
+bench-learning: install
+	$(BENCH_LEARNING) coronagraph=svc
+
+bench-learning-vvc: install
+	$(BENCH_LEARNING) coronagraph=vvc

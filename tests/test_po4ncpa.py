@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from po4ncpa_cli.agents import AgentSpec, make_agent
-from po4ncpa_cli.agents.po4ncpa import Po4ncpaAgent, dynamics_actions, estimate_mode_std, focal_mask, rollout_loss
+from po4ncpa_cli.agents.po4ncpa import Po4ncpaAgent, dynamics_inputs, estimate_mode_std, focal_mask, rollout_loss
 from po4ncpa_cli.agents.replay import EpisodeReplay
 from po4ncpa_cli.agents.rollout import run_episodes, summarize
 from po4ncpa_cli.checkpoint import CheckpointError, load_agent, load_checkpoint, save_checkpoint
@@ -89,12 +89,15 @@ def test_focal_mask_is_applied_to_observations_and_predictions(small_cfg, small_
     assert np.all(agent.transform(raw)[0][outside] == 0) and np.all(agent.transform(raw)[0][agent.mask] != 0)
     # Predictions: the masked output is the one returned, for the ensemble and each member.
     x = torch.randn((agent.dynamics.n_members, 5) + agent.spec.image_shape)
-    a = torch.randn(agent.dynamics.n_members, 5, 2 * agent.n_modes)
-    pred = agent.dynamics(x, x, a)
+    a = torch.randn(agent.dynamics.n_members, 5, agent.n_modes)
+    pred = agent.dynamics(x, x, a, a)
     m = torch.from_numpy(outside)
     assert torch.all(pred[..., m] == 0) and torch.all(pred[..., ~m] != 0)
-    assert torch.all(agent.dynamics(x[1], x[1], a[1], member=1)[:, m] == 0)
-    assert torch.all(agent.dynamics.predict_mean(x[0], x[0], a[0])[:, m] == 0)
+    assert torch.all(agent.dynamics(x[1], x[1], a[1], a[1], member=1)[:, m] == 0)
+    assert torch.all(agent.dynamics.predict_mean(x[0], x[0], a[0], a[0])[:, m] == 0)
+    # Both decoders.
+    mlp = filled_agent(small_cfg, small_sim, network={**agent.cfg.network, "decoder": "mlp"})
+    assert torch.all(mlp.dynamics(x, x, a, a)[..., m] == 0)
     # No mask: every pixel is kept.
     assert focal_mask((33, 33), None).all() and not focal_mask((33, 33), 1.0)[0, 0]
 
@@ -112,13 +115,13 @@ def _reference_grads(agent: Po4ncpaAgent, rng_state: dict, member_zero: bool = F
     loss = 0.0
     for _ in range(horizon):
         a_t = a_tm1 + pol(o_t, o_tm1, a_tm1)
-        acts = torch.cat([a_t, a_tm1], -1)
-        preds = [agent.dynamics(o_t, o_tm1, acts, member=m) for m in range(agent.dynamics.n_members)]
+        # history 1, relative inputs: context a_{t-1}, command a_t - a_{t-1}
+        preds = [agent.dynamics(o_t, o_tm1, a_tm1, a_t - a_tm1, member=m) for m in range(agent.dynamics.n_members)]
         mean = torch.stack(preds).mean(0)
         loss = loss + ((preds[0] if member_zero else mean) ** 2).sum((-2, -1)).mean()
         o_tm1, o_t, a_tm1 = o_t, mean, a_t
     loss.backward()
-    return float(loss), [p.grad.clone() for p in pol.parameters()]
+    return float(loss.detach()), [p.grad.clone() for p in pol.parameters()]
 
 
 def test_policy_loss_is_taken_on_the_same_rollout_it_trains_through(small_cfg, small_sim):
@@ -169,9 +172,9 @@ def test_dynamics_frozen_during_policy_steps_and_vice_versa(small_cfg, small_sim
 
 def test_each_member_trains_on_its_own_minibatch_and_moves_independently(small_cfg, small_sim):
     agent = filled_agent(small_cfg, small_sim)
-    w0 = agent.dynamics.net.fc_out.weight.detach().clone()
+    w0 = agent.dynamics.fc_fields.weight.detach().clone()
     agent.dynamics_step()
-    dw = agent.dynamics.net.fc_out.weight.detach() - w0
+    dw = agent.dynamics.fc_fields.weight.detach() - w0
     assert all(dw[m].abs().sum() > 0 for m in range(agent.dynamics.n_members))
     assert not torch.allclose(dw[0], dw[1])
     # Members start from different weights too.
@@ -240,10 +243,15 @@ def test_exploration_warmup_then_decay_and_deterministic_evaluation(small_cfg, s
 
 def test_history_two_feeds_the_command_of_the_previous_frame(small_cfg, small_sim):
     agent = filled_agent(small_cfg, small_sim, action_history=2)
-    assert agent.dynamics.net.fc_vec.n_in == 3 * agent.n_modes
+    assert agent.dynamics.trunk.fc_vec.n_in == 2 * agent.n_modes
     assert agent.policy.net.fc_vec.n_in == 2 * agent.n_modes
     x = torch.ones(2, 3)
-    assert dynamics_actions(x, 2 * x, 3 * x, 2).tolist()[0] == [1, 1, 1, 2, 2, 2, 3, 3, 3]
+    ctx, cmd = dynamics_inputs(4 * x, 2 * x, 3 * x, 2, relative=True)
+    assert ctx.tolist()[0] == [2, 2, 2, -1, -1, -1] and cmd.tolist()[0] == [2, 2, 2]
+    ctx, cmd = dynamics_inputs(4 * x, 2 * x, 3 * x, 2, relative=False)
+    assert ctx.tolist()[0] == [2, 2, 2, 3, 3, 3] and cmd.tolist()[0] == [4, 4, 4]
+    ctx, cmd = dynamics_inputs(4 * x, 2 * x, 3 * x, 1, relative=True)
+    assert ctx.tolist()[0] == [2, 2, 2] and cmd.tolist()[0] == [2, 2, 2]
     assert np.isfinite(agent.update(1)["policy_loss"])
 
 

@@ -29,17 +29,25 @@ obs_mask_radius: 1.0
 action_scale: per_mode
 action_scale_screens: 64
 # The policy outputs an increment: a_t = leak * a_{t-1} + scale * delta, |delta_i| <= max_increment.
-max_increment: 3.0
+max_increment: 1.0
 leak: 1.0
+# Commands are clipped to +-max_command per mode (action-scale units) when acting and in imagined
+# rollouts: an NCPA mode beyond 2.5 standard deviations is rare (1 %), and the clip stops a policy that
+# exploits model errors from running the DM away.
+max_command: 2.5
 # DM commands the networks read: 1 = paper's state (o_t, o_{t-1}, a_{t-1}) and dynamics
 # inputs (a_t, a_{t-1}); 2 = also a_{t-2}, the command during o_{t-1} (completes the
 # sequential phase diversity: both images then come with their commands).
 action_history: 1
+# How the commands enter the networks: relative (the dynamics reads the new command as the change
+# a_t - a_{t-1}, and a_{t-1}; the images depend on the residual NCPA - command, so only changes
+# matter) or absolute (a_t and a_{t-1} as they are). The same information either way.
+command_inputs: relative
 
 # ---- Exploration ----------------------------------------------------------------------------------
 # First warmup_episodes training episodes: random absolute commands scale * N(0, warmup_std^2).
-warmup_episodes: 10
-warmup_std: 0.5
+warmup_episodes: 40
+warmup_std: 1.0
 # Afterwards: policy + scale * N(0, sigma^2) on the increment, sigma decaying linearly from
 # explore_std to 0 over explore_decay_episodes episodes.
 explore_std: 0.1
@@ -49,7 +57,7 @@ explore_decay_episodes: 200
 # Dynamics loss: mse (PO4AO) or relative (||pred - y||^2 / (||y||^2 + relative_loss_eps), per sample).
 dynamics_loss: mse
 relative_loss_eps: 1.0e-3
-# The dynamics net predicts o_{t+1} - o_t (true) or o_{t+1} itself (false).
+# mlp decoder only: the dynamics net predicts o_{t+1} - o_t (true) or o_{t+1} itself (false).
 residual_dynamics: true
 dynamics_lr: 1.0e-3
 dynamics_weight_decay: 0.0
@@ -57,7 +65,7 @@ policy_lr: 3.0e-4
 # Gradient-norm clip (per ensemble member; PO4AO: 0.5). 0 or null: no clipping.
 grad_clip: 0.5
 # Imagined rollouts feed forward: mean (ensemble mean, PO4AO) or random_member (one member per step).
-rollout_model: mean
+rollout_model: random_member
 # Weight of sum_h ||delta_h||^2 (action-scale units) in the policy loss (PO4AO: 1e-3 in simulation).
 action_penalty: 0.0
 # Episodes the replay buffer holds (oldest replaced first); 90 kB per 20-step episode.
@@ -66,9 +74,14 @@ replay_capacity: 1000
 # ---- Networks (dynamics members and policy share this shape, not weights) -------------------------
 network:
   # 3x3 conv layers: output channels and strides (33 x 33 -> 17 x 17 -> 9 x 9 with [2, 2]).
-  channels: [16, 32]
+  channels: [8, 16]
   strides: [2, 2]
   # Width of the fully connected bottleneck, where the command vectors join the image features.
   hidden: 128
   # Further hidden FC layers after the bottleneck.
   hidden_layers: 1
+  # Dynamics decoder: quadratic (the image is the sum of squares of `fields` real focal-plane
+  # fields linear in the latent, as a coronagraphic image is in the pupil phase; 4 = two complex
+  # fields, enough for the VVC's two polarisations) or mlp (an FC layer to the pixels).
+  decoder: quadratic
+  fields: 4

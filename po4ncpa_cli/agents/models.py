@@ -56,7 +56,7 @@ class EnsembleLinear(nn.Module):
 
 
 class EnsembleConv2d(nn.Module):
-    """``E`` independent 2-D convolutions as one grouped convolution.
+    """``E`` independent 2-D convolutions (weights of all members in one tensor).
 
     ``(E, B, C_in, H, W) -> (E, B, C_out, H', W')``; with ``member`` given, ``(B, C_in, H, W)``.
     """
@@ -75,10 +75,9 @@ class EnsembleConv2d(nn.Module):
         if member is not None:
             sl = slice(member * self.c_out, (member + 1) * self.c_out)
             return F.conv2d(x, self.weight[sl], self.bias[sl], self.stride, self.padding)
-        e, b, c, h, w = x.shape
-        y = F.conv2d(x.transpose(0, 1).reshape(b, e * c, h, w), self.weight, self.bias, self.stride, self.padding,
-                     groups=self.n_members)
-        return y.reshape(b, e, self.c_out, y.shape[-2], y.shape[-1]).transpose(0, 1)
+        # One ordinary convolution per member: on a CPU this is faster than one grouped
+        # convolution (whose backward pass is slow) and needs no transposed copies.
+        return torch.stack([self(x[m], member=m) for m in range(self.n_members)])
 
 
 def conv_output_size(size: int, strides: Sequence[int], kernel: int = 3) -> int:
@@ -130,53 +129,87 @@ class EnsembleCnn(nn.Module):
 class DynamicsEnsemble(nn.Module):
     """Ensemble of ``E`` CNN models of the next observation.
 
-    Member ``m`` predicts ``o_{t+1}`` from the images ``(o_t, o_{t-1})`` and the commands
-    ``(a_t, a_{t-1}[, a_{t-2}])`` (``a_t`` is the command on the DM during ``o_{t+1}``):
-    ``o_hat_{t+1} = mask * (o_t + f_m(...))`` if ``residual`` (the net predicts the change), else
-    ``mask * f_m(...)``. The returned prediction is always the masked one.
+    Member ``m`` predicts ``o_{t+1}`` from the images ``(o_t, o_{t-1})`` and two command vectors:
+    a *context* (what was on the DM during the two images) that joins the image features at the FC
+    bottleneck, and the *command* (the new DM command, or its change) that enters the latent
+    linearly::
+
+        h   = LReLU(W_img conv(o_t, o_{t-1}) + W_ctx context)      (+ hidden FC layers)
+        z   = W_z h + W_cmd command                                  latent, ``hidden`` values
+
+    Decoders (``decoder``):
+
+    * ``quadratic``: ``o_hat = sum_k (F_k z + f_k)^2 + b``, ``k < fields``: the image is the
+      squared modulus of focal-plane fields that are linear in the latent, as a coronagraphic
+      image is (to first order) in the pupil phase; ``fields = 2`` is one complex field (SVC),
+      4 two (the two polarisations of the VVC). For a given state the prediction is an exact
+      quadratic function of the command.
+    * ``mlp``: ``o_hat = [o_t +] W_out LReLU(z)`` (``residual``: predict the change).
+
+    The returned prediction is always masked: ``mask * o_hat``.
     """
 
-    def __init__(self, n_members: int, image_shape: tuple[int, int], n_modes: int, n_actions: int,
+    def __init__(self, n_members: int, image_shape: tuple[int, int], n_context: int, n_command: int,
                  mask: torch.Tensor, channels: Sequence[int], strides: Sequence[int], hidden: int,
-                 n_hidden_layers: int, residual: bool = True):
+                 n_hidden_layers: int, decoder: str = "quadratic", fields: int = 4, residual: bool = True,
+                 negative_slope: float = 0.01):
         super().__init__()
-        self.n_members, self.image_shape, self.n_modes, self.n_actions = n_members, tuple(image_shape), n_modes, n_actions
-        self.residual = residual
+        if decoder not in ("quadratic", "mlp"):
+            raise ValueError("decoder must be quadratic or mlp")
+        self.n_members, self.image_shape = n_members, tuple(image_shape)
+        self.n_context, self.n_command = n_context, n_command
+        self.decoder, self.fields, self.residual, self.slope = decoder, int(fields), residual, negative_slope
+        n_pix = self.image_shape[0] * self.image_shape[1]
         self.register_buffer("mask", mask.to(torch.float32).reshape(self.image_shape))
-        self.net = EnsembleCnn(n_members, self.image_shape, 2, n_actions * n_modes, self.image_shape[0] * self.image_shape[1],
-                               channels, strides, hidden, n_hidden_layers, out_init_scale=0.1)
+        self.trunk = EnsembleCnn(n_members, self.image_shape, 2, n_context, hidden, channels, strides, hidden,
+                                 n_hidden_layers)
+        self.fc_command = EnsembleLinear(n_members, n_command, hidden)
+        if decoder == "quadratic":
+            self.fc_fields = EnsembleLinear(n_members, hidden, self.fields * n_pix)
+            self.pixel_bias = nn.Parameter(torch.zeros(n_members, 1, n_pix))
+        else:
+            self.fc_out = EnsembleLinear(n_members, hidden, n_pix, init_scale=0.1)
 
-    def forward(self, obs_now: torch.Tensor, obs_prev: torch.Tensor, actions: torch.Tensor,
+    def forward(self, obs_now: torch.Tensor, obs_prev: torch.Tensor, context: torch.Tensor, command: torch.Tensor,
                 member: Optional[int] = None) -> torch.Tensor:
-        """``obs_*``: ``(E, B, ny, nx)`` (or ``(B, ny, nx)`` with ``member``); ``actions``:
-        ``(E, B, n_actions * n_modes)`` concatenated ``[a_t, a_{t-1}, ...]``. Returns ``o_hat_{t+1}``
-        with the shape of ``obs_now``."""
+        """``obs_*``: ``(E, B, ny, nx)`` (or ``(B, ny, nx)`` with ``member``); ``context``
+        ``(E, B, n_context)``, ``command`` ``(E, B, n_command)``. Returns ``o_hat_{t+1}`` with the
+        shape of ``obs_now``."""
         images = torch.stack([obs_now, obs_prev], dim=-3)
-        out = self.net(images, actions, member).reshape(obs_now.shape)
-        if self.residual:
+        z = self.trunk(images, context, member) + self.fc_command(command, member)
+        if self.decoder == "quadratic":
+            f = self.fc_fields(z, member)
+            f = f.reshape(f.shape[:-1] + (self.fields, -1))
+            bias = self.pixel_bias[member] if member is not None else self.pixel_bias
+            out = (f ** 2).sum(-2) + bias
+        else:
+            out = self.fc_out(F.leaky_relu(z, self.slope), member)
+        out = out.reshape(obs_now.shape)
+        if self.decoder == "mlp" and self.residual:
             out = obs_now + out
         return out * self.mask
 
-    def predict_mean(self, obs_now: torch.Tensor, obs_prev: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    def predict_mean(self, obs_now: torch.Tensor, obs_prev: torch.Tensor, context: torch.Tensor,
+                     command: torch.Tensor) -> torch.Tensor:
         """Ensemble mean of ``o_hat_{t+1}`` for one batch ``(B, ...)`` fed to every member."""
         e = self.n_members
         expand = lambda t: t.unsqueeze(0).expand((e,) + tuple(t.shape))  # noqa: E731
-        return self(expand(obs_now), expand(obs_prev), expand(actions)).mean(0)
+        return self(expand(obs_now), expand(obs_prev), expand(context), expand(command)).mean(0)
 
 
 class Policy(nn.Module):
-    """CNN policy: ``(o_t, o_{t-1})`` images and ``(a_{t-1}[, a_{t-2}])`` vectors -> increment.
+    """CNN policy: ``(o_t, o_{t-1})`` images and a command vector (``a_{t-1}``, ...) -> increment.
 
     Returns the command increment in action-scale units, ``(B, n_modes)``, bounded by
     ``max_increment`` through a tanh. The output layer starts small, so the untrained policy
     nearly holds the DM.
     """
 
-    def __init__(self, image_shape: tuple[int, int], n_modes: int, n_actions: int, channels: Sequence[int],
+    def __init__(self, image_shape: tuple[int, int], n_modes: int, n_vec: int, channels: Sequence[int],
                  strides: Sequence[int], hidden: int, n_hidden_layers: int, max_increment: float):
         super().__init__()
-        self.n_modes, self.n_actions, self.max_increment = n_modes, n_actions, float(max_increment)
-        self.net = EnsembleCnn(1, tuple(image_shape), 2, n_actions * n_modes, n_modes, channels, strides, hidden,
+        self.n_modes, self.n_vec, self.max_increment = n_modes, n_vec, float(max_increment)
+        self.net = EnsembleCnn(1, tuple(image_shape), 2, n_vec, n_modes, channels, strides, hidden,
                                n_hidden_layers, out_init_scale=0.01)
 
     def forward(self, obs_now: torch.Tensor, obs_prev: torch.Tensor, past_actions: torch.Tensor) -> torch.Tensor:

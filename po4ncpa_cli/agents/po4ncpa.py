@@ -39,6 +39,7 @@ Evaluation (``explore = False``) uses the policy alone.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
@@ -75,8 +76,12 @@ AGENT_CHECKS = [(f"agent.{key}", _po4(test), allowed) for key, test, allowed in 
     ("action_scale", lambda v, c: v in ("per_mode", "uniform"), "one of per_mode, uniform"),
     ("action_scale_screens", lambda v, c: _pos_int(v, c) and v >= 2, "an integer >= 2"),
     ("max_increment", lambda v, c: v > 0, "> 0 (action-scale units)"),
+    ("max_command", lambda v, c: v > 0, "> 0 (action-scale units)"),
     ("leak", lambda v, c: 0 < v <= 1, "in (0, 1]"),
     ("action_history", lambda v, c: v in (1, 2), "1 or 2"),
+    ("command_inputs", lambda v, c: v in ("relative", "absolute"), "one of relative, absolute"),
+    ("network.decoder", lambda v, c: v in ("quadratic", "mlp"), "one of quadratic, mlp"),
+    ("network.fields", _pos_int, "an integer >= 1"),
     ("warmup_episodes", _nonneg_int, "an integer >= 0"),
     ("warmup_std", lambda v, c: v >= 0, ">= 0"),
     ("explore_std", lambda v, c: v >= 0, ">= 0"),
@@ -157,36 +162,51 @@ class Rollout:
     members: list[int] = field(default_factory=list)
 
 
-def dynamics_actions(a_t: torch.Tensor, a_tm1: torch.Tensor, a_tm2: torch.Tensor, history: int) -> torch.Tensor:
-    """Command vector the dynamics model reads: ``[a_t, a_{t-1}]`` (+ ``a_{t-2}`` if history 2)."""
-    return torch.cat([a_t, a_tm1] + ([a_tm2] if history == 2 else []), dim=-1)
+def dynamics_inputs(a_t: torch.Tensor, a_tm1: torch.Tensor, a_tm2: torch.Tensor, history: int,
+                    relative: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(context, command)`` vectors of the dynamics model from ``a_t, a_{t-1}, a_{t-2}``.
+
+    ``relative``: command ``a_t - a_{t-1}``, context ``[a_{t-1}]`` (+ ``a_{t-1} - a_{t-2}``);
+    else command ``a_t``, context ``[a_{t-1}]`` (+ ``a_{t-2}``). Both carry exactly the
+    paper's inputs ``(a_t, a_{t-1})`` (+ ``a_{t-2}`` if ``history == 2``); the relative form
+    states what the images depend on (the residual changes by the command change).
+    """
+    if relative:
+        command, older = a_t - a_tm1, a_tm1 - a_tm2
+    else:
+        command, older = a_t, a_tm2
+    return torch.cat([a_tm1] + ([older] if history == 2 else []), dim=-1), command
 
 
-def policy_actions(a_tm1: torch.Tensor, a_tm2: torch.Tensor, history: int) -> torch.Tensor:
-    """Command vector the policy reads: ``[a_{t-1}]`` (+ ``a_{t-2}`` if history 2)."""
-    return torch.cat([a_tm1] + ([a_tm2] if history == 2 else []), dim=-1)
+def policy_inputs(a_tm1: torch.Tensor, a_tm2: torch.Tensor, history: int, relative: bool) -> torch.Tensor:
+    """Command vector the policy reads: ``[a_{t-1}]`` (+ ``a_{t-1} - a_{t-2}`` or ``a_{t-2}``)."""
+    if history == 1:
+        return a_tm1
+    return torch.cat([a_tm1, a_tm1 - a_tm2 if relative else a_tm2], dim=-1)
 
 
 def imagine(policy: Policy, dynamics: DynamicsEnsemble, state: dict[str, torch.Tensor], horizon: int,
-            history: int, leak: float, model: str, rng: np.random.Generator) -> Rollout:
+            history: int, relative: bool, leak: float, model: str, rng: np.random.Generator,
+            max_command: float = math.inf) -> Rollout:
     """Roll the policy forward ``horizon`` steps on the learned dynamics from real ``state``
     (``o_t``, ``o_tm1`` ``(B, ny, nx)``; ``a_tm1``, ``a_tm2`` ``(B, n_modes)``, normalised).
 
     ``model``: ``mean`` feeds forward the ensemble mean (PO4AO); ``random_member`` one member
     drawn per step (PETS-style, resists exploiting one model's errors, and costs one member).
+    Commands are clipped to ``+-max_command`` (action-scale units), as when acting.
     """
     o_t, o_tm1, a_tm1, a_tm2 = state["o_t"], state["o_tm1"], state["a_tm1"], state["a_tm2"]
     out = Rollout()
     for _ in range(int(horizon)):
-        delta = policy(o_t, o_tm1, policy_actions(a_tm1, a_tm2, history))
-        a_t = leak * a_tm1 + delta
-        acts = dynamics_actions(a_t, a_tm1, a_tm2, history)
+        delta = policy(o_t, o_tm1, policy_inputs(a_tm1, a_tm2, history, relative))
+        a_t = torch.clamp(leak * a_tm1 + delta, -max_command, max_command)
+        context, command = dynamics_inputs(a_t, a_tm1, a_tm2, history, relative)
         if model == "mean":
             member = -1
-            o_next = dynamics.predict_mean(o_t, o_tm1, acts)
+            o_next = dynamics.predict_mean(o_t, o_tm1, context, command)
         else:
             member = int(rng.integers(dynamics.n_members))
-            o_next = dynamics(o_t, o_tm1, acts, member=member)
+            o_next = dynamics(o_t, o_tm1, context, command, member=member)
         out.predictions.append(o_next)
         out.increments.append(delta)
         out.members.append(member)
@@ -226,17 +246,20 @@ class Po4ncpaAgent(Agent):
         if self.history not in (1, 2):
             raise ValueError("agent.action_history must be 1 or 2")
         self.leak = float(cfg.leak)
+        self.relative = cfg.command_inputs == "relative"
         self.mask = focal_mask(tuple(spec.image_shape), None if cfg.obs_mask_radius is None else float(cfg.obs_mask_radius))
         self.transform = ObsTransform(spec, str(cfg.obs_transform), float(cfg.obs_scale), self.mask)
         net = cfg.network
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.seed)
-            self.dynamics = DynamicsEnsemble(int(cfg.ensemble_size), tuple(spec.image_shape), self.n_modes,
-                                             2 + (self.history == 2), torch.from_numpy(self.mask), list(net.channels),
+            self.dynamics = DynamicsEnsemble(int(cfg.ensemble_size), tuple(spec.image_shape), self.history * self.n_modes,
+                                             self.n_modes, torch.from_numpy(self.mask), list(net.channels),
                                              list(net.strides), int(net.hidden), int(net.hidden_layers),
+                                             decoder=str(net.decoder), fields=int(net.fields),
                                              residual=bool(cfg.residual_dynamics)).to(self.device)
-            self.policy = Policy(tuple(spec.image_shape), self.n_modes, self.history, list(net.channels), list(net.strides),
-                                 int(net.hidden), int(net.hidden_layers), float(cfg.max_increment)).to(self.device)
+            self.policy = Policy(tuple(spec.image_shape), self.n_modes, self.history * self.n_modes, list(net.channels),
+                                 list(net.strides), int(net.hidden), int(net.hidden_layers),
+                                 float(cfg.max_increment)).to(self.device)
         fused = self.device.type in ("cpu", "cuda")
         self.dyn_opt = torch.optim.Adam(self.dynamics.parameters(), lr=float(cfg.dynamics_lr),
                                         weight_decay=float(cfg.dynamics_weight_decay), fused=fused)
@@ -296,14 +319,16 @@ class Po4ncpaAgent(Agent):
             a_norm = self.rng.normal(0.0, float(self.cfg.warmup_std), (b, self.n_modes))
         else:
             a_tm1 = self._to_norm(dm)
-            past = np.concatenate([a_tm1] + ([self._to_norm(self._prev_dm)] if self.history == 2 else []), axis=-1)
             with torch.no_grad():
-                delta = self.policy(self._tensor(o_t), self._tensor(self._prev_obs), self._tensor(past))
+                past = policy_inputs(self._tensor(a_tm1), self._tensor(self._to_norm(self._prev_dm)), self.history,
+                                     self.relative)
+                delta = self.policy(self._tensor(o_t), self._tensor(self._prev_obs), past)
             delta = delta.cpu().numpy().astype(np.float64)
             sigma = self.exploration_std()
             if sigma > 0:
                 delta = delta + self.rng.normal(0.0, sigma, delta.shape)
             a_norm = self.leak * a_tm1 + delta
+        a_norm = np.clip(a_norm, -float(self.cfg.max_command), float(self.cfg.max_command))
         self._prev_obs, self._prev_dm = o_t, dm
         return np.clip(a_norm * self.action_scale, -self.spec.max_command_m, self.spec.max_command_m)
 
@@ -326,7 +351,8 @@ class Po4ncpaAgent(Agent):
         """One Adam step of every ensemble member on its own minibatch. Returns the mean loss."""
         e, m = self.dynamics.n_members, int(self.cfg.minibatch)
         b = self._batch(self.replay.sample_transitions(self.rng, (e, m)))
-        pred = self.dynamics(b["o_t"], b["o_tm1"], dynamics_actions(b["a_t"], b["a_tm1"], b["a_tm2"], self.history))
+        context, command = dynamics_inputs(b["a_t"], b["a_tm1"], b["a_tm2"], self.history, self.relative)
+        pred = self.dynamics(b["o_t"], b["o_tm1"], context, command)
         err = ((pred - b["o_tp1"]) ** 2).sum(dim=(-2, -1))  # (E, M); masked pixels are 0 in both
         if self.cfg.dynamics_loss == "relative":
             err = err / ((b["o_tp1"] ** 2).sum(dim=(-2, -1)) + float(self.cfg.relative_loss_eps))
@@ -348,8 +374,8 @@ class Po4ncpaAgent(Agent):
         state = self._batch(self.replay.sample_states(self.rng, int(self.cfg.minibatch)))
         self.dynamics.requires_grad_(False)
         try:
-            rollout = imagine(self.policy, self.dynamics, state, horizon, self.history, self.leak,
-                              str(self.cfg.rollout_model), self.rng)
+            rollout = imagine(self.policy, self.dynamics, state, horizon, self.history, self.relative, self.leak,
+                              str(self.cfg.rollout_model), self.rng, float(self.cfg.max_command))
             loss = rollout_loss(rollout, float(self.cfg.action_penalty))
             self.pol_opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -1,0 +1,65 @@
+"""PO4NCPA learns: trained for a small budget it beats open loop by a clear margin.
+
+The fast test trains through ``po4ncpa train`` (``po4ncpa_cli.train.run``) on a tiny system (48 px
+pupil, 5 modes, no photon noise), reloads the final policy from its checkpoint and compares it
+with open loop on 16 unseen seeded screens; an untrained agent on the same screens is no better
+than open loop, so the margin is learnt. About 75 s of CPU (one thread).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from po4ncpa_cli import train
+from po4ncpa_cli.agents import AgentSpec, make_agent
+from po4ncpa_cli.agents.rollout import run_episodes, summarize
+from po4ncpa_cli.bench_learning import evaluate_run
+from po4ncpa_cli.config import compose
+from po4ncpa_cli.sim import Simulator
+
+TINY = ["telescope=tiny", "dm.n_modes=5", "camera.noise=false", "sim.engine=torch", "device=cpu", "train.num_envs=8",
+        "train.progress=none", "train.torch_threads=1", "train.keep_episode_files=0",
+        "agent.network.channels=[4,8]", "agent.network.hidden=32", "agent.action_scale_screens=16",
+        "agent.warmup_episodes=16"]
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    yield
+    torch.set_num_threads(n)
+
+
+def _learning_run(tmp_path, overrides, episodes, eval_episodes=16):
+    cfg = compose("train", TINY + [f"train.episodes={episodes}", f"train.run_dir={tmp_path / 'run'}", *overrides])
+    run_dir = train.run(cfg)
+    result = evaluate_run(run_dir, eval_episodes, seed=1000, num_envs=8)
+    # The same agent untrained, on the same screens and noise: the margin must be learnt.
+    sim = Simulator(cfg, num_envs=8)
+    fresh = make_agent(cfg.agent, AgentSpec.from_simulator(sim), device="cpu", seed=int(cfg.seed))
+    from po4ncpa_cli.agents.po4ncpa import estimate_mode_std
+
+    fresh.set_action_scale(estimate_mode_std(sim.optics, cfg, 16, int(cfg.seed)))
+    untrained = summarize(run_episodes(sim, fresh, 1000, range(eval_episodes), keep_images=False), skip=3)
+    return result, untrained
+
+
+def test_po4ncpa_learns_to_beat_open_loop_on_a_tiny_system(tmp_path):
+    result, untrained = _learning_run(tmp_path, [], episodes=96)
+    rms = {k: v["residual_rms_nm"] for k, v in result["controllers"].items()}
+    assert rms["fitting"] < rms["open_loop"]
+    assert untrained["residual_rms_nm"] > 0.95 * rms["open_loop"], "an untrained policy should hold the DM near flat"
+    assert rms["po4ncpa"] < 0.7 * rms["open_loop"], f"po4ncpa {rms['po4ncpa']:.0f} nm vs open loop {rms['open_loop']:.0f} nm"
+    assert result["controllers"]["po4ncpa"]["strehl"] > result["controllers"]["open_loop"]["strehl"]
+
+
+@pytest.mark.slow
+def test_po4ncpa_learns_with_noise_and_more_modes(tmp_path):
+    result, untrained = _learning_run(tmp_path, ["dm.n_modes=14", "camera.noise=true", "agent.network.channels=[8,16]",
+                                                 "agent.network.hidden=64", "agent.warmup_episodes=40"], episodes=320)
+    rms = {k: v["residual_rms_nm"] for k, v in result["controllers"].items()}
+    assert untrained["residual_rms_nm"] > 0.95 * rms["open_loop"]
+    assert rms["po4ncpa"] < 0.6 * rms["open_loop"], f"po4ncpa {rms['po4ncpa']:.0f} nm vs open loop {rms['open_loop']:.0f} nm"
