@@ -193,8 +193,9 @@ def load_trained_agent(run_dir: Path, cfg: DictConfig, spec, device, which: str)
     """``(agent, checkpoint path or None)``: the run's trained agent (``agent.name`` of the run).
 
     PO4NCPA comes from ``evaluate.checkpoint`` (``best`` by default; ``latest`` with a note when
-    the run has no best checkpoint yet) in evaluation mode (no exploration). A baseline trained "agent" (``agent=open_loop`` and the like) has no
-    checkpoint and is built from its config. :class:`UserError` when the checkpoint is missing.
+    the run has no best checkpoint yet) in evaluation mode (no exploration). A baseline trained
+    "agent" (``agent=open_loop`` and the like) has no checkpoint and is built from its config.
+    :class:`UserError` when the checkpoint is missing.
     """
     from .agents import BASELINES, make_agent
 

@@ -286,7 +286,8 @@ def figure_training_curve(log_path: Path, path: Path) -> Optional[Path]:
     if not cols:
         return None
     xkey = next((k for k in cols if "episode" in k.lower()), next(iter(cols)))
-    keys = [k for k in cols if k != xkey and any(w in k.lower() for w in ("reward", "strehl", "rmse", "rms", "loss", "return"))]
+    words = ("reward", "strehl", "rmse", "rms", "loss", "return")
+    keys = [k for k in cols if k != xkey and any(w in k.lower() for w in words)]
     keys = keys or [k for k in cols if k != xkey][:4]
     if not keys:
         return None
