@@ -20,10 +20,11 @@ Definitions (where the paper is silent, the choice is stated here)
 * Residual RMSE of a frame: ``||err(x, t, :)||_2``, the RMS OPD of the modal residual over the
   controlled modes (the fitting error outside them is not included). Median and (population)
   standard deviation over the retained frames.
-* Strehl of the time-averaged PSF: ``max(mean PSF) / max(unaberrated PSF)``, both noise-free,
-  non-coronagraphic, on the detector grid (odd-sized, so the optical axis is a pixel). For a
-  residual without tip/tilt the maximum is on axis and this equals the mean of the exact
-  instantaneous Strehl ``|sum A e^{i phi}|^2 / |sum A|^2``.
+* Strehl of the time-averaged PSF: the mean noise-free non-coronagraphic PSF at the pixel of the
+  unaberrated PSF's peak, over that peak (:func:`hcipy.get_strehl_from_focal`), on the
+  detector grid (odd-sized, so the peak pixel is the optical axis). Tip/tilt therefore lowers
+  it, as it lowers the exact instantaneous Strehl ``|sum A e^{i phi}|^2 / |sum A|^2``, whose
+  mean over the frames it equals (up to the engine's precision).
 * Raw contrast: azimuthal mean (:func:`hcipy.radial_profile`, bins of one detector pixel) of the
   time-averaged coronagraphic image divided by the off-axis PSF peak (the unaberrated PSF through
   the Lyot stop without focal mask), against separation in lambda/D.
@@ -91,11 +92,12 @@ def radial_orders(noll_indices: Sequence[int]) -> np.ndarray:
 # Strehl and contrast
 # --------------------------------------------------------------------------------------------
 def strehl_of_mean_psf(mean_psf: np.ndarray, reference_psf: np.ndarray) -> float:
-    """Strehl of a time-averaged PSF: ``max(mean_psf) / max(reference_psf)`` (both ``(ny, nx)``)."""
-    ref = float(np.max(reference_psf))
-    if not ref > 0:
+    """Strehl of a time-averaged PSF (both ``(ny, nx)`` photons): its value at the unaberrated
+    PSF's peak pixel over that peak (:func:`hcipy.get_strehl_from_focal`)."""
+    ref = np.asarray(reference_psf, dtype=float).ravel()
+    if not ref.max() > 0:
         raise ValueError("reference PSF has no positive pixel")
-    return float(np.max(mean_psf)) / ref
+    return float(hcipy.get_strehl_from_focal(np.asarray(mean_psf, dtype=float).ravel(), ref))
 
 
 def raw_contrast(optics, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -370,8 +370,8 @@ def render_report(summary: dict, figures: list[str], training_log: Optional[Path
         "",
         _table(header, comparison_rows(summary)),
         "",
-        "Strehl: of the time-averaged noise-free non-coronagraphic PSF (peak over the unaberrated peak), retained frames "
-        "of all episodes. RMSE: RMS over the controlled modes of NCPA - DM per frame (the fitting error outside them "
+        "Strehl: of the time-averaged noise-free non-coronagraphic PSF over the retained frames of all episodes, read "
+        "on axis (HCIPy's get_strehl_from_focal). RMSE: RMS over the controlled modes of NCPA - DM per frame (the fitting error outside them "
         "is not included), median ± standard deviation over the retained frames. Paper values from its Sec. 3 text; "
         "— where it gives none.",
     ]

@@ -78,8 +78,9 @@ def test_evaluation_writes_episode_files_summary_and_report(static_eval):
     assert fit["median_rmse_nm"] == pytest.approx(0.0, abs=1e-6) and ol["median_rmse_nm"] > 100
     assert fit["strehl_percent"] > ol["strehl_percent"]
     assert np.mean(fit["contrast"]["raw_contrast"]) < np.mean(ol["contrast"]["raw_contrast"])
-    # Without tip/tilt the averaged PSF peaks on axis: its Strehl is the mean exact Strehl.
-    assert fit["strehl_percent"] == pytest.approx(fit["strehl_mean_percent"], abs=1e-6)
+    # The averaged PSF read on axis is the mean exact Strehl (open loop: tip/tilt included).
+    for s in (fit, ol):
+        assert s["strehl_percent"] == pytest.approx(s["strehl_mean_percent"], abs=1e-6)
 
 
 def test_every_controller_sees_the_same_screens_and_noise(static_eval):
@@ -159,7 +160,7 @@ def test_episode_file_layout_round_trips_with_plain_h5py(static_eval):
     # The per-episode means are over the retained frames; the PSF peak ratio is their Strehl.
     ep = episodes[0]
     ref_peak = summary["reference"]["psf_peak_photons"]
-    assert ep["mean_psf"].max() / ref_peak == pytest.approx(ep["strehl"][2:].mean(), rel=1e-9)
+    assert ep["mean_psf"][16, 16] / ref_peak == pytest.approx(ep["strehl"][2:].mean(), rel=1e-9)
 
 
 def test_dynamic_protocol_and_overrides_of_the_run_config(tmp_path):

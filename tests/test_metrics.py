@@ -66,17 +66,20 @@ def test_strehl_of_mean_psf_by_hand():
     a = ref * 0.9
     b = ref * 0.7
     assert metrics.strehl_of_mean_psf((a + b) / 2, ref) == pytest.approx(0.8)
+    # A tilted PSF whose peak left the axis: the Strehl is read on axis (HCIPy's definition).
+    tilted = np.zeros((3, 3))
+    tilted[1, 1], tilted[1, 2] = 2.0, 9.0
+    assert metrics.strehl_of_mean_psf(tilted, ref) == pytest.approx(0.2)
     with pytest.raises(ValueError):
         metrics.strehl_of_mean_psf(a, np.zeros((3, 3)))
 
 
-def test_strehl_of_mean_psf_equals_mean_exact_strehl_without_tip_tilt():
-    """For residuals without tip/tilt the time-averaged PSF peaks on axis: its Strehl is the mean
-    of the exact pupil-plane Strehls (the detector's centre pixel is the optical axis)."""
+def test_strehl_of_mean_psf_equals_mean_exact_strehl():
+    """The time-averaged PSF read on axis is the mean of the exact pupil-plane Strehls (the
+    detector's centre pixel is the optical axis), with tip/tilt too."""
     optics = cached_optics("telescope=tiny", "coronagraph=none", "dm.n_modes=10")
     rng = np.random.default_rng(1)
-    coeffs = np.zeros((5, 10))
-    coeffs[:, 2:] = rng.normal(0, 60e-9, (5, 8))  # Noll 4..11, no tip/tilt
+    coeffs = rng.normal(0, 60e-9, (5, 10))  # Noll 2..11, tip/tilt included
     opd = optics.opd_from_coeffs(coeffs)
     psfs = optics.engine.psf_images(opd)
     s = metrics.strehl_of_mean_psf(psfs.mean(axis=0), optics.reference_psf)
