@@ -64,6 +64,7 @@ class Simulator:
         if self.batched:
             self.ncpa = self.engine.make_ncpa(cfg.ncpa, self.num_envs, self.frame_time_s, planned_frames(cfg))
             self.screens = [_ScreenView(self.ncpa, b) for b in range(self.num_envs)]
+            self._coeffs_cache = None
         else:
             self.screens = [NcpaScreen(self.optics, cfg.ncpa, self.frame_time_s) for _ in range(self.num_envs)]
         self.noise_rngs: list[Optional[np.random.Generator]] = [None] * self.num_envs
@@ -151,11 +152,16 @@ class Simulator:
         every = len(envs) == self.num_envs and np.array_equal(envs, np.arange(self.num_envs))
         sel = None if every else torch_index(envs, eng.device)
         ncpa = self.ncpa.opd if every else self.ncpa.opd.index_select(0, sel)   # (b, n_support) metres
-        residual = ncpa - eng.opd_from_coeffs(self.dm[envs])
+        residual = eng.residual(ncpa, self.dm[envs])
         images = _to_numpy(self.engine.science_images(residual))
         obs = self.camera.expose_batch(images, [self.noise_rngs[b] for b in envs])
         reward = -np.sum(((obs - self.reference_obs) * self.reward_scale) ** 2, axis=(-2, -1))
-        coeffs = eng.project(ncpa)
+        if every:  # the projection changes only with the screens (static: once per episode)
+            if self._coeffs_cache is None or self._coeffs_cache[0] != self.ncpa.version:
+                self._coeffs_cache = (self.ncpa.version, eng.project(ncpa))
+            coeffs = self._coeffs_cache[1]
+        else:
+            coeffs = eng.project(ncpa)
         if self.ncpa.dynamic[envs].any():
             nxt = self.ncpa.next_opd if every else self.ncpa.next_opd.index_select(0, sel)
             next_coeffs = eng.project(nxt)

@@ -54,7 +54,7 @@ DEFAULT_DTYPE = torch.complex64
 #: Screens are synthesised in chunks of about this many spectral samples (bounds memory).
 _DRAW_ELEMENTS = 1 << 22
 #: Default relative singular-value cut-off of the low-rank operator (see ``TorchEngine``).
-DEFAULT_RANK_RTOL = 1e-7
+DEFAULT_RANK_RTOL = 1e-5
 
 _REAL_OF = {torch.complex64: torch.float32, torch.complex128: torch.float64}
 
@@ -210,8 +210,11 @@ class TorchEngine:
         How the coronagraphic image is computed (identical physics, different cost).
     rank_rtol : float
         ``lowrank`` keeps the detector-field basis vectors whose singular value is at least
-        ``rank_rtol`` times the largest. The discarded field is below ``rank_rtol`` times the
-        unaberrated PSF-peak field, so images change by at most ~``2 rank_rtol`` of the PSF peak.
+        ``rank_rtol`` times the largest (rank 265 at the default 1e-5, of 1089). The discarded
+        field is below ``rank_rtol`` times the unaberrated PSF-peak field, i.e. images change by
+        less than ~``2 rank_rtol`` of the PSF peak; measured at N = 128 on screens up to six times
+        the nominal NCPA (Strehl down to 1 %): 1.4e-8 (1e-4: 1.1e-7, rank 232; 1e-6: 2.7e-9,
+        rank 302; 1e-7: 1.2e-10, rank 339), below complex64 rounding (1.4e-7 of the peak).
     """
 
     def __init__(self, optics, device="cpu", dtype=DEFAULT_DTYPE, method: str = "lowrank",
@@ -262,7 +265,6 @@ class TorchEngine:
         self._det = SeparableMft(ft, self.device, dtype)
 
         self._last_phasor = None
-        self._ones_buf = None
         self.vortices = [self._vortex(c, dtype) for c in self.charges] if method == "transforms" else []
         self.rank = None
         if self.charges and method != "transforms":
@@ -304,14 +306,10 @@ class TorchEngine:
         if last is not None and last[0] is opd_s and last[1] == opd_s._version:
             return last[2]
         phase = opd_s * self.phase_per_m
-        u = torch.polar(self._ones(phase.shape), phase).to(self.dtype)
+        # cos, sin, complex: ~6x faster than torch.polar on CPU (measured, float32, 64 x 12k).
+        u = torch.complex(torch.cos(phase), torch.sin(phase)).to(self.dtype)
         self._last_phasor = (opd_s, opd_s._version, u)
         return u
-
-    def _ones(self, shape) -> torch.Tensor:
-        if self._ones_buf is None or self._ones_buf.numel() < math.prod(shape):
-            self._ones_buf = torch.ones(math.prod(shape), dtype=self.rdtype, device=self.device)
-        return self._ones_buf[:math.prod(shape)].view(shape)
 
     def pupil_field(self, opd) -> torch.Tensor:
         """Pupil field ``(B, N, N)`` complex, sqrt(photons) per pixel (as ``optics.pupil_field``)."""
@@ -323,6 +321,10 @@ class TorchEngine:
     def opd_from_coeffs(self, coeffs) -> torch.Tensor:
         """Modal coefficients ``(B, n_modes)`` metres -> support OPD ``(B, n_support)`` metres."""
         return _as_tensor(coeffs, self.device, self.rdtype) @ self.modes_t
+
+    def residual(self, ncpa_s: torch.Tensor, dm_coeffs) -> torch.Tensor:
+        """NCPA (support, ``(B, n_support)`` metres) minus the DM's OPD for ``dm_coeffs`` ``(B, n_modes)``."""
+        return torch.addmm(ncpa_s, _as_tensor(dm_coeffs, self.device, self.rdtype), self.modes_t, alpha=-1)
 
     def project(self, opd) -> torch.Tensor:
         """Weighted least-squares modal fit of an OPD -> ``(B, n_modes)`` metres."""
@@ -526,12 +528,15 @@ class SpectralScreenBox:
         out = torch.empty((len(rngs),) + self.shape, dtype=self.rdtype, device=self.device)
         chunk = max(1, _DRAW_ELEMENTS // (self.n1 + self.n2))   # bounds the temporaries of long strips
         for k0 in range(0, len(rngs), chunk):
-            z1, z2 = [], []
-            for rng in rngs[k0:k0 + chunk]:
-                z1.append(rng.standard_normal(self.n1) + 1j * rng.standard_normal(self.n1))
-                z2.append(rng.standard_normal(self.n2) + 1j * rng.standard_normal(self.n2))
-            z1 = torch.as_tensor(np.stack(z1).reshape((-1,) + self.shape), dtype=self.cdtype, device=self.device)
-            z2 = torch.as_tensor(np.stack(z2).reshape((-1,) + self.shape2), dtype=self.cdtype, device=self.device)
+            part = rngs[k0:k0 + chunk]
+            n1, n2 = self.n1, self.n2
+            buf = np.empty((len(part), 2 * (n1 + n2)))
+            for row, rng in zip(buf, part):  # HCIPy's order: high band re, im; low band re, im
+                for a, b in ((0, n1), (n1, 2 * n1), (2 * n1, 2 * n1 + n2), (2 * n1 + n2, 2 * (n1 + n2))):
+                    rng.standard_normal(out=row[a:b])
+            t = torch.as_tensor(buf, device=self.device).to(self.rdtype)
+            z1 = torch.complex(t[:, :n1], t[:, n1:2 * n1]).reshape((-1,) + self.shape)
+            z2 = torch.complex(t[:, 2 * n1:2 * n1 + n2], t[:, 2 * n1 + n2:]).reshape((-1,) + self.shape2)
             hi = (torch.fft.ifft2(c1 * z1) * self.post).real
             lo = _sep(c2 * z2, self.lo_left, self.lo_right).real
             # HCIPy's phase at a wavelength of 1 m is 2 pi OPD.
@@ -579,6 +584,8 @@ class TorchNcpa:
         self.frame = np.zeros(self.B, dtype=np.int64)
         self.dynamic = np.zeros(self.B, dtype=bool)
         self.scale = np.ones(self.B)
+        #: Incremented whenever ``opd`` may have changed (lets callers cache what they derive from it).
+        self.version = 0
         self._pending: dict[int, np.random.Generator] = {}
         self._cn2, self._L0, self._os = cn_squared(ncpa_cfg), float(ncpa_cfg.L0_m), int(ncpa_cfg.oversampling)
         self._static_box = None
@@ -622,15 +629,17 @@ class TorchNcpa:
         self.dynamic[b] = False
         self.frame[b] = 0
         self._opd[b] = self._next[b] = self.engine.support_opd(_as_tensor(opd, self.device, self.rdtype)[None])[0]
+        self.version += 1
 
     def advance(self) -> None:
         """Every sub-environment moves to its next frame."""
         self._flush()
         self.frame += 1
-        self._opd.copy_(self._next)
         idx = np.flatnonzero(self.dynamic)
-        if idx.size:
+        if idx.size:  # static screens: next_opd is opd already
+            self._opd.copy_(self._next)
             self._next[self._ix(idx)] = self._sample(idx, self.frame[idx] + 1)
+            self.version += 1
 
     # ---- internals -----------------------------------------------------------------------
     def _ix(self, idx) -> torch.Tensor:
@@ -648,6 +657,7 @@ class TorchNcpa:
             return
         items = sorted(self._pending.items())
         self._pending = {}
+        self.version += 1
         idx = np.array([b for b, _ in items])
         rngs = [r for _, r in items]
         dyn = self.dynamic[idx]
