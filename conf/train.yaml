@@ -2,8 +2,9 @@
 defaults:
   - system
   - agent: po4ncpa
-  - experiment: null
+  # this file's own values, then the experiment's (so an experiment can set train.* budgets)
   - _self_
+  - experiment: null
 
 train:
   # Training budget: stop after this many episodes ...
@@ -31,8 +32,16 @@ train:
   progress_every: 10
   # Run directory outside Hydra (tests, scripts); null: Hydra's output directory.
   run_dir: null
-  # Continue the run in this directory from its latest checkpoint (same seed and agent config).
+  # Same as the top-level `resume` (kept for scripts that call po4ncpa_cli.train.run).
   resume: null
+
+# Continue the train run in this directory from its latest checkpoint: `po4ncpa train resume=<dir>`
+# reuses that run's own overrides (.hydra/overrides.yaml) and writes into <dir>; add only what
+# changes, e.g. a larger train.episodes. The system, agent and seed must stay the same (checked).
+# A run relaunched into a directory that holds a checkpoint (hydra.run.dir=<dir>, as a SLURM
+# requeue does) resumes automatically. Either way no episode is lost or repeated: the model,
+# optimisers, replay buffer, episode counter and random generators all come back.
+resume: null
 
 hydra:
   # The run directory: named by coronagraph, NCPA mode and time.

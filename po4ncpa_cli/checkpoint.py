@@ -39,6 +39,10 @@ FORMAT = "po4ncpa-checkpoint"
 VERSION = 1
 LATEST = "latest.pt"
 BEST = "best.pt"
+#: Top-level fields every checkpoint holds, with their types.
+REQUIRED_FIELDS = {"kind": str, "config_yaml": str, "agent": dict, "trainer": dict, "rng": dict}
+#: What a malformed but safely unpickled checkpoint raises when it is taken apart.
+MALFORMED = (KeyError, IndexError, TypeError, ValueError, AttributeError, RuntimeError)
 
 
 class CheckpointError(UserError):
@@ -82,8 +86,11 @@ def load_checkpoint(path: Path | str) -> dict[str, Any]:
         raise CheckpointError(f"{path}: truncated or corrupt checkpoint ({first[:160]})") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a po4ncpa checkpoint")
-    if int(payload.get("version", -1)) != VERSION:
+    if payload.get("version") != VERSION:
         raise CheckpointError(f"{path}: checkpoint version {payload.get('version')!r}, this po4ncpa reads {VERSION}")
+    for key, kind in REQUIRED_FIELDS.items():
+        if not isinstance(payload.get(key), kind):
+            raise CheckpointError(f"{path}: incomplete po4ncpa checkpoint (no valid '{key}')")
     return payload
 
 
@@ -97,12 +104,20 @@ def load_agent(path: Path | str, spec, device=None):
 
     payload = load_checkpoint(path)
     state = payload["agent"]
-    cfg = OmegaConf.create(payload["config_yaml"])
-    agent_cfg = OmegaConf.create(state["agent_config_yaml"])
-    agent = Po4ncpaAgent(spec, agent_cfg, device=device, seed=int(cfg.seed))
+    try:
+        cfg = OmegaConf.create(payload["config_yaml"])
+        agent_cfg = OmegaConf.create(state["agent_config_yaml"])
+        agent = Po4ncpaAgent(spec, agent_cfg, device=device, seed=int(cfg.seed))
+    except Exception as exc:  # YAML, OmegaConf and construction errors of a malformed file
+        raise CheckpointError(f"{path}: incomplete or malformed po4ncpa checkpoint ({_first_line(exc)})") from None
     try:
         agent.load_state_dict({k: v for k, v in state.items() if k != "replay"})
-    except (KeyError, ValueError, RuntimeError) as exc:
-        raise CheckpointError(f"{path}: checkpoint does not fit this configuration ({str(exc).splitlines()[0][:200]})") from None
+    except MALFORMED as exc:
+        raise CheckpointError(f"{path}: checkpoint does not fit this configuration ({_first_line(exc)})") from None
     agent.explore = False
     return agent
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return (text[0] if text else type(exc).__name__)[:200]

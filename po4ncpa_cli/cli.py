@@ -11,7 +11,9 @@ from __future__ import annotations
 import errno
 import importlib
 import os
+import re
 import sys
+from pathlib import Path
 from typing import Callable, Optional, Sequence
 
 from .config import CONF_MODULE, HYDRA_VERSION_BASE, ConfigError, compose, with_local_searchpath
@@ -115,10 +117,76 @@ def _expand_sweeps(overrides: list[str]) -> list[list[str]]:
     return out
 
 
+def override_key(override: str) -> str:
+    """``coronagraph`` for ``coronagraph=vvc``, ``train.episodes`` for ``+train.episodes=3``."""
+    return override.lstrip("+~").split("=", 1)[0].strip()
+
+
+def _hydra_value(path: str) -> str:
+    return path if re.fullmatch(r"[\w./-]+", path) else "'" + path.replace("\\", "\\\\").replace("'", "\\'") + "'"
+
+
+def expand_resume(rest: list[str], overrides: list[str], multirun: bool) -> list[str]:
+    """``po4ncpa train resume=<dir> [overrides]``: the run's own overrides (``<dir>/.hydra/
+    overrides.yaml``) first, then the given ones (which win), then ``hydra.run.dir=<dir>``, so the
+    resumed job composes the run's config and writes into the run. Unchanged without ``resume=``.
+    Raises :class:`UserError` (one line) for a directory that is absent or holds no checkpoint."""
+    target = next((o.split("=", 1)[1] for o in overrides
+                   if override_key(o) in ("resume", "train.resume") and "=" in o
+                   and o.split("=", 1)[1].strip() not in ("", "null", "None")), None)
+    if target is None:
+        return rest
+    if multirun:
+        raise UserError(f"resume={target}: resume one run at a time (without -m)")
+    run = Path(target).expanduser()
+    if not run.is_dir():
+        raise UserError(f"resume={target}: no such directory")
+    latest = run / "checkpoints" / "latest.pt"
+    if not latest.is_file():
+        raise UserError(f"resume={target}: no checkpoint to resume from ({latest} is missing)")
+    saved: list = []
+    saved_path = run / ".hydra" / "overrides.yaml"
+    if saved_path.is_file():
+        import yaml
+
+        try:
+            saved = yaml.safe_load(saved_path.read_text()) or []
+        except (yaml.YAMLError, OSError, UnicodeDecodeError) as exc:
+            raise UserError(f"{saved_path}: unreadable ({str(exc).strip().splitlines()[0]})") from None
+        if not isinstance(saved, list) or not all(isinstance(o, str) for o in saved):
+            raise UserError(f"{saved_path}: not a list of overrides")
+    given = {override_key(o) for o in overrides}
+    keep = [o for o in saved if override_key(o) not in given | {"resume", "train.resume"}
+            and not override_key(o).startswith("hydra")]
+    run_dir = [] if "hydra.run.dir" in given else [f"hydra.run.dir={_hydra_value(str(run))}"]
+    return keep + list(rest) + run_dir
+
+
 def check_overrides(config_name: str, overrides: list[str], multirun: bool) -> None:
     """Compose and validate as the job will; raises :class:`ConfigError` with one line."""
     for variant in (_expand_sweeps(overrides) if multirun else [overrides]):
-        compose(config_name, variant, return_hydra_config=True)
+        cfg = compose(config_name, variant, return_hydra_config=True)
+        if multirun:
+            _check_job_dir_name(cfg)
+
+
+#: Longest file name most file systems allow, in bytes.
+NAME_MAX = 255
+
+
+def _check_job_dir_name(cfg) -> None:
+    """A multirun's job directory is named after its overrides: refuse names the OS would not take."""
+    from omegaconf import OmegaConf
+
+    try:
+        subdir = str(OmegaConf.select(cfg, "hydra.sweep.subdir", throw_on_resolution_failure=True))
+    except Exception:  # names that need run-time values (job number, time): nothing to check
+        return
+    longest = max(subdir.split("/"), key=lambda part: len(part.encode()))
+    if len(longest.encode()) > NAME_MAX:
+        raise ConfigError(f"the job directories of this multirun would be named after {len(longest.encode())} bytes of "
+                          f"overrides (the file system allows {NAME_MAX}): move fixed settings into a config file "
+                          "(experiment=..., local=...) or name the jobs by number: 'hydra.sweep.subdir=${hydra.job.num}'")
 
 
 def hydra_task(run: Callable) -> Callable:
@@ -199,6 +267,12 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
         sys.exit(EXIT_USAGE)
     sub, rest = args[0], args[1:]
     overrides, multirun, runs_job = split_overrides(rest)
+    if sub == "train":
+        try:
+            rest = expand_resume(rest, overrides, multirun)
+        except UserError as exc:
+            fail(str(exc))
+        overrides, multirun, runs_job = split_overrides(rest)
     if runs_job:
         try:
             check_overrides(sub, overrides, multirun)
@@ -215,6 +289,8 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
         hydra_task(lambda cfg: load_subcommand(sub).run(cfg)))
     try:
         app()
+    except ValueError as exc:  # Hydra's own argument checks (e.g. -m with --cfg), raised before any job
+        fail(str(exc).strip().splitlines()[0] if str(exc).strip() else "invalid arguments")
     except BrokenPipeError:  # output piped into `head` and the like: stop quietly
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         sys.exit(EXIT_FAILURE)

@@ -12,14 +12,30 @@ The run directory (Hydra's output directory, ``outputs/train/<coronagraph>_<ncpa
                               train.keep_episode_files most recent files are kept
 
 Budget: ``train.episodes`` episodes or ``train.max_minutes`` of wall time, whichever ends first.
-``train.resume=<run dir>`` continues that run from its latest checkpoint, in that directory.
+
+Resume: ``resume=<run dir>`` (or ``train.resume``) continues that run from its latest checkpoint,
+in that directory; a run started in a directory that already holds a checkpoint (a relaunch with
+the same ``hydra.run.dir``, as a SLURM requeue does) resumes automatically. The checkpoint holds
+the networks, both Adam states, the replay buffer, the episode counter, the log rows, the episodes
+not yet in an HDF5 file and every random generator (torch CPU, the agent's NumPy Generator; the
+screens and noise are seeded by ``(seed, episode)``), so a resumed run repeats the episodes after
+the checkpoint exactly as the uninterrupted run had them and continues bit for bit: no episode is
+lost or duplicated in the log or the HDF5 files. The config must be the run's own (all but
+``train.*``, ``device`` and ``resume``; checked). On (re)start, temporary files of a killed
+process and episode files written after the checkpoint are removed (they are written again).
+A lock (``<run>/train.lock``) keeps a second ``po4ncpa train`` out of a directory in use.
+
+Failures: a non-finite loss, network weight or image stops the run before anything of that
+episode is saved (:class:`~po4ncpa_cli.cli.RunFailure`, exit 1, naming the last good checkpoint).
 """
 
 from __future__ import annotations
 
 import csv
+import fcntl
 import io
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -33,7 +49,7 @@ from .agents import AgentSpec, make_agent
 from .agents.po4ncpa import AGENT_CHECKS, estimate_mode_std
 from .agents.rollout import run_episodes, to_storage
 from .checkpoint import BEST, LATEST, CheckpointError, checkpoint_dir, load_checkpoint, save_checkpoint
-from .cli import UserError
+from .cli import RunFailure, UserError
 from .config import ConfigError, to_yaml, validate
 from .devices import resolve_device
 from .sim import Simulator
@@ -57,10 +73,16 @@ TRAIN_CHECKS = [
 ]
 
 
+def resume_target(cfg: DictConfig) -> Optional[str]:
+    """The directory ``resume=`` (or ``train.resume=``) names, or None."""
+    value = cfg.get("resume") or cfg.train.get("resume")
+    return None if value in (None, "") else str(value)
+
+
 def output_dir(cfg: DictConfig) -> Path:
-    """The run directory: ``train.resume`` if resuming, else ``train.run_dir``, else Hydra's."""
-    if cfg.train.get("resume"):
-        return Path(str(cfg.train.resume))
+    """The run directory: ``resume`` if resuming, else ``train.run_dir``, else Hydra's."""
+    if resume_target(cfg):
+        return Path(resume_target(cfg)).expanduser().absolute()
     if cfg.train.get("run_dir"):
         return Path(str(cfg.train.run_dir))
     try:
@@ -69,6 +91,88 @@ def output_dir(cfg: DictConfig) -> Path:
         return Path(HydraConfig.get().runtime.output_dir)
     except ValueError:
         raise UserError("no run directory: set train.run_dir=<dir> when calling po4ncpa_cli.train.run outside Hydra") from None
+
+
+# ------------------------------------------------------------------------------------------------
+# Resuming
+# ------------------------------------------------------------------------------------------------
+#: Top-level config sections a resumed run may change (budget, progress, threads, device).
+RESUME_MAY_CHANGE = ("train", "device", "resume")
+
+
+def _flatten(node: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(node, dict):
+        out: dict[str, Any] = {}
+        for k, v in node.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: node}
+
+
+def config_differences(saved: DictConfig, cfg: DictConfig) -> list[tuple[str, Any, Any]]:
+    """``(key, saved value, new value)`` for every key outside :data:`RESUME_MAY_CHANGE` that differs."""
+    absent = "<absent>"
+    a = _flatten(OmegaConf.to_container(saved, resolve=True))
+    b = _flatten(OmegaConf.to_container(cfg, resolve=True))
+    return [(k, a.get(k, absent), b.get(k, absent)) for k in sorted(set(a) | set(b))
+            if k.split(".")[0] not in RESUME_MAY_CHANGE and a.get(k, absent) != b.get(k, absent)]
+
+
+def check_same_run(payload: dict[str, Any], cfg: DictConfig, run_dir: Path) -> None:
+    """:class:`ConfigError` (one line) unless ``cfg`` is the config the checkpoint was trained with."""
+    try:
+        saved = OmegaConf.create(payload["config_yaml"])
+    except Exception as exc:  # a checkpoint whose config does not parse
+        raise CheckpointError(f"{checkpoint_dir(run_dir) / LATEST}: unreadable config in checkpoint "
+                              f"({str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__})") from None
+    diff = config_differences(saved, cfg)
+    if diff:
+        key, was, now = diff[0]
+        more = f" (and {len(diff) - 1} more)" if len(diff) > 1 else ""
+        raise ConfigError(f"{run_dir} holds a run trained with {key}={was!r}, not {now!r}{more}: resume it with its own "
+                          f"config (po4ncpa train resume={run_dir}) or train in another directory")
+
+
+def lock_run_dir(run_dir: Path):
+    """Hold ``<run>/train.lock`` for the life of the process (released by the OS, even on SIGKILL)."""
+    fh = open(run_dir / "train.lock", "a+")
+    try:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.seek(0)
+        owner = fh.read().strip() or "another process"
+        fh.close()
+        raise UserError(f"{run_dir} is in use by another po4ncpa train ({owner}); wait for it or use another directory") from None
+    fh.seek(0)
+    fh.truncate()
+    fh.write(f"pid {os.getpid()}\n")
+    fh.flush()
+    return fh
+
+
+def remove_stale_files(run_dir: Path, keep_episode_files: list[str]) -> list[Path]:
+    """Temporary files of a killed writer, and episode files the checkpoint does not list (written
+    after it, so written again by the resumed run); returns what was removed."""
+    removed = []
+    for folder in (run_dir, checkpoint_dir(run_dir), run_dir / "episodes"):
+        removed += [p for p in folder.glob("*.tmp-*") if p.is_file()]
+    removed += [p for p in (run_dir / "episodes").glob("train_*.h5") if p.name not in keep_episode_files]
+    for p in removed:
+        p.unlink(missing_ok=True)
+    return removed
+
+
+def _finite(obj: Any) -> bool:
+    """Every floating tensor or array inside ``obj`` (dicts, lists) is finite."""
+    if isinstance(obj, torch.Tensor):
+        return not obj.is_floating_point() or bool(torch.isfinite(obj).all())
+    if isinstance(obj, np.ndarray):
+        return obj.dtype.kind != "f" or bool(np.isfinite(obj).all())
+    if isinstance(obj, dict):
+        return all(_finite(v) for v in obj.values())
+    if isinstance(obj, (list, tuple)):
+        return all(_finite(v) for v in obj)
+    return True
 
 
 # ------------------------------------------------------------------------------------------------
@@ -143,7 +247,7 @@ class Progress:
         if self.bar is not None:
             self.bar.set_postfix_str(text, refresh=False)
             self.bar.update(n)
-        elif self.mode == "lines" and (row["episode"] + 1) % self.every == 0:
+        elif self.mode == "lines" and (row["episode"] + 1) // self.every > (row["episode"] + 1 - n) // self.every:
             print(f"po4ncpa train: episode {row['episode'] + 1} ({row['frames']} frames, {row['wall_time_s']:.0f} s): {text}",
                   file=sys.stderr, flush=True)
 
@@ -163,14 +267,18 @@ def run(cfg: DictConfig) -> Path:
                           "(baselines are run by po4ncpa evaluate)")
     tc = cfg.train
     run_dir = output_dir(cfg)
+    latest_path = checkpoint_dir(run_dir) / LATEST
+    if resume_target(cfg):
+        if not run_dir.is_dir():
+            raise UserError(f"resume={run_dir}: no such directory")
+        if not latest_path.is_file():
+            raise UserError(f"resume={run_dir}: no checkpoint to resume from ({latest_path} is missing)")
     resume: Optional[dict[str, Any]] = None
-    if tc.get("resume"):
-        resume = load_checkpoint(checkpoint_dir(run_dir) / LATEST)
-        saved = OmegaConf.create(resume["config_yaml"])
-        if OmegaConf.to_container(saved.agent) != OmegaConf.to_container(cfg.agent) or saved.seed != cfg.seed:
-            raise ConfigError(f"train.resume={run_dir}: that run used a different seed or agent config; resume with "
-                              "the same overrides")
+    if latest_path.is_file():  # resume=<dir>, or relaunched into a run directory (SLURM requeue)
+        resume = load_checkpoint(latest_path)
+        check_same_run(resume, cfg, run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
+    lock = lock_run_dir(run_dir)  # noqa: F841  (held until the process ends)
     device = resolve_device(str(cfg.device))
     if tc.torch_threads is not None:
         torch.set_num_threads(int(tc.torch_threads))
@@ -187,15 +295,18 @@ def run(cfg: DictConfig) -> Path:
     if resume is not None:
         try:
             agent.load_state_dict(resume["agent"])
-        except (KeyError, ValueError, RuntimeError) as exc:
-            raise CheckpointError(f"{run_dir}: latest checkpoint does not fit this configuration ({str(exc).splitlines()[0]})") from None
-        t = resume["trainer"]
-        state = {"episode": int(t["episode"]), "frames": int(t["frames"]), "best_score": float(t["best_score"]),
-                 "elapsed_s": float(t["elapsed_s"]), "log": [dict(r) for r in t["log"]],
-                 "pending": _episodes_from_tensors(list(t["pending"])), "files": [str(f) for f in t["files"]]}
-        torch.set_rng_state(resume["rng"]["torch"])
+            t = resume["trainer"]
+            state = {"episode": int(t["episode"]), "frames": int(t["frames"]), "best_score": float(t["best_score"]),
+                     "elapsed_s": float(t["elapsed_s"]), "log": [dict(r) for r in t["log"]],
+                     "pending": _episodes_from_tensors(list(t["pending"])), "files": [str(f) for f in t["files"]]}
+            torch.set_rng_state(resume["rng"]["torch"])
+        except (KeyError, IndexError, TypeError, ValueError, AttributeError, RuntimeError) as exc:
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise CheckpointError(f"{latest_path}: checkpoint does not fit this configuration or is incomplete ({first[:200]})") from None
+        print(f"po4ncpa train: resuming {run_dir} at episode {state['episode']} of {int(tc.episodes)}", flush=True)
     else:
         agent.set_action_scale(estimate_mode_std(sim.optics, cfg, int(cfg.agent.action_scale_screens), seed))
+    remove_stale_files(run_dir, state["files"])
     agent.explore = True
     elapsed0 = state["elapsed_s"] - (time.perf_counter() - t_start)  # setup time counts in the budget
 
@@ -226,6 +337,17 @@ def run(cfg: DictConfig) -> Path:
     def elapsed() -> float:
         return elapsed0 + time.perf_counter() - t_start
 
+    def last_good() -> str:
+        if not (ckpt_dir / LATEST).is_file():
+            return "nothing was saved (no checkpoint yet)"
+        return f"nothing of it was saved; the last good checkpoint is {ckpt_dir / LATEST}"
+
+    def check_agent_finite(episode: int) -> None:
+        """:class:`RunFailure` if a network weight or optimiser state became NaN or inf."""
+        if not _finite(agent.state_dict(include_replay=False)):
+            raise RunFailure(f"training diverged: a network weight or optimiser state is NaN or inf after episode "
+                             f"{episode}; {last_good()} (try a lower agent.dynamics_lr / agent.policy_lr)")
+
     budget_s = None if tc.max_minutes is None else 60.0 * float(tc.max_minutes)
     progress = Progress(str(tc.progress), int(tc.episodes), state["episode"], int(tc.progress_every))
     n_env = int(tc.num_envs)
@@ -242,8 +364,11 @@ def run(cfg: DictConfig) -> Path:
             t2 = time.perf_counter()
             for name, value in losses.items():
                 if not math.isfinite(value) and agent.counters[name.replace("_loss", "_steps")] > 0:
-                    raise UserError(f"training diverged: {name.replace('_', ' ')} is {value} at episode {ks[-1]}; "
-                                    f"the last good checkpoint is {ckpt_dir / LATEST}")
+                    raise RunFailure(f"training diverged: {name.replace('_', ' ')} is {value} at episode {ks[-1]}; "
+                                     f"{last_good()} (try a lower agent.dynamics_lr / agent.policy_lr)")
+            if not _finite(res["images"]) or not _finite(res["dm_coeffs"]):
+                raise RunFailure(f"the simulation gave non-finite images or commands at episode {ks[-1]}; {last_good()}")
+            check_agent_finite(ks[-1])
             for i, k in enumerate(ks):
                 state["frames"] += int(res["strehl"].shape[1] - 1)
                 row = {"episode": k, "frames": state["frames"], "phase": phase,
@@ -269,7 +394,8 @@ def run(cfg: DictConfig) -> Path:
                     save_checkpoint(ckpt_dir / BEST, "best", config_yaml,
                                     agent.state_dict(include_replay=False, include_optimizers=False),
                                     trainer_state(full=False))
-            if state["episode"] % int(tc.checkpoint_every) < len(ks) or done:
+            every = int(tc.checkpoint_every)
+            if state["episode"] // every > (state["episode"] - len(ks)) // every or done:
                 save_checkpoint(ckpt_dir / LATEST, "latest", config_yaml, agent.state_dict(), trainer_state(full=True))
             for row in state["log"][-len(ks):]:
                 row["episode_io_s"] = (time.perf_counter() - t3) / len(ks)

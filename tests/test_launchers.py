@@ -67,6 +67,7 @@ def test_joblib_sweep_through_site_config(site):
     assert hydra_cfg["hydra"]["runtime"]["choices"]["hydra/launcher"] == "joblib"
 
 
+@pytest.mark.slow
 def test_submitit_local_sweep(tmp_path):
     """``hydra/launcher=submitit_local``: the submitit code path SLURM uses, on this machine."""
     pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
@@ -117,3 +118,56 @@ def test_compose_finds_site_configs(site, monkeypatch):
     assert {"default", "slurm", "workstation"} <= set(local_options())
     cfg = compose("inspect", ["local=workstation"], return_hydra_config=True)
     assert cfg.hydra.launcher.n_jobs == 2
+
+
+def test_experiment_sets_the_training_budget():
+    """An experiment config overrides train.yaml's own values (its budget takes effect)."""
+    from po4ncpa_cli.config import compose
+
+    cfg = compose("train", ["experiment=paper_svc_static"])
+    assert cfg.train.episodes == 200 and cfg.train.max_minutes == 20
+    assert compose("train", ["experiment=paper_svc_static", "train.episodes=3"]).train.episodes == 3
+
+
+#: A tiny training as an experiment file, so that the job directories are named after the sweep.
+TINY_EXPERIMENT = """# @package _global_
+defaults:
+  - override /telescope: tiny
+dm: {n_modes: 3}
+camera: {noise: false}
+sim: {episode_steps: 5}
+agent:
+  network: {channels: [4], strides: [2], hidden: 16}
+  ensemble_size: 2
+  minibatch: 8
+  action_scale_screens: 4
+  warmup_episodes: 1
+  dynamics_iters: 2
+  policy_iters: 1
+train: {episodes: 2, best_window: 1, torch_threads: 1, progress: lines, progress_every: 1}
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("launcher", ["joblib", "submitit_local"])
+def test_train_sweep(tmp_path, launcher):
+    """``po4ncpa train -m seed=0,1 coronagraph=svc,vvc``: four trainings, one directory each, named
+    after its overrides, each a complete run (the experiment file comes from ``<cwd>/conf``)."""
+    from po4ncpa_cli.checkpoint import load_checkpoint
+    from po4ncpa_cli.storage import read_episodes
+
+    (tmp_path / "conf" / "local").mkdir(parents=True)
+    (tmp_path / "conf" / "experiment").mkdir()
+    (tmp_path / "conf" / "experiment" / "tiny_sweep.yaml").write_text(TINY_EXPERIMENT)
+    sweep = tmp_path / "sweep"
+    res = po4ncpa("train", "-m", "seed=0,1", "coronagraph=svc,vvc", "experiment=tiny_sweep", f"hydra/launcher={launcher}",
+                  f"hydra.sweep.dir={sweep}", cwd=tmp_path, timeout=1500)
+    assert res.returncode == 0, res.stderr[-3000:]
+    dirs = job_dirs(sweep)
+    assert sorted(dirs) == sorted(f"coronagraph={c},experiment=tiny_sweep,seed={s}" for c in ("svc", "vvc") for s in (0, 1))
+    for name, run in dirs.items():
+        cfg = yaml.safe_load((run / ".hydra" / "config.yaml").read_text())
+        assert f"coronagraph={cfg['coronagraph']['type']}" in name and f"seed={cfg['seed']}" in name
+        assert cfg["telescope"]["pupil_pixels"] == 48 and cfg["train"]["episodes"] == 2
+        assert load_checkpoint(run / "checkpoints" / "latest.pt")["trainer"]["episode"] == 2
+        assert [e["episode"] for f in sorted((run / "episodes").glob("*.h5")) for e in read_episodes(f)[0]] == [0, 1]

@@ -56,6 +56,7 @@ def eval_files(run: Path) -> list[dict[Path, dict]]:
     return [{p.name: datasets(p) for p in sorted(d.glob("episodes_*.h5"))} for d in sorted((run / "eval").iterdir())]
 
 
+@pytest.mark.slow
 def test_baseline_evaluation_is_bit_identical_and_seeded(tmp_path):
     run = make_baseline_run(tmp_path)
     po4ncpa("evaluate", f"run={run}", *EVAL, cwd=tmp_path, hash_seed="1")
@@ -72,3 +73,49 @@ def test_baseline_evaluation_is_bit_identical_and_seeded(tmp_path):
         assert not np.array_equal(ol[key], ol_other[key]), f"eval.seed=1 gave the same {key}"
     # photon noise is on: two episodes of one run differ, and so do frames of one static episode
     assert not np.array_equal(ol["episodes/100000/images"][1], ol["episodes/100000/images"][2])
+
+
+#: A short po4ncpa training (about a second an episode), photon noise on.
+TRAIN = ["telescope=tiny", "dm.n_modes=3", "sim.episode_steps=5", "agent.network.channels=[4]",
+         "agent.network.strides=[2]", "agent.network.hidden=16", "agent.ensemble_size=2", "agent.minibatch=8",
+         "agent.action_scale_screens=4", "agent.warmup_episodes=1", "agent.dynamics_iters=2", "agent.policy_iters=1",
+         "train.best_window=1", "train.torch_threads=1", "train.episodes=3", "train.episodes_per_file=1",
+         "train.progress=none"]
+
+
+def training_datasets(run_dir: Path) -> dict[str, np.ndarray]:
+    """Every dataset of a run's episode files, and its final network weights."""
+    from po4ncpa_cli.checkpoint import load_checkpoint
+
+    out = {f"{p.name}/{k}": v for p in sorted((run_dir / "episodes").glob("*.h5")) for k, v in datasets(p).items()}
+    agent = load_checkpoint(run_dir / "checkpoints" / "latest.pt")["agent"]
+    out.update({f"{net}/{k}": v.numpy() for net in ("policy", "dynamics") for k, v in agent[net].items()})
+    return out
+
+
+def train_in_process(run_dir: Path, *extra: str) -> Path:
+    from po4ncpa_cli.train import run
+
+    return run(compose("train", [*TRAIN, f"train.run_dir={run_dir}", *extra]))
+
+
+def test_training_is_bit_identical_and_seeded(tmp_path):
+    a = training_datasets(train_in_process(tmp_path / "a"))
+    b = training_datasets(train_in_process(tmp_path / "b"))
+    c = training_datasets(train_in_process(tmp_path / "c", "seed=1"))
+    assert len([k for k in a if k.endswith("/images")]) == 3
+    assert_identical(a, b, "same seed")
+    for key in ("train_000000-000000.h5/episodes/000000/images", "train_000000-000000.h5/episodes/000000/ncpa_coeffs"):
+        assert not np.array_equal(a[key], c[key]), f"seed=1 gave the same {key}"
+    assert any(not np.array_equal(a[k], c[k]) for k in a if k.startswith("policy/")), "seed=1 gave the same policy"
+
+
+@pytest.mark.slow
+def test_training_is_bit_identical_across_processes(tmp_path):
+    """The same training by the console script in two processes with different hash seeds, and
+    in this process: identical episode files and weights."""
+    for name, hash_seed in (("p1", "1"), ("p2", "2")):
+        po4ncpa("train", *TRAIN, f"hydra.run.dir={tmp_path / name}", cwd=tmp_path, hash_seed=hash_seed)
+    p1, p2 = training_datasets(tmp_path / "p1"), training_datasets(tmp_path / "p2")
+    assert_identical(p1, p2, "two processes")
+    assert_identical(p1, training_datasets(train_in_process(tmp_path / "inproc")), "process vs in-process")

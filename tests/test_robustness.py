@@ -32,6 +32,12 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 DOC = REPO / "docs" / "bad-inputs.md"
 TINY = ["telescope=tiny", "dm.n_modes=5", "camera.noise=false"]
+#: A po4ncpa training of about a second an episode (as in test_resume.py).
+SMALL = ["telescope=tiny", "dm.n_modes=3", "camera.noise=false", "sim.episode_steps=5",
+         "agent.network.channels=[4]", "agent.network.strides=[2]", "agent.network.hidden=16", "agent.ensemble_size=2",
+         "agent.minibatch=8", "agent.action_scale_screens=4", "agent.warmup_episodes=1", "agent.dynamics_iters=2",
+         "agent.policy_iters=1", "train.best_window=1", "train.torch_threads=1", "train.checkpoint_every=1",
+         "train.episodes_per_file=1", "train.progress=none"]
 
 
 @dataclass
@@ -52,6 +58,7 @@ class Case:
     check: Optional[Callable[[Path], None]] = None
     call: Optional[Callable[[Path], None]] = None
     marks: list = field(default_factory=list)
+    shown: Optional[str] = None  # the command as the table shows it (default: args)
 
 
 # --------------------------------------------------------------------------------------------
@@ -228,6 +235,108 @@ def run_with(checkpoint_setup: Callable[[Path], None], name: str = "best.pt") ->
     return setup
 
 
+def resumable_run(tmp: Path) -> None:
+    """A run directory of a tiny config with a checkpoint (no networks: it is refused later)."""
+    from po4ncpa_cli.config import compose, to_yaml
+
+    run = train_run_dir(tmp)
+    (run / ".hydra" / "overrides.yaml").write_text("".join(f"- {o}\n" for o in TINY))
+    payload = checkpoint_payload()
+    payload["config_yaml"] = to_yaml(compose("train", TINY))
+    write_checkpoint(tmp, payload)
+
+
+_HELD_LOCKS: list = []
+
+
+def run_dir_in_use(tmp: Path) -> None:
+    """Another po4ncpa train holds the run directory's lock (here: this process, on another fd)."""
+    from po4ncpa_cli.train import lock_run_dir
+
+    (tmp / "run").mkdir()
+    _HELD_LOCKS.append(lock_run_dir(tmp / "run"))
+
+
+def release_locks(tmp: Path) -> None:
+    while _HELD_LOCKS:
+        _HELD_LOCKS.pop().close()
+
+
+def nan_loss_at_episode_2(monkeypatch, tmp: Path) -> None:
+    from po4ncpa_cli.agents.po4ncpa import Po4ncpaAgent
+
+    original, calls = Po4ncpaAgent.update, []
+
+    def update(self, n_episodes=1):
+        losses = original(self, n_episodes)
+        calls.append(1)
+        return {k: float("nan") for k in losses} if len(calls) == 3 else losses
+
+    monkeypatch.setattr(Po4ncpaAgent, "update", update)
+
+
+def nan_weights_at_episode_2(monkeypatch, tmp: Path) -> None:
+    import torch
+
+    from po4ncpa_cli.agents.po4ncpa import Po4ncpaAgent
+
+    original, calls = Po4ncpaAgent.update, []
+
+    def update(self, n_episodes=1):
+        losses = original(self, n_episodes)
+        calls.append(1)
+        if len(calls) == 3:
+            with torch.no_grad():
+                next(self.policy.parameters()).fill_(float("inf"))
+        return losses
+
+    monkeypatch.setattr(Po4ncpaAgent, "update", update)
+
+
+def full_disk_after(n_writes: int):
+    """From the ``n_writes + 1``-th atomic rename on, the disk is full."""
+
+    def inject(monkeypatch, tmp: Path) -> None:
+        original, calls = os.replace, []
+
+        def replace(src, dst):
+            calls.append(dst)
+            if len(calls) > n_writes:
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(dst))
+            return original(src, dst)
+
+        monkeypatch.setattr("po4ncpa_cli.storage.os.replace", replace)
+
+    return inject
+
+
+def training_files_intact(min_episode: int) -> Callable[[Path], None]:
+    """After a failed training: the latest checkpoint loads, holds finite weights, is at least at
+    ``min_episode``; every HDF5 file reads; the log's episodes are 0..n-1; no temporary file."""
+
+    def check(tmp: Path) -> None:
+        import csv
+
+        import torch
+
+        from po4ncpa_cli.checkpoint import load_checkpoint
+        from po4ncpa_cli.storage import read_episodes
+
+        run = tmp / "run"
+        latest = load_checkpoint(run / "checkpoints" / "latest.pt")
+        assert latest["trainer"]["episode"] >= min_episode
+        for net in ("policy", "dynamics"):
+            assert all(torch.isfinite(v).all() for v in latest["agent"][net].values() if v.is_floating_point())
+        for f in (run / "episodes").glob("*.h5"):
+            read_episodes(f)
+        with open(run / "train_log.csv") as fh:
+            episodes = [int(r["episode"]) for r in csv.DictReader(fh)]
+        assert episodes == list(range(len(episodes))) and len(episodes) >= min_episode
+        assert not list(run.rglob("*.tmp-*"))
+
+    return check
+
+
 def full_disk_on_replace(monkeypatch, tmp: Path) -> None:
     """Every atomic rename fails as on a full disk (the temporary file is written, then lost)."""
 
@@ -302,6 +411,13 @@ CASES: list[Case] = [
          "po4ncpa: error: train.max_minutes=-5 is not allowed: must be null or > 0 minutes"),
     Case("range-screens", "zero screens", ["inspect", "inspect.screens=0"],
          "po4ncpa: error: inspect.screens=0 is not allowed: must be an integer >= 1"),
+    Case("conflicting-flags", "Hydra flags that exclude each other", ["inspect", "-m", "--cfg", "job"],
+         "po4ncpa: error: Only one of --run, --multirun, --cfg, --info and --shell_completion can be specified"),
+    Case("sweep-name-too-long", "a multirun whose job directory names would exceed 255 bytes",
+         ["inspect", "-m", "seed=0,1", "telescope.name=" + "x" * 250],
+         "po4ncpa: error: the job directories of this multirun would be named after 272 bytes of overrides (the file "
+         "system allows 255): move fixed settings into a config file (experiment=..., local=...) or name the jobs by "
+         "number: 'hydra.sweep.subdir=${hydra.job.num}'", shown="po4ncpa inspect -m seed=0,1 telescope.name=<250 x>"),
     # ---- files and directories
     Case("unwritable-output", "output directory that cannot be created",
          ["inspect", *TINY, "inspect.screens=1", "hydra.run.dir=/proc/po4ncpa/x"],
@@ -327,8 +443,44 @@ CASES: list[Case] = [
     Case("run-ckpt-foreign", "someone else's torch checkpoint", ["evaluate", "run={tmp}/run"],
          "po4ncpa: error: {tmp}/run/checkpoints/best.pt: not a po4ncpa checkpoint", setup=run_with(foreign_checkpoint)),
     Case("run-ckpt-hollow", "po4ncpa checkpoint missing its networks", ["evaluate", "run={tmp}/run"],
-         "po4ncpa: error: {tmp}/run/checkpoints/best.pt: ...", setup=run_with(lambda t: write_checkpoint(t, checkpoint_payload())),
-         marks=[pytest.mark.xfail(reason="load_agent lets a KeyError through (being fixed)", strict=True)]),
+         "po4ncpa: error: {tmp}/run/checkpoints/best.pt: incomplete or malformed po4ncpa checkpoint ('agent_config_yaml')",
+         setup=run_with(lambda t: write_checkpoint(t, checkpoint_payload()))),
+    # ---- po4ncpa train: resuming and training failures
+    Case("resume-missing", "`resume=` pointing nowhere", ["train", "resume={tmp}/nowhere"],
+         "po4ncpa: error: resume={tmp}/nowhere: no such directory"),
+    Case("resume-no-checkpoint", "`resume=` a directory without checkpoint", ["train", "resume={tmp}"],
+         "po4ncpa: error: resume={tmp}: no checkpoint to resume from ({tmp}/checkpoints/latest.pt is missing)"),
+    Case("resume-pickled-code", "resuming from a checkpoint carrying pickled code (would create a file)",
+         ["train", "resume={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/checkpoints/latest.pt: refused: the file holds something other than tensors and "
+         "plain data (possibly code), which is never executed (...)", setup=run_with(pickled_code_checkpoint, "latest.pt"),
+         check=no_canary),
+    Case("resume-truncated", "resuming from a truncated checkpoint", ["train", "resume={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/checkpoints/latest.pt: truncated or corrupt checkpoint (...)",
+         setup=run_with(truncated_checkpoint, "latest.pt")),
+    Case("resume-other-config", "resuming with another system", ["train", "resume={tmp}/run", "coronagraph=vvc"],
+         "po4ncpa: error: {tmp}/run holds a run trained with coronagraph.type='svc', not 'vvc': resume it with its own "
+         "config (po4ncpa train resume={tmp}/run) or train in another directory", setup=resumable_run),
+    Case("run-dir-in-use", "a second `po4ncpa train` into a directory in use", ["train", *TINY, "hydra.run.dir={tmp}/run"],
+         "po4ncpa: error: {tmp}/run is in use by another po4ncpa train (pid ...); wait for it or use another directory",
+         setup=run_dir_in_use, check=release_locks),
+    Case("budget-too-small", "a time budget too small for one episode",
+         ["train", *SMALL, "train.max_minutes=0.0001", "hydra.run.dir={tmp}/run"],
+         "po4ncpa: error: no episode ran: the budget was spent before the first episode (raise train.max_minutes)"),
+    Case("train-nan-loss", "NaN loss in training (injected at episode 2)",
+         ["train", *SMALL, "train.episodes=4", "hydra.run.dir={tmp}/run"],
+         "po4ncpa: error: training diverged: dynamics loss is nan at episode 2; nothing of it was saved; the last good "
+         "checkpoint is {tmp}/run/checkpoints/latest.pt (try a lower agent.dynamics_lr / agent.policy_lr)", exit=1,
+         inject=nan_loss_at_episode_2, check=training_files_intact(2)),
+    Case("train-inf-weights", "infinite network weights in training (injected at episode 2)",
+         ["train", *SMALL, "train.episodes=4", "hydra.run.dir={tmp}/run"],
+         "po4ncpa: error: training diverged: a network weight or optimiser state is NaN or inf after episode 2; nothing "
+         "of it was saved; the last good checkpoint is {tmp}/run/checkpoints/latest.pt (try a lower agent.dynamics_lr / "
+         "agent.policy_lr)", exit=1, inject=nan_weights_at_episode_2, check=training_files_intact(2)),
+    Case("train-full-disk", "full disk in the middle of a training (renames fail with ENOSPC from the 9th file on)",
+         ["train", *SMALL, "train.episodes=6", "hydra.run.dir={tmp}/run"],
+         "po4ncpa: error: ...: No space left on device; files written before are intact (every write is atomic); "
+         "free some space and rerun", exit=1, inject=full_disk_after(8), check=training_files_intact(1)),
     Case("sweep-job-fails-joblib", "a job of a multirun (joblib) fails at run time",
          ["evaluate", "-m", "run={tmp}/nowhere", "hydra/launcher=joblib", "hydra.sweep.dir={tmp}/sweep"],
          "po4ncpa: error: run={tmp}/nowhere: no such directory"),
@@ -510,7 +662,7 @@ def render_table() -> str:
 
     rows = ["| Bad input | Tried | What the user sees | Exit status (CLI) or exception (API) | Test id |", "|---|---|---|---|---|"]
     for c in CASES:
-        tried = " ".join(c.args) if c.kind == "api" else "po4ncpa " + " ".join(c.args)
+        tried = c.shown or (" ".join(c.args) if c.kind == "api" else "po4ncpa " + " ".join(c.args))
         rows.append(f"| {cell(c.what)} | {code(tried)} | {code(c.sees)} | {c.exit} | `{c.id}` |")
     return "\n".join([BEGIN, *rows, END])
 

@@ -1,0 +1,200 @@
+"""Resume after a crash (issue 6): SIGKILL mid-run, relaunch, nothing lost or duplicated, and the
+resumed run is bit-for-bit the uninterrupted one. ``resume=<run dir>`` and the automatic resume
+of a relaunch into the same directory (SLURM requeue)."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from po4ncpa_cli.checkpoint import load_checkpoint
+from po4ncpa_cli.config import compose
+from po4ncpa_cli.storage import read_episodes
+
+#: Tiny and fast (about a second an episode): 48-px pupil, 3 modes, no noise, 5-frame episodes,
+#: small networks, one torch thread (so that in-process and subprocess runs are bit-identical).
+SMALL = ["telescope=tiny", "dm.n_modes=3", "camera.noise=false", "sim.episode_steps=5",
+         "agent.network.channels=[4]", "agent.network.strides=[2]", "agent.network.hidden=16", "agent.ensemble_size=2",
+         "agent.minibatch=8", "agent.action_scale_screens=4", "agent.warmup_episodes=1", "agent.dynamics_iters=2",
+         "agent.policy_iters=1", "train.best_window=1", "train.torch_threads=1"]
+#: Every episode checkpointed and in its own HDF5 file, all kept: the strictest bookkeeping.
+EVERY = ["train.checkpoint_every=1", "train.episodes_per_file=1", "train.keep_episode_files=1000"]
+
+
+def cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "po4ncpa_cli.cli", "train", *args]
+
+
+def read_log(run_dir: Path) -> list[dict[str, str]]:
+    with open(run_dir / "train_log.csv") as fh:
+        return list(csv.DictReader(fh))
+
+
+def h5_episodes(run_dir: Path) -> list[dict]:
+    """Every training episode on disk, in file order; each file must be readable."""
+    out = []
+    for path in sorted((run_dir / "episodes").glob("*.h5")):
+        out += read_episodes(path)[0]
+    return out
+
+
+def checkpoint_episode(run_dir: Path) -> int:
+    try:
+        return int(load_checkpoint(run_dir / "checkpoints" / "latest.pt")["trainer"]["episode"])
+    except Exception:  # absent, or being replaced right now
+        return -1
+
+
+def assert_complete(run_dir: Path, episodes: int) -> None:
+    """Every file readable, episodes 0..n-1 exactly once in the HDF5 files and in the log."""
+    eps = h5_episodes(run_dir)
+    assert [e["episode"] for e in eps] == list(range(episodes)), "HDF5 episodes not consecutive"
+    rows = read_log(run_dir)
+    assert [int(r["episode"]) for r in rows] == list(range(episodes)), "log has a gap or a duplicate"
+    frames = [int(r["frames"]) for r in rows]
+    assert frames == [5 * (k + 1) for k in range(episodes)]
+    assert checkpoint_episode(run_dir) == episodes
+    assert not list(run_dir.rglob("*.tmp-*")), "temporary files left behind"
+
+
+def comparable(rows: list[dict[str, str]]) -> list[list[str]]:
+    """Log columns that are not wall times."""
+    cols = ["episode", "frames", "phase", "mean_strehl", "mean_reward", "mean_residual_rms_nm", "dynamics_loss",
+            "policy_loss"]
+    return [[r[c] for c in cols] for r in rows]
+
+
+def assert_same_run(a: Path, b: Path) -> None:
+    ea, eb = h5_episodes(a), h5_episodes(b)
+    assert len(ea) == len(eb)
+    for x, y in zip(ea, eb):
+        for key in ("images", "dm_coeffs", "ncpa_coeffs", "strehl", "reward"):
+            assert x[key].tobytes() == y[key].tobytes(), f"episode {x['episode']}: {key} differs"
+    assert comparable(read_log(a)) == comparable(read_log(b))
+    wa = load_checkpoint(a / "checkpoints" / "latest.pt")["agent"]
+    wb = load_checkpoint(b / "checkpoints" / "latest.pt")["agent"]
+    for net in ("policy", "dynamics"):
+        for k in wa[net]:
+            assert wa[net][k].numpy().tobytes() == wb[net][k].numpy().tobytes(), f"{net}.{k} differs"
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """An uninterrupted 6-episode run (in-process)."""
+    from po4ncpa_cli.train import run
+
+    root = tmp_path_factory.mktemp("reference")
+    return run(compose("train", SMALL + EVERY + ["train.episodes=6", "train.progress=none", f"train.run_dir={root / 'run'}"]))
+
+
+@pytest.mark.slow
+def test_sigkill_mid_run_then_relaunch_resumes_without_loss(tmp_path, reference):
+    run_dir = tmp_path / "run"
+    args = cli(*SMALL, *EVERY, "train.episodes=6", "train.progress=lines", "train.progress_every=1",
+               f"hydra.run.dir={run_dir}")
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.time() + 300
+    while checkpoint_episode(run_dir) < 2 and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before it could be killed:\n" + proc.stderr.read()[-2000:]
+    time.sleep(0.3)  # somewhere inside the next episode or its writes
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    killed_at = checkpoint_episode(run_dir)
+    assert 2 <= killed_at < 6
+    # every file on disk after the kill is readable (a file is complete or absent)
+    h5_episodes(run_dir)
+    # the same command again: an automatic resume, as a SLURM requeue does
+    done = subprocess.run(args, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert f"resuming {run_dir} at episode {killed_at}" in done.stdout + done.stderr
+    assert_complete(run_dir, 6)
+    assert_same_run(run_dir, reference)
+    # the non-interactive progress: one line per episode of the resumed part
+    lines = [line for line in done.stderr.splitlines() if line.startswith("po4ncpa train: episode ")]
+    assert [int(line.split()[3]) for line in lines] == list(range(killed_at + 1, 7))
+
+
+@pytest.mark.slow
+def test_resume_option_extends_a_finished_run(tmp_path, reference):
+    """``resume=<dir>`` alone continues a run with its own config (its overrides are reused);
+    only the budget may change; nothing is created elsewhere."""
+    run_dir = tmp_path / "run"
+    first = subprocess.run(cli(*SMALL, *EVERY, "train.episodes=3", f"hydra.run.dir={run_dir}"), capture_output=True,
+                           text=True, timeout=600, cwd=tmp_path)
+    assert first.returncode == 0, first.stderr[-3000:]
+    more = subprocess.run(cli(f"resume={run_dir}", "train.episodes=6"), capture_output=True, text=True, timeout=600,
+                          cwd=tmp_path)
+    assert more.returncode == 0, more.stderr[-3000:]
+    assert not (tmp_path / "outputs").exists(), "resume created another run directory"
+    assert_complete(run_dir, 6)
+    assert_same_run(run_dir, reference)
+
+
+
+
+def run_cli(args: list[str]) -> int:
+    """``po4ncpa <args>`` in-process; its exit status."""
+    from po4ncpa_cli.cli import main
+
+    argv = sys.argv[:]
+    try:
+        main(args)
+        return 0
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else 1
+    finally:
+        sys.argv = argv
+
+
+def test_full_disk_then_rerun_resumes_without_loss(tmp_path, reference, monkeypatch, capfd):
+    """The disk fills up mid-run (every rename from the 10th on fails with ENOSPC): one line, exit 1,
+    every file on disk intact; the same command once space is back finishes the run, bit for bit
+    the uninterrupted one."""
+    import errno
+
+    run_dir = tmp_path / "run"
+    args = ["train", *SMALL, *EVERY, "train.episodes=6", "train.progress=none", f"hydra.run.dir={run_dir}"]
+    original, calls = os.replace, []
+
+    def replace(src, dst):
+        calls.append(dst)
+        if len(calls) > 9:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(dst))
+        return original(src, dst)
+
+    monkeypatch.setattr("po4ncpa_cli.storage.os.replace", replace)
+    assert run_cli(args) == 1
+    err = [line for line in capfd.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and "No space left on device" in err[0], err
+    stopped_at = checkpoint_episode(run_dir)
+    assert 1 <= stopped_at < 6
+    h5_episodes(run_dir)  # all readable
+    monkeypatch.setattr("po4ncpa_cli.storage.os.replace", original)
+    assert run_cli(args) == 0
+    assert f"resuming {run_dir} at episode {stopped_at}" in capfd.readouterr().out
+    assert_complete(run_dir, 6)
+    assert_same_run(run_dir, reference)
+
+
+def test_progress_is_a_line_every_n_episodes_off_a_terminal(capsys):
+    from po4ncpa_cli.train import Progress
+
+    progress = Progress("auto", total=6, initial=0, every=2)  # pytest's stderr is not a terminal
+    assert progress.bar is None and progress.mode == "lines"
+    for k in range(6):
+        progress.update(1, {"episode": k, "frames": 5 * (k + 1), "wall_time_s": float(k), "mean_strehl": 0.9,
+                            "mean_residual_rms_nm": 300.0, "dynamics_loss": 1.0, "policy_loss": 2.0, "phase": "policy"})
+    progress.close()
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert [line.split()[3] for line in lines] == ["2", "4", "6"]
+    assert all(line.startswith("po4ncpa train: episode ") and "Strehl=0.9000" in line for line in lines)
