@@ -24,6 +24,7 @@ Files: ``<run>/checkpoints/latest.pt`` and ``<run>/checkpoints/best.pt``.
 
 from __future__ import annotations
 
+import io
 import json
 import pickle
 import zipfile
@@ -60,8 +61,11 @@ def save_checkpoint(path: Path | str, kind: str, config_yaml: str, agent_state: 
                "packages": json.dumps(package_versions()), "agent": agent_state, "trainer": trainer_state or {},
                "rng": {"torch": torch.get_rng_state()}}
     path = Path(path)
+    buffer = io.BytesIO()  # serialise in memory: torch.save reports a full disk as a RuntimeError
+    torch.save(payload, buffer)
     with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
+        with open(tmp, "wb") as fh:  # plain file I/O: a full disk is an OSError (ENOSPC)
+            fh.write(buffer.getbuffer())
     return path
 
 

@@ -65,7 +65,9 @@ def package_versions() -> dict[str, str]:
 def atomic_path(path: Path | str) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success fsync and rename it onto ``path``.
 
-    On any exception the temporary file is removed and ``path`` is left as it was.
+    On any exception the temporary file is removed and ``path`` is left as it was. An OS error
+    (full disk, quota, read-only file system) comes out as one ``OSError`` naming ``path`` with
+    the plain system message, whatever library wrote the file (h5py's are several lines long).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -75,9 +77,26 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
+        _fsync_dir(path.parent)
+    except BaseException as exc:
         tmp.unlink(missing_ok=True)
+        if isinstance(exc, OSError) and exc.errno:
+            raise OSError(exc.errno, os.strerror(exc.errno), str(path)) from None
         raise
+
+
+def _fsync_dir(folder: Path) -> None:
+    """Make a rename durable (a crash of the machine, not only of the process, keeps it)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:  # pragma: no cover - platforms without directory descriptors
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # pragma: no cover - file systems that refuse it
+        pass
+    finally:
+        os.close(fd)
 
 
 def write_episodes(path: Path | str, episodes: Sequence[Mapping[str, Any]], attrs: Mapping[str, Any]) -> Path:

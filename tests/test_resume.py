@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import csv
 import os
+import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -198,3 +200,33 @@ def test_progress_is_a_line_every_n_episodes_off_a_terminal(capsys):
     lines = capsys.readouterr().err.strip().splitlines()
     assert [line.split()[3] for line in lines] == ["2", "4", "6"]
     assert all(line.startswith("po4ncpa train: episode ") and "Strehl=0.9000" in line for line in lines)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("unshare") is None or os.geteuid() != 0, reason="needs unshare and root for a tmpfs")
+def test_real_full_disk_then_more_space_resumes(tmp_path, reference):
+    """A real full disk: a 3 MiB tmpfs (in a private mount namespace) fills up during the second
+    checkpoint. One line, exit 1, every file left readable; after the tmpfs is enlarged the same
+    command finishes the run, identical to the uninterrupted one."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    cmd = " ".join(shlex.quote(a) for a in cli(*SMALL, *EVERY, "train.episodes=6", "train.progress=none",
+                                                  f"hydra.run.dir={disk}/run"))
+    t = shlex.quote(str(tmp_path))
+    script = (f"mount -t tmpfs -o size=3m tmpfs {disk} || exit 99; "
+              f"{cmd} >{t}/first.out 2>{t}/first.err; echo $? >{t}/first.rc; cp -a {disk}/run {t}/after_fail; "
+              f"mount -o remount,size=256m {disk} && {cmd} >{t}/second.out 2>&1; echo $? >{t}/second.rc; "
+              f"cp -a {disk}/run {t}/final")
+    res = subprocess.run(["unshare", "-rm", "sh", "-c", script], capture_output=True, text=True, timeout=900)
+    if res.returncode == 99:
+        pytest.skip("tmpfs mounts are not allowed here: " + res.stderr.strip()[:200])
+    assert (tmp_path / "first.rc").read_text().strip() == "1"
+    err = [line for line in (tmp_path / "first.err").read_text().splitlines() if line.strip()]
+    assert len(err) == 1 and "No space left on device" in err[0] and "Traceback" not in err[0], err
+    failed = tmp_path / "after_fail"
+    h5_episodes(failed)  # every episode file readable
+    assert checkpoint_episode(failed) >= 1
+    assert not list(failed.rglob("*.tmp-*"))
+    assert (tmp_path / "second.rc").read_text().strip() == "0", (tmp_path / "second.out").read_text()[-3000:]
+    assert_complete(tmp_path / "final", 6)
+    assert_same_run(tmp_path / "final", reference)
