@@ -18,17 +18,26 @@ engine's device).
 How
 ---
 The coronagraph is linear in the pupil field ``E = a A exp(2 pi i OPD / lambda)`` (``a`` the
-photometric amplitude, ``A`` the aperture). The pupil-to-detector map of each charge,
-``M = D L V`` (``V`` the multi-scale vortex, ``L`` the Lyot stop, ``D`` the detector MFT), is
-assembled once from HCIPy's own matrices and masks (:class:`MultiScaleVortex` holds them and
-applies them batched, forward and adjoint), restricted to the pixels where ``A > 0`` and with
-``a A`` and the detector pixel area folded in, so that ``image = |M exp(i phi)|^2`` in photons.
-``M`` has rank far below its 1089 rows (the detector field is band-limited by the Lyot stop), so
-the default ``method="lowrank"`` keeps its singular vectors down to ``rank_rtol`` of the largest
-singular value: ``M ~= U_r (S_r V_r^H)`` and a frame costs ``r (n_support + n_det)`` complex
-multiply-adds per charge instead of ``n_det n_support`` (``"dense"``) or HCIPy's multi-scale
-transforms (``"transforms"``, the batched transforms themselves). Without coronagraph the plain
-and Lyot images use the separable detector MFT directly, which is cheapest.
+photometric amplitude, ``A`` the aperture). For each charge ``l`` the pupil-to-detector map is
+``M_l = G V_l``: ``V_l`` HCIPy's multi-scale vortex (:class:`MultiScaleVortex` holds its FFT
+filter, MFT matrices and windowed masks and applies them batched, forward and exact adjoint) and
+``G = D L`` the Lyot stop and the detector MFT (HCIPy's ``FraunhoferPropagator``), common to all
+charges. The detector field is band-limited by the Lyot stop, so ``G``'s singular values fall
+fast: at N = 128, 265 of the 1089 lie above ``rank_rtol = 1e-5`` of the largest. The top
+eigenvectors ``U_r`` of ``G G^H`` (cheap from the separable MFT) span the detector fields, and
+``W_l = U_r^H M_l`` (``r x n_support``, with ``a A`` and the pixel area folded in) follows from
+``r`` adjoint propagations; then ``image = |U_r (W_l exp(i phi))|^2`` photons. All of this is
+assembled once (complex128, a few seconds at N = 128, cached per process and optionally on disk,
+see ``_load_or_build``) and applied in complex64.
+
+Cost per frame and charge at N = 128: ``r (n_support + n_det)`` = 265 x (11984 + 1089) = 3.5 M
+complex multiply-adds (``"lowrank"``, default), against 13 M for the dense operator
+(``"dense"``) and ~17.5 M for the batched multi-scale transforms (``"transforms"``). Measured
+(``python -m po4ncpa_cli.bench --methods``: one thread, batch 64, shared 2-core machine at load
+average ~7, so absolute figures are inflated), ms per frame, SVC / VVC: lowrank 1.2 / 1.9,
+dense 2.9 / 7.0 (and 23 / 61 s to build), transforms 10.8 / 20.2, HCIPy 19 / 41; in a quieter
+moment lowrank ran at 0.45 ms (SVC). Without coronagraph the plain and Lyot images use the
+separable detector MFT directly, which is cheapest.
 
 Also here, for the batched simulator: :class:`TorchNcpa` (static and frozen-flow von Karman
 screens for B sub-environments, the same spectral model and random numbers as HCIPy's
