@@ -278,7 +278,7 @@ def run(cfg: DictConfig) -> Path:
         resume = load_checkpoint(latest_path)
         check_same_run(resume, cfg, run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    lock = lock_run_dir(run_dir)  # noqa: F841  (held until the process ends)
+    lock = lock_run_dir(run_dir)  # held until run() ends (or the process dies)
     device = resolve_device(str(cfg.device))
     if tc.torch_threads is not None:
         torch.set_num_threads(int(tc.torch_threads))
@@ -352,8 +352,13 @@ def run(cfg: DictConfig) -> Path:
     progress = Progress(str(tc.progress), int(tc.episodes), state["episode"], int(tc.progress_every))
     n_env = int(tc.num_envs)
     last_plot = state["episode"]
+    chunk_s = 0.0  # wall time of the last batch of episodes: the budget is not overrun by one more
+
+    def budget_left() -> bool:
+        return budget_s is None or elapsed() + chunk_s < budget_s
+
     try:
-        while state["episode"] < int(tc.episodes) and (budget_s is None or elapsed() < budget_s):
+        while state["episode"] < int(tc.episodes) and budget_left():
             ks = list(range(state["episode"], min(state["episode"] + n_env, int(tc.episodes))))
             phase = "warmup" if agent.in_warmup else ("explore" if agent.exploration_std() > 0 else "policy")
             t0 = time.perf_counter()
@@ -380,7 +385,8 @@ def run(cfg: DictConfig) -> Path:
                 state["log"].append(row)
             state["pending"].extend(to_storage(res, "po4ncpa", seed))
             state["episode"] = ks[-1] + 1
-            done = state["episode"] >= int(tc.episodes) or (budget_s is not None and elapsed() >= budget_s)
+            chunk_s = time.perf_counter() - t0
+            done = state["episode"] >= int(tc.episodes) or not budget_left()
 
             # Files: HDF5 chunk, best and latest checkpoints, log, curve.
             t3 = time.perf_counter()
@@ -407,6 +413,7 @@ def run(cfg: DictConfig) -> Path:
             progress.update(len(ks), state["log"][-1])
     finally:
         progress.close()
+        lock.close()  # run() may be called again in this process (tests, scripts) on the same directory
     if not state["log"]:
         raise UserError("no episode ran: the budget was spent before the first episode (raise train.max_minutes)")
     last = state["log"][-1]

@@ -134,7 +134,7 @@ def test_policy_loss_is_taken_on_the_same_rollout_it_trains_through(small_cfg, s
     horizon = len(rollout.predictions)
     assert agent.cfg.h_min <= horizon <= agent.cfg.h_max and rollout.members == [-1] * horizon
     assert loss_per_step * horizon == pytest.approx(ref_loss, rel=1e-5)
-    assert float(rollout_loss(rollout, 0.0)) == pytest.approx(ref_loss, rel=1e-5)
+    assert float(rollout_loss(rollout, 0.0).detach()) == pytest.approx(ref_loss, rel=1e-5)
     grads = [p.grad for p in agent.policy.parameters()]
     for g, r in zip(grads, ref_grads):
         torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-9)
@@ -331,3 +331,10 @@ def test_run_episodes_gives_every_episode_its_own_screen_and_frames(small_cfg, s
     assert np.array_equal(again["ncpa_coeffs"][0], res["ncpa_coeffs"][1])
     s = summarize(res, skip=1)
     assert s["frames"] == 3 * (T - 1) and s["residual_rms_nm"] > 0
+
+
+def test_hollow_checkpoint_is_a_one_line_error(small_sim, tmp_path):
+    path = save_checkpoint(tmp_path / "hollow.pt", "best", "seed: 0\n", {})
+    with pytest.raises(CheckpointError, match="incomplete|malformed") as err:
+        load_agent(path, AgentSpec.from_simulator(small_sim))
+    assert "\n" not in str(err.value)
