@@ -171,3 +171,13 @@ def test_train_sweep(tmp_path, launcher):
         assert cfg["telescope"]["pupil_pixels"] == 48 and cfg["train"]["episodes"] == 2
         assert load_checkpoint(run / "checkpoints" / "latest.pt")["trainer"]["episode"] == 2
         assert [e["episode"] for f in sorted((run / "episodes").glob("*.h5")) for e in read_episodes(f)[0]] == [0, 1]
+    if launcher == "submitit_local":
+        # The same sweep again into the same directories (a requeued or restarted sweep): every job
+        # resumes its run and, its budget being spent, ends at once without a new episode.
+        again = po4ncpa("train", "-m", "seed=0,1", "coronagraph=svc,vvc", "experiment=tiny_sweep",
+                        f"hydra/launcher={launcher}", f"hydra.sweep.dir={sweep}", cwd=tmp_path, timeout=1500)
+        assert again.returncode == 0, again.stderr[-3000:]
+        logs = "".join(p.read_text() for p in (sweep / ".submitit").rglob("*_log.out"))
+        assert logs.count("resuming ") == 4 and logs.count("at episode 2 of 2") == 4
+        for run in dirs.values():
+            assert load_checkpoint(run / "checkpoints" / "latest.pt")["trainer"]["episode"] == 2
