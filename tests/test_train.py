@@ -57,8 +57,10 @@ def test_train_writes_the_run_directory(tmp_path, capsys):
     assert best["kind"] == "best" and "replay" not in best["agent"]
 
 
-def test_every_training_episode_has_a_new_screen(tmp_path):
-    run_dir = run(small(tmp_path, "train.episodes=4", "train.episodes_per_file=4", "train.keep_episode_files=2"))
+@pytest.mark.parametrize("ncpa", ["static", "dynamic"])
+def test_every_training_episode_has_a_new_screen(tmp_path, ncpa):
+    run_dir = run(small(tmp_path, "train.episodes=4", "train.episodes_per_file=4", "train.keep_episode_files=2",
+                        f"ncpa={ncpa}"))
     (f,) = (run_dir / "episodes").glob("*.h5")
     eps, _ = read_episodes(f)
     first = np.stack([e["ncpa_coeffs"][0] for e in eps])
@@ -66,6 +68,9 @@ def test_every_training_episode_has_a_new_screen(tmp_path):
     for i in range(4):
         for j in range(i):
             assert not np.allclose(first[i], first[j]), f"episodes {j} and {i} replay the same screen"
+    frames = np.stack([e["ncpa_coeffs"] for e in eps])  # (episode, frame, mode)
+    moving = not np.allclose(frames[:, 0], frames[:, -1])
+    assert moving == (ncpa == "dynamic"), "a static screen is constant within its episode, a dynamic one moves"
 
 
 def test_wall_time_budget_stops_training(tmp_path):
