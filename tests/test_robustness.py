@@ -246,6 +246,11 @@ def resumable_run(tmp: Path) -> None:
     write_checkpoint(tmp, payload)
 
 
+def corrupt_overrides(tmp: Path) -> None:
+    resumable_run(tmp)
+    (tmp / "run" / ".hydra" / "overrides.yaml").write_text("- [unclosed\n")
+
+
 _HELD_LOCKS: list = []
 
 
@@ -461,6 +466,10 @@ CASES: list[Case] = [
     Case("resume-other-config", "resuming with another system", ["train", "resume={tmp}/run", "coronagraph=vvc"],
          "po4ncpa: error: {tmp}/run holds a run trained with coronagraph.type='svc', not 'vvc': resume it with its own "
          "config (po4ncpa train resume={tmp}/run) or train in another directory", setup=resumable_run),
+    Case("resume-sweep", "`resume=` in a multirun", ["train", "-m", "resume={tmp}/a,{tmp}/b"],
+         "po4ncpa: error: resume={tmp}/a,{tmp}/b: resume one run at a time (without -m)"),
+    Case("resume-bad-overrides", "resuming a run whose recorded overrides are corrupt", ["train", "resume={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/.hydra/overrides.yaml: unreadable (...)", setup=lambda t: corrupt_overrides(t)),
     Case("run-dir-in-use", "a second `po4ncpa train` into a directory in use", ["train", *TINY, "hydra.run.dir={tmp}/run"],
          "po4ncpa: error: {tmp}/run is in use by another po4ncpa train (pid ...); wait for it or use another directory",
          setup=run_dir_in_use, check=release_locks),
