@@ -36,8 +36,8 @@ leak: 1.0
 # exploits model errors from running the DM away.
 max_command: 2.5
 # DM commands the networks read: 1 = paper's state (o_t, o_{t-1}, a_{t-1}) and dynamics
-# inputs (a_t, a_{t-1}); 2 = also a_{t-2}, the command during o_{t-1} (completes the
-# sequential phase diversity: both images then come with their commands).
+# inputs (a_t, a_{t-1}); 2 = also a_{t-2}, the command during o_{t-1} (as a_{t-1} - a_{t-2} with
+# relative inputs; completes the sequential phase diversity: both images come with their commands).
 action_history: 1
 # How the commands enter the networks: relative (the dynamics reads the new command as the change
 # a_t - a_{t-1}, and a_{t-1}; the images depend on the residual NCPA - command, so only changes
@@ -45,7 +45,9 @@ action_history: 1
 command_inputs: relative
 
 # ---- Exploration ----------------------------------------------------------------------------------
-# First warmup_episodes training episodes: random absolute commands scale * N(0, warmup_std^2).
+# First warmup_episodes training episodes: random absolute commands scale * N(0, warmup_std^2)
+# (the ensemble first learns from commands that span the NCPA range; a policy acting on the
+# ensemble of a few warm-up episodes runs the DM away).
 warmup_episodes: 40
 warmup_std: 1.0
 # Afterwards: policy + scale * N(0, sigma^2) on the increment, sigma decaying linearly from
@@ -64,7 +66,10 @@ dynamics_weight_decay: 0.0
 policy_lr: 3.0e-4
 # Gradient-norm clip (per ensemble member; PO4AO: 0.5). 0 or null: no clipping.
 grad_clip: 0.5
-# Imagined rollouts feed forward: mean (ensemble mean, PO4AO) or random_member (one member per step).
+# Imagined rollouts feed forward: mean (ensemble mean, PO4AO) or random_member (one member drawn
+# per imagined step, PETS-style). random_member: the loss cannot profit from an error of the mean
+# that no single member makes, and a policy step costs one member instead of five (half the
+# training time per episode on a CPU).
 rollout_model: random_member
 # Weight of sum_h ||delta_h||^2 (action-scale units) in the policy loss (PO4AO: 1e-3 in simulation).
 action_penalty: 0.0
