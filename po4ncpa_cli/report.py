@@ -134,7 +134,7 @@ def read_episode_images(path: Path, names: tuple[str, ...] = ("mean_image_noisel
                 raise StorageError(f"{path}: not a po4ncpa episode file")
             groups = [f["episodes"][k] for k in sorted(f["episodes"].keys())]
             return {n: np.stack([g[n][()] for g in groups]) for n in names if groups and n in groups[0]}
-    except (OSError, KeyError) as exc:
+    except (OSError, KeyError, ValueError, TypeError, AttributeError) as exc:
         raise StorageError(f"{path}: unreadable episode file ({str(exc).splitlines()[0]})") from None
 
 

@@ -246,6 +246,31 @@ def resumable_run(tmp: Path) -> None:
     write_checkpoint(tmp, payload)
 
 
+def evaluated_run(tmp: Path) -> Path:
+    """A baseline run (agent = open loop) with one tiny evaluation; its eval directory."""
+    from po4ncpa_cli.config import compose, to_yaml
+    from po4ncpa_cli.evaluate import evaluate_run
+
+    run = tmp / "run"
+    (run / ".hydra").mkdir(parents=True)
+    (run / ".hydra" / "config.yaml").write_text(to_yaml(compose("train", [*TINY, "agent=open_loop"])))
+    eval_dir, _ = evaluate_run(run, ["eval.static.episodes=1", "eval.static.steps=3", "eval.static.discard=1",
+                                     "evaluate.report=false"], log=lambda *a: None)
+    return eval_dir
+
+
+def evaluation_with(make_bad: Callable[[Path], None]) -> Callable[[Path], None]:
+    """An evaluated run whose episode files are replaced by ``make_bad(tmp)``'s ``bad.h5``."""
+
+    def setup(tmp: Path) -> None:
+        eval_dir = evaluated_run(tmp)
+        make_bad(tmp)
+        for f in eval_dir.glob("episodes_*.h5"):
+            shutil.copyfile(tmp / "bad.h5", f)
+
+    return setup
+
+
 def corrupt_overrides(tmp: Path) -> None:
     resumable_run(tmp)
     (tmp / "run" / ".hydra" / "overrides.yaml").write_text("- [unclosed\n")
@@ -496,6 +521,13 @@ CASES: list[Case] = [
     Case("sweep-job-fails-submitit", "a job of a multirun (submitit) fails at run time",
          ["evaluate", "-m", "run={tmp}/nowhere", "hydra/launcher=submitit_local", "hydra.sweep.dir={tmp}/sweep"],
          "po4ncpa: error: run={tmp}/nowhere: no such directory (Job ... (task: 0) of the sweep)", exit=1),
+    # ---- episode files given to po4ncpa report (through an evaluation directory)
+    Case("report-truncated-h5", "evaluation whose episode files are truncated", ["report", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/eval/.../episodes_open_loop.h5: unreadable episode file (...)",
+         setup=evaluation_with(truncated_h5)),
+    Case("report-foreign-h5", "evaluation whose episode files have a foreign layout", ["report", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/eval/.../episodes_open_loop.h5: unreadable episode file ('Dataset' object has no "
+         "attribute 'keys')", setup=evaluation_with(episodes_not_a_group_h5)),
     # ---- episode files (HDF5), read by po4ncpa_cli.storage.read_episodes
     Case("h5-missing", "episode file that does not exist", ["read_episodes('bad.h5')  # no such file"],
          "StorageError: {tmp}/bad.h5: no such episode file", kind="api", call=read_bad_h5, exit="StorageError"),
