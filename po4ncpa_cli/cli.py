@@ -168,6 +168,38 @@ def check_overrides(config_name: str, overrides: list[str], multirun: bool) -> N
         cfg = compose(config_name, variant, return_hydra_config=True)
         if multirun:
             _check_job_dir_name(cfg)
+        if config_name == "train":
+            _check_existing_run(cfg, multirun)
+
+
+def _check_existing_run(cfg, multirun: bool) -> None:
+    """A training aimed at a directory that holds a run (a resume, a relaunch, a rerun sweep) must
+    have that run's config; checked before Hydra overwrites the run's ``.hydra/``. The run's
+    config is read from its ``.hydra/config.yaml`` (plain YAML); ``train.run`` checks it again
+    against the checkpoint itself."""
+    from omegaconf import OmegaConf
+
+    from .config import config_differences, other_run_message
+
+    try:
+        if OmegaConf.select(cfg, "resume") or OmegaConf.select(cfg, "train.resume"):
+            run_dir = Path(str(OmegaConf.select(cfg, "resume") or OmegaConf.select(cfg, "train.resume")))
+        elif multirun:
+            run_dir = Path(str(cfg.hydra.sweep.dir)) / str(cfg.hydra.sweep.subdir)
+        else:
+            run_dir = Path(str(cfg.hydra.run.dir))
+    except Exception:  # a directory that needs run-time values: train.run checks it
+        return
+    saved_path = run_dir / ".hydra" / "config.yaml"
+    if not (run_dir / "checkpoints" / "latest.pt").is_file() or not saved_path.is_file():
+        return
+    try:
+        saved = OmegaConf.load(saved_path)
+    except Exception as exc:  # YAML errors come in several types
+        raise ConfigError(f"{saved_path}: unreadable config ({str(exc).strip().splitlines()[0]})") from None
+    diff = config_differences(saved, cfg)
+    if diff:
+        raise ConfigError(other_run_message(run_dir, diff))
 
 
 #: Longest file name most file systems allow, in bytes.

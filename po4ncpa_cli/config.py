@@ -350,6 +350,39 @@ def compose(config_name: str = "system", overrides: Sequence[str] = (), return_h
     return cfg
 
 
+#: Top-level sections a resumed training may change: its budget and progress (train), where it
+#: runs (device), the resume key itself and Hydra's settings.
+RESUME_MAY_CHANGE = ("train", "device", "resume", "hydra")
+
+
+def _flatten(node: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(node, dict):
+        out: dict[str, Any] = {}
+        for k, v in node.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: node}
+
+
+def config_differences(saved: DictConfig, cfg: DictConfig) -> list[tuple[str, Any, Any]]:
+    """``(key, saved value, new value)`` for every key outside :data:`RESUME_MAY_CHANGE` that differs."""
+    absent = "<absent>"
+
+    def flat(c: DictConfig) -> dict[str, Any]:
+        c = OmegaConf.masked_copy(c, [k for k in c.keys() if k not in RESUME_MAY_CHANGE])
+        return _flatten(OmegaConf.to_container(c, resolve=True))
+
+    a, b = flat(saved), flat(cfg)
+    return [(k, a.get(k, absent), b.get(k, absent)) for k in sorted(set(a) | set(b)) if a.get(k, absent) != b.get(k, absent)]
+
+
+def other_run_message(run_dir: Path | str, diff: list[tuple[str, Any, Any]]) -> str:
+    key, was, now = diff[0]
+    more = f" (and {len(diff) - 1} more)" if len(diff) > 1 else ""
+    return (f"{run_dir} holds a run trained with {key}={was!r}, not {now!r}{more}: resume it with its own config "
+            f"(po4ncpa train resume={run_dir}) or train in another directory")
+
+
 def to_yaml(cfg: DictConfig) -> str:
     """Resolved YAML text of a config (what runs record)."""
     return OmegaConf.to_yaml(cfg, resolve=True)

@@ -21,7 +21,8 @@ not yet in an HDF5 file and every random generator (torch CPU, the agent's NumPy
 screens and noise are seeded by ``(seed, episode)``), so a resumed run repeats the episodes after
 the checkpoint exactly as the uninterrupted run had them and continues bit for bit: no episode is
 lost or duplicated in the log or the HDF5 files. The config must be the run's own (all but
-``train.*``, ``device`` and ``resume``; checked). On (re)start, temporary files of a killed
+``train.*``, ``device`` and ``resume``; checked here and, before Hydra writes anything into the
+directory, by the CLI). On (re)start, temporary files of a killed
 process and episode files written after the checkpoint are removed (they are written again).
 A lock (``<run>/train.lock``) keeps a second ``po4ncpa train`` out of a directory in use.
 
@@ -50,7 +51,7 @@ from .agents.po4ncpa import AGENT_CHECKS, estimate_mode_std
 from .agents.rollout import run_episodes, to_storage
 from .checkpoint import BEST, LATEST, CheckpointError, checkpoint_dir, load_checkpoint, save_checkpoint
 from .cli import RunFailure, UserError
-from .config import ConfigError, to_yaml, validate
+from .config import ConfigError, config_differences, other_run_message, to_yaml, validate
 from .devices import resolve_device
 from .sim import Simulator
 from .storage import atomic_path, run_metadata, write_episodes, write_text_atomic
@@ -96,28 +97,6 @@ def output_dir(cfg: DictConfig) -> Path:
 # ------------------------------------------------------------------------------------------------
 # Resuming
 # ------------------------------------------------------------------------------------------------
-#: Top-level config sections a resumed run may change (budget, progress, threads, device).
-RESUME_MAY_CHANGE = ("train", "device", "resume")
-
-
-def _flatten(node: Any, prefix: str = "") -> dict[str, Any]:
-    if isinstance(node, dict):
-        out: dict[str, Any] = {}
-        for k, v in node.items():
-            out.update(_flatten(v, f"{prefix}{k}."))
-        return out
-    return {prefix[:-1]: node}
-
-
-def config_differences(saved: DictConfig, cfg: DictConfig) -> list[tuple[str, Any, Any]]:
-    """``(key, saved value, new value)`` for every key outside :data:`RESUME_MAY_CHANGE` that differs."""
-    absent = "<absent>"
-    a = _flatten(OmegaConf.to_container(saved, resolve=True))
-    b = _flatten(OmegaConf.to_container(cfg, resolve=True))
-    return [(k, a.get(k, absent), b.get(k, absent)) for k in sorted(set(a) | set(b))
-            if k.split(".")[0] not in RESUME_MAY_CHANGE and a.get(k, absent) != b.get(k, absent)]
-
-
 def check_same_run(payload: dict[str, Any], cfg: DictConfig, run_dir: Path) -> None:
     """:class:`ConfigError` (one line) unless ``cfg`` is the config the checkpoint was trained with."""
     try:
@@ -127,10 +106,7 @@ def check_same_run(payload: dict[str, Any], cfg: DictConfig, run_dir: Path) -> N
                               f"({str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__})") from None
     diff = config_differences(saved, cfg)
     if diff:
-        key, was, now = diff[0]
-        more = f" (and {len(diff) - 1} more)" if len(diff) > 1 else ""
-        raise ConfigError(f"{run_dir} holds a run trained with {key}={was!r}, not {now!r}{more}: resume it with its own "
-                          f"config (po4ncpa train resume={run_dir}) or train in another directory")
+        raise ConfigError(other_run_message(run_dir, diff))
 
 
 def lock_run_dir(run_dir: Path):

@@ -214,6 +214,7 @@ def train_run_dir(tmp: Path) -> Path:
     run = tmp / "run"
     (run / ".hydra").mkdir(parents=True, exist_ok=True)
     (run / ".hydra" / "config.yaml").write_text(to_yaml(compose("train", TINY)))
+    (run / ".hydra" / "overrides.yaml").write_text("".join(f"- {o}\n" for o in TINY))
     return run
 
 
@@ -239,8 +240,7 @@ def resumable_run(tmp: Path) -> None:
     """A run directory of a tiny config with a checkpoint (no networks: it is refused later)."""
     from po4ncpa_cli.config import compose, to_yaml
 
-    run = train_run_dir(tmp)
-    (run / ".hydra" / "overrides.yaml").write_text("".join(f"- {o}\n" for o in TINY))
+    train_run_dir(tmp)
     payload = checkpoint_payload()
     payload["config_yaml"] = to_yaml(compose("train", TINY))
     write_checkpoint(tmp, payload)
@@ -269,6 +269,15 @@ def evaluation_with(make_bad: Callable[[Path], None]) -> Callable[[Path], None]:
             shutil.copyfile(tmp / "bad.h5", f)
 
     return setup
+
+
+def run_record_intact(tmp: Path) -> None:
+    """The run's ``.hydra/`` record is as :func:`resumable_run` wrote it (Hydra did not overwrite it)."""
+    from po4ncpa_cli.config import compose, to_yaml
+
+    hydra_dir = tmp / "run" / ".hydra"
+    assert (hydra_dir / "config.yaml").read_text() == to_yaml(compose("train", TINY))
+    assert (hydra_dir / "overrides.yaml").read_text() == "".join(f"- {o}\n" for o in TINY)
 
 
 def corrupt_overrides(tmp: Path) -> None:
@@ -490,7 +499,13 @@ CASES: list[Case] = [
          setup=run_with(truncated_checkpoint, "latest.pt")),
     Case("resume-other-config", "resuming with another system", ["train", "resume={tmp}/run", "coronagraph=vvc"],
          "po4ncpa: error: {tmp}/run holds a run trained with coronagraph.type='svc', not 'vvc': resume it with its own "
-         "config (po4ncpa train resume={tmp}/run) or train in another directory", setup=resumable_run),
+         "config (po4ncpa train resume={tmp}/run) or train in another directory", setup=resumable_run,
+         check=run_record_intact),
+    Case("relaunch-other-config", "relaunching into a run directory with another system",
+         ["train", *TINY, "ncpa=dynamic", "hydra.run.dir={tmp}/run"],
+         "po4ncpa: error: {tmp}/run holds a run trained with ncpa.mode='static', not 'dynamic': resume it "
+         "with its own config (po4ncpa train resume={tmp}/run) or train in another directory", setup=resumable_run,
+         check=run_record_intact),
     Case("resume-sweep", "`resume=` in a multirun", ["train", "-m", "resume={tmp}/a,{tmp}/b"],
          "po4ncpa: error: resume={tmp}/a,{tmp}/b: resume one run at a time (without -m)"),
     Case("resume-bad-overrides", "resuming a run whose recorded overrides are corrupt", ["train", "resume={tmp}/run"],
