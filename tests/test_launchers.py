@@ -124,8 +124,10 @@ def test_experiment_sets_the_training_budget():
     """An experiment config overrides train.yaml's own values (its budget takes effect)."""
     from po4ncpa_cli.config import compose
 
+    own = yaml.safe_load((REPO / "conf" / "experiment" / "paper_svc_static.yaml").read_text())["train"]
     cfg = compose("train", ["experiment=paper_svc_static"])
-    assert cfg.train.episodes == 200 and cfg.train.max_minutes == 20
+    assert {k: cfg.train[k] for k in own} == own
+    assert own["episodes"] != compose("train").train.episodes, "pick an experiment whose budget differs"
     assert compose("train", ["experiment=paper_svc_static", "train.episodes=3"]).train.episodes == 3
 
 
