@@ -153,6 +153,12 @@ RANGE_CHECKS: list[tuple[str, Any, str]] = [
     ("train.keep_episode_files", lambda v, c: _is_int(v) and v >= 0, "an integer >= 0"),
     ("train.episodes_per_file", lambda v, c: _is_int(v) and v >= 1, "an integer >= 1"),
     ("train.checkpoint_every", lambda v, c: _is_int(v) and v >= 1, "an integer >= 1"),
+    ("train.num_envs", lambda v, c: _is_int(v) and v >= 1, "an integer >= 1"),
+    ("train.plot_every", lambda v, c: _is_int(v) and v >= 1, "an integer >= 1"),
+    ("train.best_window", lambda v, c: _is_int(v) and v >= 1, "an integer >= 1"),
+    ("train.torch_threads", lambda v, c: v is None or (_is_int(v) and v >= 1), "null or an integer >= 1"),
+    ("train.progress", lambda v, c: v in ("auto", "bar", "lines", "none"), "one of auto, bar, lines, none"),
+    ("train.progress_every", lambda v, c: _is_int(v) and v >= 1, "an integer >= 1"),
 ]
 
 

@@ -11,7 +11,9 @@ The run directory (Hydra's output directory, ``outputs/train/<coronagraph>_<ncpa
     episodes/train_<first>-<last>.h5   training episodes (po4ncpa_cli.storage layout); the
                               train.keep_episode_files most recent files are kept
 
-Budget: ``train.episodes`` episodes or ``train.max_minutes`` of wall time, whichever ends first.
+Budget: ``train.episodes`` episodes or ``train.max_minutes`` of wall time, whichever ends first. The
+wall time counts from the start of :func:`run` (building the simulation included) and adds up over
+resumed sessions; a batch of episodes is not started when the last one's duration would overrun it.
 
 Resume: ``resume=<run dir>`` (or ``train.resume``) continues that run from its latest checkpoint,
 in that directory; a run started in a directory that already holds a checkpoint (a relaunch with
@@ -58,20 +60,6 @@ from .storage import atomic_path, run_metadata, write_episodes, write_text_atomi
 
 LOG_COLUMNS = ("episode", "frames", "phase", "mean_strehl", "mean_reward", "mean_residual_rms_nm", "dynamics_loss",
                "policy_loss", "wall_time_s", "episode_sim_s", "episode_agent_s", "episode_train_s", "episode_io_s")
-
-TRAIN_CHECKS = [
-    ("train.episodes", lambda v, c: isinstance(v, int) and v >= 1, "an integer >= 1"),
-    ("train.max_minutes", lambda v, c: v is None or v > 0, "null or > 0 minutes"),
-    ("train.keep_episode_files", lambda v, c: isinstance(v, int) and v >= 0, "an integer >= 0"),
-    ("train.episodes_per_file", lambda v, c: isinstance(v, int) and v >= 1, "an integer >= 1"),
-    ("train.checkpoint_every", lambda v, c: isinstance(v, int) and v >= 1, "an integer >= 1"),
-    ("train.num_envs", lambda v, c: isinstance(v, int) and v >= 1, "an integer >= 1"),
-    ("train.plot_every", lambda v, c: isinstance(v, int) and v >= 1, "an integer >= 1"),
-    ("train.best_window", lambda v, c: isinstance(v, int) and v >= 1, "an integer >= 1"),
-    ("train.torch_threads", lambda v, c: v is None or (isinstance(v, int) and v >= 1), "null or an integer >= 1"),
-    ("train.progress", lambda v, c: v in ("auto", "bar", "lines", "none"), "one of auto, bar, lines, none"),
-    ("train.progress_every", lambda v, c: isinstance(v, int) and v >= 1, "an integer >= 1"),
-]
 
 
 def resume_target(cfg: DictConfig) -> Optional[str]:
@@ -237,7 +225,7 @@ class Progress:
 # ------------------------------------------------------------------------------------------------
 def run(cfg: DictConfig) -> Path:
     """Train the agent of ``cfg`` (must be ``agent=po4ncpa``); returns the run directory."""
-    validate(cfg, TRAIN_CHECKS + AGENT_CHECKS)
+    validate(cfg, AGENT_CHECKS)
     if cfg.agent.name != "po4ncpa":
         raise ConfigError(f"agent={cfg.agent.name} does not learn: po4ncpa train needs agent=po4ncpa "
                           "(baselines are run by po4ncpa evaluate)")
@@ -284,7 +272,7 @@ def run(cfg: DictConfig) -> Path:
         agent.set_action_scale(estimate_mode_std(sim.optics, cfg, int(cfg.agent.action_scale_screens), seed))
     remove_stale_files(run_dir, state["files"])
     agent.explore = True
-    elapsed0 = state["elapsed_s"] - (time.perf_counter() - t_start)  # setup time counts in the budget
+    elapsed0 = state["elapsed_s"]  # wall time of earlier sessions; this session's setup counts in the budget too
 
     ckpt_dir = checkpoint_dir(run_dir)
     episodes_dir = run_dir / "episodes"

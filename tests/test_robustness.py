@@ -514,7 +514,7 @@ CASES: list[Case] = [
          "po4ncpa: error: {tmp}/run is in use by another po4ncpa train (pid ...); wait for it or use another directory",
          setup=run_dir_in_use, check=release_locks),
     Case("budget-too-small", "a time budget too small for one episode",
-         ["train", *SMALL, "train.max_minutes=0.0001", "hydra.run.dir={tmp}/run"],
+         ["train", *SMALL, "train.max_minutes=0.000001", "hydra.run.dir={tmp}/run"],
          "po4ncpa: error: no episode ran: the budget was spent before the first episode (raise train.max_minutes)"),
     Case("train-nan-loss", "NaN loss in training (injected at episode 2)",
          ["train", *SMALL, "train.episodes=4", "hydra.run.dir={tmp}/run"],

@@ -74,7 +74,7 @@ def test_every_training_episode_has_a_new_screen(tmp_path, ncpa):
 
 
 def test_wall_time_budget_stops_training(tmp_path):
-    run_dir = run(small(tmp_path, "train.episodes=100000", "train.max_minutes=0.02"))
+    run_dir = run(small(tmp_path, "train.episodes=100000", "train.max_minutes=0.1"))
     rows = read_log(run_dir)
     assert 1 <= len(rows) < 100000
     assert float(rows[-1]["wall_time_s"]) < 60
