@@ -3,12 +3,18 @@
 #   po4ncpa train experiment=paper_vvc_dynamic       # the run's config records the system
 #   po4ncpa evaluate run=<that run directory>          # rebuilt from the run, eval=quick | paper
 # `make paper-figures` trains, evaluates and reports all four experiments. The budget below is
-# the default scale: at most 20 minutes of training per experiment on a 2-core CPU (fewer
-# episodes where the machine is slower or shared); SCALE=paper replaces it (Makefile).
+# the default scale: 20 minutes of training per experiment on any machine (fewer episodes where
+# it is slower or shared); SCALE=paper replaces it with a fixed episode count (Makefile).
 defaults:
   - override /coronagraph: vvc
   - override /ncpa: dynamic
 
 train:
-  episodes: 200
+  # The default scale's budget: 20 minutes of wall time (the episode count is only a cap).
+  episodes: 5000
   max_minutes: 20
+  # Episodes collected side by side (the batched torch engine simulates them at once).
+  num_envs: 8
+
+sim:
+  engine: torch
