@@ -199,40 +199,35 @@ def _parity_legend(ax) -> None:
               loc="upper right")
 
 
-def figure_modal_rms(summary: dict, controller: str, path: Path) -> Path:
+def _modal_bars(summary: dict, controller: str, path: Path, values: str, errors: Optional[str], ylabel: str,
+                what: str) -> Path:
+    """Bars of ``summary[controllers][controller][values]`` (nm) against Noll index, coloured by radial order parity."""
     plt = _plt()
     s = summary["controllers"][controller]
     noll = summary["noll_indices"]
     fig, ax = plt.subplots(figsize=(10, 3.8))
-    ax.bar(noll, s["modal_rms_nm"], color=_parity_colors(summary["radial_orders"]), width=0.8)
+    ax.bar(noll, s[values], yerr=None if errors is None else s[errors], color=_parity_colors(summary["radial_orders"]),
+           width=0.8, error_kw={"elinewidth": 0.8, "capsize": 1.5, "ecolor": "k"})
+    ax.axhline(0, color="k", lw=0.6)
     ax.set_xlabel("Noll index")
-    ax.set_ylabel("RMS modal error [nm]")
-    ax.set_title(f"{label(controller)}, {summary['coronagraph'].upper()} {summary['ncpa_mode']}: RMS modal error "
-                 f"(median RMSE {s['median_rmse_nm']:.1f} nm)")
+    ax.set_ylabel(ylabel)
+    ax.set_title(f"{label(controller)}, {summary['coronagraph'].upper()} {summary['ncpa_mode']}: {what}")
     ax.set_xlim(min(noll) - 1, max(noll) + 1)
     ax.grid(axis="y", alpha=0.3)
     _parity_legend(ax)
     fig.tight_layout()
     return _save(fig, path)
+
+
+def figure_modal_rms(summary: dict, controller: str, path: Path) -> Path:
+    median = summary["controllers"][controller]["median_rmse_nm"]
+    return _modal_bars(summary, controller, path, "modal_rms_nm", None, "RMS modal error [nm]",
+                       f"RMS modal error (median RMSE {median:.1f} nm)")
 
 
 def figure_modal_mean(summary: dict, controller: str, path: Path) -> Path:
-    plt = _plt()
-    s = summary["controllers"][controller]
-    noll = summary["noll_indices"]
-    fig, ax = plt.subplots(figsize=(10, 3.8))
-    ax.bar(noll, s["modal_mean_nm"], yerr=s["modal_std_nm"], color=_parity_colors(summary["radial_orders"]), width=0.8,
-           error_kw={"elinewidth": 0.8, "capsize": 1.5, "ecolor": "k"})
-    ax.axhline(0, color="k", lw=0.6)
-    ax.set_xlabel("Noll index")
-    ax.set_ylabel("mean modal error [nm]")
-    ax.set_title(f"{label(controller)}, {summary['coronagraph'].upper()} {summary['ncpa_mode']}: mean modal error "
-                 f"+- standard deviation")
-    ax.set_xlim(min(noll) - 1, max(noll) + 1)
-    ax.grid(axis="y", alpha=0.3)
-    _parity_legend(ax)
-    fig.tight_layout()
-    return _save(fig, path)
+    return _modal_bars(summary, controller, path, "modal_mean_nm", "modal_std_nm", "mean modal error [nm]",
+                       "mean modal error +- standard deviation")
 
 
 def figure_psf_contrast(summary: dict, eval_dir: Path, path: Path) -> Path:

@@ -55,18 +55,13 @@ def test_images_and_strehl_match_hcipy(coronagraph):
     np.testing.assert_allclose(engine.strehl(opd).numpy(), optics.strehl(opd), atol=1e-6)
 
 
-def test_images_match_hcipy_at_128_pixels():
-    optics = cached_optics("coronagraph=svc")
-    opd = random_opds(optics, n_screens=1)
-    got = TorchEngine(optics).science_images(opd)
-    ref = optics.engine.science_images(opd)
-    assert np.abs(got - ref).max() <= IMAGE_TOL * optics.reference_psf.max()
-
-
-@pytest.mark.slow
-def test_vvc_images_match_hcipy_at_128_pixels():
-    optics = cached_optics("coronagraph=vvc")
-    opd = random_opds(optics, n_screens=2)
+@pytest.mark.parametrize("coronagraph, n_screens", [
+    ("svc", 1),
+    pytest.param("vvc", 2, marks=pytest.mark.slow),
+])
+def test_images_match_hcipy_at_128_pixels(coronagraph, n_screens):
+    optics = cached_optics(f"coronagraph={coronagraph}")
+    opd = random_opds(optics, n_screens=n_screens)
     got = TorchEngine(optics).science_images(opd)
     ref = optics.engine.science_images(opd)
     assert np.abs(got - ref).max() <= IMAGE_TOL * optics.reference_psf.max()
