@@ -1,6 +1,11 @@
 """po4ncpa: PO4NCPA (model-based RL) for NCPA correction behind vortex coronagraphs on the ELT."""
 
+import logging
+
 __version__ = "0.1.0"
+
+# HCIPy imports numexpr, which logs its thread count at INFO through Hydra's log on every run.
+logging.getLogger("numexpr.utils").setLevel(logging.WARNING)
 
 
 def make_env(*overrides: str, num_envs: int = 1, cfg=None):
