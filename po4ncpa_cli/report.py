@@ -169,6 +169,15 @@ def read_csv_columns(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
+def training_budget(log_path: Optional[Path]) -> Optional[str]:
+    """``"<episodes> episodes (<frames> frames) in <minutes> min"`` from a train log, or None."""
+    cols = read_csv_columns(log_path) if log_path is not None else {}
+    if not all(k in cols for k in ("episode", "frames", "wall_time_s")):
+        return None
+    return (f"{int(cols['episode'][-1]) + 1} episodes ({int(cols['frames'][-1])} frames) in "
+            f"{cols['wall_time_s'][-1] / 60:.1f} min")
+
+
 # --------------------------------------------------------------------------------------------
 # Figures
 # --------------------------------------------------------------------------------------------
@@ -360,6 +369,7 @@ def render_report(summary: dict, figures: list[str], training_log: Optional[Path
         f"noise {'on' if cfg['camera']['noise'] else 'off'}; r0 = {cfg['ncpa']['r0_m']} m, L0 = {cfg['ncpa']['L0_m']} m"
         + (f", screens rescaled to {cfg['ncpa']['target_rms_nm']} nm RMS" if cfg["ncpa"].get("target_rms_nm") else ""),
         f"* checkpoint: `{summary['checkpoint']}`" if summary.get("checkpoint") else "* checkpoint: none (baseline agent)",
+        f"* training: {training_budget(training_log) or 'not recorded (no train_log.csv with episode, frames, wall_time_s)'}",
         "",
         "## This run next to the paper",
         "",
@@ -434,7 +444,8 @@ def write_index(root: Path, eval_dirs: list[Path]) -> Path:
             rows.append([f"[{name}]({rel.as_posix()}/report.md)"] + row)
         p = s["protocol"]
         links.append(f"* [{name}]({rel.as_posix()}/report.md): {p['episodes']} x {p['steps']} frames, first {p['discard']} "
-                     f"left out, {s['wall_time_s']:.0f} s; agent trained in `{Path(s['run']).name}`")
+                     f"left out, {s['wall_time_s']:.0f} s; agent trained in `{Path(s['run']).name}`"
+                     + (f": {budget}" if (budget := training_budget(find_training_log(train_run_of(d, s)))) else ""))
     text = "\n".join([
         "# The paper's four experiments: this reproduction next to Taskin et al. 2026",
         "",

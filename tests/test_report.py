@@ -23,7 +23,8 @@ def tiny_runs(tmp_path_factory):
     """Two evaluated dummy runs under one root: SVC static (with a training CSV) and VVC dynamic."""
     root = tmp_path_factory.mktemp("runs")
     svc = make_dummy_run(root / "svc_static", agent="fitting_delay")
-    (svc / "train_log.csv").write_text("episode,reward,strehl,dynamics_loss\n0,-3.0,0.9,1.0\n1,-2.0,0.95,0.5\n2,-1.5,0.97,0.2\n")
+    (svc / "train_log.csv").write_text("episode,frames,mean_reward,mean_strehl,dynamics_loss,wall_time_s\n"
+                                       "0,20,-3.0,0.9,1.0,30\n1,40,-2.0,0.95,0.5,60\n2,60,-1.5,0.97,0.2,90\n")
     vvc = make_dummy_run(root / "vvc_dynamic", "coronagraph=vvc", "ncpa=dynamic", agent="fitting_delay")
     out = {}
     for run in (svc, vvc):
@@ -56,6 +57,7 @@ def test_report_renders_figures_and_table_from_a_tiny_run(tiny_runs):
     row = next(line for line in text.splitlines() if line.startswith("| open loop |"))
     assert "| 98.85 |" in row
     assert "266 ± 9 nm" in text and "3 episodes x 8 frames" in text and "paper: 500 x 20" in text
+    assert "* training: 3 episodes (60 frames) in 1.5 min" in text  # from the run's train_log.csv
 
 
 def test_report_of_a_dynamic_run_uses_the_dynamic_paper_values(tiny_runs):
@@ -79,6 +81,7 @@ def test_index_over_a_directory_of_runs(tiny_runs):
     for link in _links(text):
         assert (root / link).is_file(), link
     assert "99.74" in text and "99.62" in text
+    assert ": 3 episodes (60 frames) in 1.5 min" in text  # the SVC run's training budget
 
 
 def test_report_cli_errors_are_one_line(tmp_outputs, capsys):
