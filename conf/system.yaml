@@ -46,6 +46,14 @@ sim:
   engine: hcipy
   # Steps per episode (paper: 20 for training and static evaluation).
   episode_steps: 20
+  # How the torch engine propagates pupil field -> detector (po4ncpa_cli.torch_engine):
+  # lowrank (the default: a truncated SVD of the linear operator per charge, fastest measured),
+  # dense (the full operator, ~2 GB at N = 128 for the VVC), transforms (batched HCIPy
+  # multi-scale vortex transforms, no truncation).
+  torch_method: lowrank
+  # lowrank only: keep the singular values above this fraction of the largest; images then
+  # differ from HCIPy's by less than ~2 x this fraction of the PSF peak (rank 265 at 1e-5, N = 128).
+  torch_rank_rtol: 1.0e-5
 
 # Multirun (-m): one directory per job, named after its overrides (e.g. coronagraph=svc,seed=1).
 hydra:

@@ -96,6 +96,8 @@ class CameraSchema:
 class SimSchema:
     engine: str
     episode_steps: int
+    torch_method: str
+    torch_rank_rtol: float
 
 
 SCHEMAS: dict[str, type] = {
@@ -146,6 +148,8 @@ RANGE_CHECKS: list[tuple[str, Any, str]] = [
     ("camera.frame_rate_hz", lambda v, c: v > 0, "> 0 Hz"),
     ("sim.engine", lambda v, c: v in ("hcipy", "torch"), "one of hcipy, torch"),
     ("sim.episode_steps", lambda v, c: v >= 1, "an integer >= 1"),
+    ("sim.torch_method", lambda v, c: v in ("lowrank", "dense", "transforms"), "one of lowrank, dense, transforms"),
+    ("sim.torch_rank_rtol", lambda v, c: 0 < v < 1, "in (0, 1)"),
     # Subcommand sections (absent keys are skipped, so each applies where its section exists).
     ("inspect.screens", lambda v, c: _is_int(v) and v >= 1, "an integer >= 1"),
     ("train.episodes", lambda v, c: _is_int(v) and v >= 1, "an integer >= 1"),

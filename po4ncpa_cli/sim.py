@@ -33,13 +33,11 @@ def make_engine(cfg: DictConfig, optics: OpticalSystem):
     if cfg.sim.engine == "hcipy":
         return optics.engine
     if cfg.sim.engine == "torch":
-        try:
-            from .torch_engine import TorchEngine
-        except ImportError as exc:  # pragma: no cover - only while the engine is absent
-            raise ConfigError(f"sim.engine=torch is not available: {exc}") from None
         from .devices import resolve_device
+        from .torch_engine import TorchEngine
 
-        return TorchEngine(optics, device=resolve_device(cfg.device))
+        return TorchEngine(optics, device=resolve_device(cfg.device), method=str(cfg.sim.torch_method),
+                           rank_rtol=float(cfg.sim.torch_rank_rtol))
     raise ConfigError(f"sim.engine={cfg.sim.engine!r} is not allowed: must be one of hcipy, torch")
 
 

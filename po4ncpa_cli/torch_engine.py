@@ -182,7 +182,7 @@ class MultiScaleVortex:
 #: N = 128, tens of MB): engines of the same system share them.
 _OPERATORS: dict = {}
 _OPERATOR_CACHE_SIZE = 4
-_CACHE_FORMAT = 1
+_CACHE_FORMAT = 2
 
 
 def _fingerprint(cfg) -> str:
@@ -377,12 +377,12 @@ class TorchEngine:
                                 .encode()).hexdigest()[:24]
         path = os.path.join(folder, f"operator-{digest}.pt")
         if os.path.exists(path):
-            r, sv, right, left = torch.load(path, map_location=self.device, weights_only=False)
-            return r, sv, right, left
+            r, sv, right, left = torch.load(path, map_location=self.device, weights_only=True)  # tensors only
+            return r, sv.numpy(), right, left
         out = self._build_operators()
         os.makedirs(folder, exist_ok=True)
         tmp = f"{path}.{os.getpid()}.tmp"
-        torch.save((out[0], out[1], out[2].cpu(), out[3].cpu()), tmp)
+        torch.save((out[0], torch.from_numpy(out[1]), out[2].cpu(), out[3].cpu()), tmp)
         os.replace(tmp, path)
         return out
 

@@ -306,3 +306,29 @@ def test_cuda_engine_matches_hcipy():
     opd = random_opds(optics, n_screens=1)
     got = TorchEngine(optics, device="cuda").science_images(opd)
     assert np.abs(got - optics.engine.science_images(opd)).max() <= IMAGE_TOL * optics.reference_psf.max()
+
+
+def test_operator_disk_cache_round_trip(tmp_path, monkeypatch):
+    """``$PO4NCPA_OPERATOR_CACHE``: a second engine reads the operators back (tensors only,
+    ``weights_only=True``) and gives the same images as the one that built them."""
+    import po4ncpa_cli.torch_engine as te
+
+    optics = cached_optics("telescope=tiny", "coronagraph=vvc")
+    opd = random_opds(optics, n_screens=1)
+    monkeypatch.setenv("PO4NCPA_OPERATOR_CACHE", str(tmp_path))
+    monkeypatch.setattr(te, "_OPERATORS", {})
+    built = TorchEngine(optics).science_images(opd)
+    (cached,) = tmp_path.glob("operator-*.pt")
+    torch.load(cached, weights_only=True)  # nothing in it needs unpickling code
+    monkeypatch.setattr(te, "_OPERATORS", {})
+    monkeypatch.setattr(TorchEngine, "_build_operators", lambda self: pytest.fail("rebuilt instead of read"))
+    np.testing.assert_array_equal(TorchEngine(optics).science_images(opd), built)
+
+
+def test_engine_options_come_from_the_config():
+    from po4ncpa_cli.sim import make_engine
+
+    cfg = compose("system", ["telescope=tiny", "sim.engine=torch", "sim.torch_method=transforms",
+                             "sim.torch_rank_rtol=1e-4"])
+    engine = make_engine(cfg, cached_optics("telescope=tiny"))
+    assert (engine.method, engine.rank_rtol) == ("transforms", 1e-4)
