@@ -34,10 +34,12 @@ def make_engine(cfg: DictConfig, optics: OpticalSystem):
         return optics.engine
     if cfg.sim.engine == "torch":
         from .devices import resolve_device
-        from .torch_engine import TorchEngine
+        from .torch_engine import DEFAULT_METHOD, DEFAULT_RANK_RTOL, TorchEngine
 
-        return TorchEngine(optics, device=resolve_device(cfg.device), method=str(cfg.sim.torch_method),
-                           rank_rtol=float(cfg.sim.torch_rank_rtol))
+        # A run recorded before sim.torch_* existed used the defaults.
+        return TorchEngine(optics, device=resolve_device(cfg.device),
+                           method=str(OmegaConf.select(cfg, "sim.torch_method", default=DEFAULT_METHOD)),
+                           rank_rtol=float(OmegaConf.select(cfg, "sim.torch_rank_rtol", default=DEFAULT_RANK_RTOL)))
     raise ConfigError(f"sim.engine={cfg.sim.engine!r} is not allowed: must be one of hcipy, torch")
 
 

@@ -64,6 +64,7 @@ DEFAULT_DTYPE = torch.complex64
 _DRAW_ELEMENTS = 1 << 22
 #: Default relative singular-value cut-off of the low-rank operator (see ``TorchEngine``).
 DEFAULT_RANK_RTOL = 1e-5
+DEFAULT_METHOD = "lowrank"
 
 _REAL_OF = {torch.complex64: torch.float32, torch.complex128: torch.float64}
 
@@ -226,7 +227,7 @@ class TorchEngine:
         rank 302; 1e-7: 1.2e-10, rank 339), below complex64 rounding (1.4e-7 of the peak).
     """
 
-    def __init__(self, optics, device="cpu", dtype=DEFAULT_DTYPE, method: str = "lowrank",
+    def __init__(self, optics, device="cpu", dtype=DEFAULT_DTYPE, method: str = DEFAULT_METHOD,
                  rank_rtol: float = DEFAULT_RANK_RTOL):
         if method not in ("lowrank", "dense", "transforms"):
             raise ValueError(f"method={method!r} is not allowed: must be one of lowrank, dense, transforms")
