@@ -56,7 +56,7 @@ clean:
 # (experiment=paper_*, run directories $(PAPER_DIR)/paper_<cor>_<mode>), a second evaluates them
 # (each writes <run>/eval/<time>/ with summary.json and report.md), then `po4ncpa report` writes
 # $(PAPER_DIR)/index.md beside them, every figure next to the paper's.
-#   SCALE=default  the presets' small training budgets, eval=quick (measured time: README)
+#   SCALE=default  the presets' budget, 20 min of training per experiment, eval=quick (measured time: README)
 #   SCALE=paper    train.episodes=$(PAPER_TRAIN_EPISODES) per experiment and eval=paper (days on a CPU)
 #   LAUNCHER=joblib  run each multirun's jobs in parallel (hydra/launcher=<LAUNCHER>)
 #   PAPER_TRAIN_ARGS="..." / PAPER_EVAL_ARGS="sim.engine=torch ..."  more overrides for each step
