@@ -34,6 +34,7 @@ from typing import Any, Optional
 import torch
 
 from .cli import UserError
+from .config import first_line
 from .storage import atomic_path, package_versions
 
 FORMAT = "po4ncpa-checkpoint"
@@ -82,12 +83,10 @@ def load_checkpoint(path: Path | str) -> dict[str, Any]:
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise CheckpointError(f"{path}: refused: the file holds something other than tensors and plain data "
-                              f"(possibly code), which is never executed ({first[:160]})") from None
+                              f"(possibly code), which is never executed ({first_line(exc)[:160]})") from None
     except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(f"{path}: truncated or corrupt checkpoint ({first[:160]})") from None
+        raise CheckpointError(f"{path}: truncated or corrupt checkpoint ({first_line(exc)[:160]})") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a po4ncpa checkpoint")
     if payload.get("version") != VERSION:
@@ -113,15 +112,10 @@ def load_agent(path: Path | str, spec, device=None):
         agent_cfg = OmegaConf.create(state["agent_config_yaml"])
         agent = Po4ncpaAgent(spec, agent_cfg, device=device, seed=int(cfg.seed))
     except Exception as exc:  # YAML, OmegaConf and construction errors of a malformed file
-        raise CheckpointError(f"{path}: incomplete or malformed po4ncpa checkpoint ({_first_line(exc)})") from None
+        raise CheckpointError(f"{path}: incomplete or malformed po4ncpa checkpoint ({first_line(exc)[:200]})") from None
     try:
         agent.load_state_dict({k: v for k, v in state.items() if k != "replay"})
     except MALFORMED as exc:
-        raise CheckpointError(f"{path}: checkpoint does not fit this configuration ({_first_line(exc)})") from None
+        raise CheckpointError(f"{path}: checkpoint does not fit this configuration ({first_line(exc)[:200]})") from None
     agent.explore = False
     return agent
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return (text[0] if text else type(exc).__name__)[:200]

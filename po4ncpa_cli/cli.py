@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 from typing import Callable, Optional, Sequence
 
-from .config import CONF_MODULE, HYDRA_VERSION_BASE, ConfigError, compose, with_local_searchpath
+from .config import CONF_MODULE, HYDRA_VERSION_BASE, ConfigError, compose, first_line, with_local_searchpath
 
 # subcommand -> (module providing ``run(cfg)``, one-line description)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
@@ -126,6 +126,17 @@ def _hydra_value(path: str) -> str:
     return path if re.fullmatch(r"[\w./-]+", path) else "'" + path.replace("\\", "\\\\").replace("'", "\\'") + "'"
 
 
+def check_resume_dir(run: Path, shown: str) -> Path:
+    """``<run>/checkpoints/latest.pt``; one-line :class:`UserError` (``resume=<shown>: ...``) for a
+    directory that is absent or holds no checkpoint."""
+    if not run.is_dir():
+        raise UserError(f"resume={shown}: no such directory")
+    latest = run / "checkpoints" / "latest.pt"
+    if not latest.is_file():
+        raise UserError(f"resume={shown}: no checkpoint to resume from ({latest} is missing)")
+    return latest
+
+
 def expand_resume(rest: list[str], overrides: list[str], multirun: bool) -> list[str]:
     """``po4ncpa train resume=<dir> [overrides]``: the run's own overrides (``<dir>/.hydra/
     overrides.yaml``) first, then the given ones (which win), then ``hydra.run.dir=<dir>``, so the
@@ -139,11 +150,7 @@ def expand_resume(rest: list[str], overrides: list[str], multirun: bool) -> list
     if multirun:
         raise UserError(f"resume={target}: resume one run at a time (without -m)")
     run = Path(target).expanduser()
-    if not run.is_dir():
-        raise UserError(f"resume={target}: no such directory")
-    latest = run / "checkpoints" / "latest.pt"
-    if not latest.is_file():
-        raise UserError(f"resume={target}: no checkpoint to resume from ({latest} is missing)")
+    check_resume_dir(run, target)
     saved: list = []
     saved_path = run / ".hydra" / "overrides.yaml"
     if saved_path.is_file():
@@ -152,7 +159,7 @@ def expand_resume(rest: list[str], overrides: list[str], multirun: bool) -> list
         try:
             saved = yaml.safe_load(saved_path.read_text()) or []
         except (yaml.YAMLError, OSError, UnicodeDecodeError) as exc:
-            raise UserError(f"{saved_path}: unreadable ({str(exc).strip().splitlines()[0]})") from None
+            raise UserError(f"{saved_path}: unreadable ({first_line(exc)})") from None
         if not isinstance(saved, list) or not all(isinstance(o, str) for o in saved):
             raise UserError(f"{saved_path}: not a list of overrides")
     given = {override_key(o) for o in overrides}
@@ -196,7 +203,7 @@ def _check_existing_run(cfg, multirun: bool) -> None:
     try:
         saved = OmegaConf.load(saved_path)
     except Exception as exc:  # YAML errors come in several types
-        raise ConfigError(f"{saved_path}: unreadable config ({str(exc).strip().splitlines()[0]})") from None
+        raise ConfigError(f"{saved_path}: unreadable config ({first_line(exc)})") from None
     diff = config_differences(saved, cfg)
     if diff:
         raise ConfigError(other_run_message(run_dir, diff))

@@ -199,7 +199,8 @@ def _non_finite_key(node: Any, prefix: str = "") -> Optional[tuple[str, float]]:
     return None
 
 
-def _first_line(exc: BaseException) -> str:
+def first_line(exc: BaseException) -> str:
+    """The first line of an exception's message (its type name when the message is empty)."""
     text = str(exc).strip().splitlines()
     return text[0] if text else type(exc).__name__
 
@@ -218,7 +219,7 @@ def validate(cfg: DictConfig, extra_checks: Sequence[tuple[str, Any, str]] = ())
         except OmegaConfBaseException as exc:
             key = getattr(exc, "full_key", None) or section
             key = key if key.startswith(section) else f"{section}.{key}"
-            raise ConfigError(f"{key}: {_first_line(exc)}") from None
+            raise ConfigError(f"{key}: {first_line(exc)}") from None
     bad = _non_finite_key(cfg)
     if bad:
         raise ConfigError(f"{bad[0]}={bad[1]!r} is not allowed: must be a finite number")
@@ -263,11 +264,11 @@ def _translate_hydra_error(exc: BaseException) -> ConfigError:
             if line and not line.startswith(("To append", "Key", "full_key", "object_type")):
                 detail = line
                 break
-        return ConfigError(f"{m.group(1)}: {detail or _first_line(exc)}")
+        return ConfigError(f"{m.group(1)}: {detail or first_line(exc)}")
     m = re.search(r"Could not append to config. An item is already at '([^']+)'", msg)
     if m:
         return ConfigError(f"{m.group(1)} already exists: override it without '+'")
-    return ConfigError(_first_line(exc).replace("\n", " "))
+    return ConfigError(first_line(exc).replace("\n", " "))
 
 
 #: Environment variable naming an extra config directory whose ``local/`` group is searched.

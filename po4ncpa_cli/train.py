@@ -51,9 +51,9 @@ from omegaconf import DictConfig, OmegaConf
 from .agents import AgentSpec, make_agent
 from .agents.po4ncpa import AGENT_CHECKS, estimate_mode_std
 from .agents.rollout import run_episodes, to_storage
-from .checkpoint import BEST, LATEST, CheckpointError, checkpoint_dir, load_checkpoint, save_checkpoint
-from .cli import RunFailure, UserError
-from .config import ConfigError, config_differences, other_run_message, to_yaml, validate
+from .checkpoint import BEST, LATEST, MALFORMED, CheckpointError, checkpoint_dir, load_checkpoint, save_checkpoint
+from .cli import RunFailure, UserError, check_resume_dir
+from .config import ConfigError, config_differences, first_line, other_run_message, to_yaml, validate
 from .devices import resolve_device
 from .sim import Simulator
 from .storage import atomic_path, run_metadata, write_episodes, write_text_atomic
@@ -91,7 +91,7 @@ def check_same_run(payload: dict[str, Any], cfg: DictConfig, run_dir: Path) -> N
         saved = OmegaConf.create(payload["config_yaml"])
     except Exception as exc:  # a checkpoint whose config does not parse
         raise CheckpointError(f"{checkpoint_dir(run_dir) / LATEST}: unreadable config in checkpoint "
-                              f"({str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__})") from None
+                              f"({first_line(exc)})") from None
     diff = config_differences(saved, cfg)
     if diff:
         raise ConfigError(other_run_message(run_dir, diff))
@@ -233,10 +233,7 @@ def run(cfg: DictConfig) -> Path:
     run_dir = output_dir(cfg)
     latest_path = checkpoint_dir(run_dir) / LATEST
     if resume_target(cfg):
-        if not run_dir.is_dir():
-            raise UserError(f"resume={run_dir}: no such directory")
-        if not latest_path.is_file():
-            raise UserError(f"resume={run_dir}: no checkpoint to resume from ({latest_path} is missing)")
+        check_resume_dir(run_dir, str(run_dir))
     resume: Optional[dict[str, Any]] = None
     if latest_path.is_file():  # resume=<dir>, or relaunched into a run directory (SLURM requeue)
         resume = load_checkpoint(latest_path)
@@ -264,9 +261,9 @@ def run(cfg: DictConfig) -> Path:
                      "elapsed_s": float(t["elapsed_s"]), "log": [dict(r) for r in t["log"]],
                      "pending": _episodes_from_tensors(list(t["pending"])), "files": [str(f) for f in t["files"]]}
             torch.set_rng_state(resume["rng"]["torch"])
-        except (KeyError, IndexError, TypeError, ValueError, AttributeError, RuntimeError) as exc:
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise CheckpointError(f"{latest_path}: checkpoint does not fit this configuration or is incomplete ({first[:200]})") from None
+        except MALFORMED as exc:
+            raise CheckpointError(f"{latest_path}: checkpoint does not fit this configuration or is incomplete "
+                                  f"({first_line(exc)[:200]})") from None
         print(f"po4ncpa train: resuming {run_dir} at episode {state['episode']} of {int(tc.episodes)}", flush=True)
     else:
         agent.set_action_scale(estimate_mode_std(sim.optics, cfg, int(cfg.agent.action_scale_screens), seed))
