@@ -15,6 +15,8 @@ import pytest
 
 from po4ncpa_cli.config import compose, to_yaml
 
+from .conftest import tiny_training
+
 #: Tiny system with photon noise on, so that the noise seeding is exercised too.
 TINY_NOISY = ["telescope=tiny", "dm.n_modes=5"]
 EVAL = ["eval.static.episodes=2", "eval.static.steps=5", "eval.static.discard=1", "evaluate.batch_episodes=2",
@@ -76,11 +78,7 @@ def test_baseline_evaluation_is_bit_identical_and_seeded(tmp_path):
 
 
 #: A short po4ncpa training (about a second an episode), photon noise on.
-TRAIN = ["telescope=tiny", "dm.n_modes=3", "sim.episode_steps=5", "agent.network.channels=[4]",
-         "agent.network.strides=[2]", "agent.network.hidden=16", "agent.ensemble_size=2", "agent.minibatch=8",
-         "agent.action_scale_screens=4", "agent.warmup_episodes=1", "agent.dynamics_iters=2", "agent.policy_iters=1",
-         "train.best_window=1", "train.torch_threads=1", "train.episodes=3", "train.episodes_per_file=1",
-         "train.progress=none"]
+TRAIN = tiny_training(True, "train.episodes=3", "train.episodes_per_file=1", "train.progress=none")
 
 
 def training_datasets(run_dir: Path) -> dict[str, np.ndarray]:

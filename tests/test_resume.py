@@ -22,12 +22,11 @@ from po4ncpa_cli.checkpoint import load_checkpoint
 from po4ncpa_cli.config import compose
 from po4ncpa_cli.storage import read_episodes
 
+from .conftest import tiny_training
+
 #: Tiny and fast (about a second an episode): 48-px pupil, 3 modes, no noise, 5-frame episodes,
 #: small networks, one torch thread (so that in-process and subprocess runs are bit-identical).
-SMALL = ["telescope=tiny", "dm.n_modes=3", "camera.noise=false", "sim.episode_steps=5",
-         "agent.network.channels=[4]", "agent.network.strides=[2]", "agent.network.hidden=16", "agent.ensemble_size=2",
-         "agent.minibatch=8", "agent.action_scale_screens=4", "agent.warmup_episodes=1", "agent.dynamics_iters=2",
-         "agent.policy_iters=1", "train.best_window=1", "train.torch_threads=1"]
+SMALL = tiny_training(noise=False)
 #: Every episode checkpointed and in its own HDF5 file, all kept: the strictest bookkeeping.
 EVERY = ["train.checkpoint_every=1", "train.episodes_per_file=1", "train.keep_episode_files=1000"]
 

@@ -4,7 +4,7 @@ keeps every earlier file intact and never executes code from a data file.
 ``CASES`` is the single list behind both the tests and the table of ``docs/bad-inputs.md``:
 ``test_docs_table_matches_cases`` fails when they differ. Regenerate the table with
 
-    .venv/bin/python tests/test_robustness.py > /dev/null   # rewrites docs/bad-inputs.md
+    .venv/bin/python -m tests.test_robustness > /dev/null   # rewrites docs/bad-inputs.md
 
 Each case runs the real console script in-process (``po4ncpa_cli.cli.main``, much faster than a
 subprocess; ``test_cli.py`` covers the subprocess path) from a temporary working directory, or
@@ -29,15 +29,13 @@ import h5py
 import numpy as np
 import pytest
 
+from tests.conftest import tiny_training
+
 REPO = Path(__file__).resolve().parents[1]
 DOC = REPO / "docs" / "bad-inputs.md"
 TINY = ["telescope=tiny", "dm.n_modes=5", "camera.noise=false"]
 #: A po4ncpa training of about a second an episode (as in test_resume.py).
-SMALL = ["telescope=tiny", "dm.n_modes=3", "camera.noise=false", "sim.episode_steps=5",
-         "agent.network.channels=[4]", "agent.network.strides=[2]", "agent.network.hidden=16", "agent.ensemble_size=2",
-         "agent.minibatch=8", "agent.action_scale_screens=4", "agent.warmup_episodes=1", "agent.dynamics_iters=2",
-         "agent.policy_iters=1", "train.best_window=1", "train.torch_threads=1", "train.checkpoint_every=1",
-         "train.episodes_per_file=1", "train.progress=none"]
+SMALL = tiny_training(False, "train.checkpoint_every=1", "train.episodes_per_file=1", "train.progress=none")
 
 
 @dataclass
