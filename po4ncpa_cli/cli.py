@@ -189,8 +189,9 @@ def _check_existing_run(cfg, multirun: bool) -> None:
     from .config import config_differences, other_run_message
 
     try:
-        if OmegaConf.select(cfg, "resume") or OmegaConf.select(cfg, "train.resume"):
-            run_dir = Path(str(OmegaConf.select(cfg, "resume") or OmegaConf.select(cfg, "train.resume")))
+        target = OmegaConf.select(cfg, "resume") or OmegaConf.select(cfg, "train.resume")
+        if target:
+            run_dir = Path(str(target))
         elif multirun:
             run_dir = Path(str(cfg.hydra.sweep.dir)) / str(cfg.hydra.sweep.subdir)
         else:
