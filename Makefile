@@ -15,7 +15,7 @@ help:
 	@echo "make test          run the default (fast) test suite"
 	@echo "make test-slow     run the slow physics and learning tests"
 	@echo "make bench         simulation speed and memory: torch vs HCIPy engines"
-	@echo "make bench-learning  train PO4NCPA on SVC static (<= 30 min CPU) and compare with the baselines"
+	@echo "make bench-learning  train PO4NCPA (CORONAGRAPH=svc|vvc NCPA=static|dynamic, BENCH_EPISODES or BENCH_MINUTES) and compare with the baselines"
 	@echo "make paper-figures the paper's four experiments (SCALE=paper for the full protocol)"
 	@echo "make wheel-check   build the wheel, install it in a fresh venv outside the repo, compose a config"
 
@@ -58,7 +58,7 @@ clean:
 # $(PAPER_DIR)/index.md beside them, every figure next to the paper's.
 #   SCALE=default  the presets' budget, 20 min of training per experiment, eval=quick (measured time: README)
 #   SCALE=paper    train.episodes=$(PAPER_TRAIN_EPISODES) per experiment and eval=paper (days on a CPU)
-#   LAUNCHER=joblib  run each multirun's jobs in parallel (hydra/launcher=<LAUNCHER>)
+#   LAUNCHER=joblib  run each multirun's jobs in parallel (hydra/launcher=<LAUNCHER>), one torch thread each
 #   PAPER_TRAIN_ARGS="..." / PAPER_EVAL_ARGS="sim.engine=torch ..."  more overrides for each step
 SCALE ?= default
 LAUNCHER ?=
@@ -71,33 +71,45 @@ PAPER_TRAIN_default :=
 PAPER_EVAL_default := eval=quick
 PAPER_TRAIN_paper := train.episodes=$(PAPER_TRAIN_EPISODES) train.max_minutes=null
 PAPER_EVAL_paper := eval=paper
+# In parallel, each job trains on one torch thread: two 2-thread trainings on 2 cores ran a
+# dynamics step 6x slower than one thread each (docs/learning.md, "Wall time per episode").
 PAPER_LAUNCH = $(if $(LAUNCHER),hydra/launcher=$(LAUNCHER),)
+PAPER_THREADS = $(if $(LAUNCHER),train.torch_threads=1,)
 
 .PHONY: paper-figures
 paper-figures: install
 	@case "$(SCALE)" in default|paper) ;; *) echo "paper-figures: SCALE=$(SCALE): must be default or paper" >&2; exit 2;; esac
 	@start=$$(date +%s); \
-	$(VENV)/bin/po4ncpa train -m experiment=$(PAPER_EXPERIMENTS) $(PAPER_TRAIN_$(SCALE)) train.progress=lines \
+	$(VENV)/bin/po4ncpa train -m experiment=$(PAPER_EXPERIMENTS) $(PAPER_TRAIN_$(SCALE)) $(PAPER_THREADS) train.progress=lines \
 	  hydra.sweep.dir=$(PAPER_DIR) 'hydra.sweep.subdir=$${hydra.runtime.choices.experiment}' $(PAPER_LAUNCH) $(PAPER_TRAIN_ARGS) && \
 	$(VENV)/bin/po4ncpa evaluate -m experiment=$(PAPER_EXPERIMENTS) 'run=$(PAPER_DIR)/$${hydra:runtime.choices.experiment}' \
 	  $(PAPER_EVAL_$(SCALE)) $(PAPER_LAUNCH) $(PAPER_EVAL_ARGS) && \
 	$(VENV)/bin/po4ncpa report run=$(PAPER_DIR) && \
 	echo "paper-figures: $(PAPER_DIR)/index.md ($$(( $$(date +%s) - start )) s, SCALE=$(SCALE))"
 
-# ---- make bench-learning (issue 3) ------------------------------------------------------------
-# Train PO4NCPA on the default configuration (N = 128, 54 modes, noise on; SVC static) for at most
-# BENCH_MINUTES of wall time, then evaluate the final policy and the three baselines on the same
-# BENCH_EVAL_EPISODES seeded screens and print residual RMS (nm) and Strehl for each.
-# bench-learning-vvc: the same for the VVC. BENCH_ARGS="..." adds overrides.
+# ---- make bench-learning: the learning laboratory ----------------------------------------------
+# Train PO4NCPA on the default configuration (N = 128, 54 modes, noise on) of CORONAGRAPH (svc |
+# vvc) and NCPA (static | dynamic), then evaluate the final policy and the three baselines on the
+# same BENCH_EVAL_EPISODES seeded screens and print residual RMS, Strehl, modal RMSE per mode
+# class (tip/tilt, odd, even), the share of commands on the clip, and the training wall time per
+# episode split into simulation / acting / dynamics / policy / I/O.
+# Budget: BENCH_EPISODES episodes (compare variants on the same screens and count) or, if empty,
+# BENCH_MINUTES of wall time. BENCH_ARGS="..." adds overrides, e.g. BENCH_ARGS="agent=po4ncpa_paper".
+#   make bench-learning CORONAGRAPH=vvc NCPA=dynamic BENCH_EPISODES=400
+CORONAGRAPH ?= svc
+NCPA ?= static
 BENCH_MINUTES ?= 30
+BENCH_EPISODES ?=
 BENCH_EVAL_EPISODES ?= 40
 BENCH_ARGS ?=
-BENCH_LEARNING = $(PY) -m po4ncpa_cli.bench_learning --minutes $(BENCH_MINUTES) --eval-episodes $(BENCH_EVAL_EPISODES) \
-  ncpa=static sim.engine=torch train.num_envs=8 train.progress=lines $(BENCH_ARGS)
+BENCH_LEARNING = $(PY) -m po4ncpa_cli.bench_learning $(if $(BENCH_EPISODES),--episodes $(BENCH_EPISODES),--minutes $(BENCH_MINUTES)) \
+  --eval-episodes $(BENCH_EVAL_EPISODES) sim.engine=torch train.num_envs=8 train.progress=lines $(BENCH_ARGS)
 
 .PHONY: bench-learning bench-learning-vvc
 bench-learning: install
-	$(BENCH_LEARNING) coronagraph=svc
+	@case "$(CORONAGRAPH)" in svc|vvc) ;; *) echo "bench-learning: CORONAGRAPH=$(CORONAGRAPH): must be svc or vvc" >&2; exit 2;; esac
+	@case "$(NCPA)" in static|dynamic) ;; *) echo "bench-learning: NCPA=$(NCPA): must be static or dynamic" >&2; exit 2;; esac
+	$(BENCH_LEARNING) coronagraph=$(CORONAGRAPH) ncpa=$(NCPA)
 
-bench-learning-vvc: install
-	$(BENCH_LEARNING) coronagraph=vvc
+bench-learning-vvc: CORONAGRAPH = vvc
+bench-learning-vvc: bench-learning

@@ -21,8 +21,15 @@ train:
   num_envs: 1
   # Redraw training_curve.png every this many episodes.
   plot_every: 10
-  # best.pt: the policy with the highest mean training Strehl over this many consecutive
-  # post-warm-up episodes.
+  # Validation: every validate_every episodes (0: never) the policy, without exploration, runs
+  # validate_episodes held-out episodes: episodes 90000, 90001, ... of the run's seed, never used
+  # in training (episodes 0, 1, ...) nor in evaluation (po4ncpa evaluate: 100000, ...). Their
+  # mean Strehl and median modal RMSE over frames 4..T go into train_log.csv (val_* columns)
+  # and choose best.pt. A deterministic score: the same screens and noise every time.
+  validate_every: 40
+  validate_episodes: 8
+  # Without validation, best.pt: the policy with the highest mean training Strehl over this
+  # many consecutive post-warm-up episodes (noisy: exploration on, other screens each time).
   best_window: 10
   # PyTorch CPU threads (null: PyTorch's default, the number of cores).
   torch_threads: null

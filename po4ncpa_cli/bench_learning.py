@@ -1,61 +1,119 @@
-"""``make bench-learning``: train PO4NCPA for a wall-time budget, then compare it with the baselines.
+"""``make bench-learning``: train PO4NCPA on a budget, then compare it with the baselines.
 
-    python -m po4ncpa_cli.bench_learning [--minutes 30] [--eval-episodes 40] [overrides ...]
+    python -m po4ncpa_cli.bench_learning [--episodes N] [--minutes M] [--eval-episodes 40] [overrides ...]
     python -m po4ncpa_cli.bench_learning --run <run dir> [--eval-episodes 40]   # evaluate only
 
-Training is ``po4ncpa train`` (:func:`po4ncpa_cli.train.run`) with ``train.max_minutes`` set,
-into ``outputs/bench-learning/<coronagraph>_<ncpa>/<time>/``. Evaluation runs the trained policy
-(the latest checkpoint: the final policy, without exploration) and the three baselines on the
-same ``--eval-episodes`` screens of seed ``--eval-seed`` (independent of the training screens)
-with the same photon-noise seeds, and prints, over frames 4..T of every episode (the paper drops
-the first three steps), the mean residual RMS (nm) and mean Strehl of each controller, and the
-ratio po4ncpa / open loop. The table is also written to ``bench_learning.json`` in the run.
+Training is ``po4ncpa train`` (:func:`po4ncpa_cli.train.run`) into
+``outputs/bench-learning/<coronagraph>_<ncpa>/<time>/`` (or ``--out``). The budget is
+``--episodes`` (the same screens and the same number of episodes for every variant, whatever the
+machine's load: use it to compare variants) or ``--minutes`` of wall time, whichever ends first.
+Evaluation runs the trained policy (the latest checkpoint: the final policy, without
+exploration) and the three baselines on the same ``--eval-episodes`` screens of seed
+``--eval-seed`` (independent of the training screens) with the same photon-noise seeds, and
+prints, over frames 4..T of every episode (the paper drops the first three steps):
+
+* mean residual RMS (nm, whole residual) and mean Strehl of each controller;
+* median modal RMSE (nm, the 54 controlled modes) and its part in each mode class (tip/tilt,
+  other odd radial orders, even radial orders; :func:`po4ncpa_cli.metrics.mode_class_rms`);
+* the share of PO4NCPA's commands on the +-``agent.max_command`` clip;
+* the training wall time per episode, split into simulation, acting, dynamics training, policy
+  training and I/O (mean over the run, from ``train_log.csv``).
+
+The table is also written to ``bench_learning.json`` in the run.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import sys
 import time
 from datetime import datetime
 from pathlib import Path
 from typing import Optional, Sequence
 
+import numpy as np
 from omegaconf import OmegaConf
 
 from .agents import AgentSpec, make_agent
 from .agents.rollout import run_episodes, summarize
 from .checkpoint import BEST, LATEST, checkpoint_dir, load_agent, load_checkpoint
 from .config import ConfigError, compose
+from .metrics import NM, mode_class_rms, modal_errors, retained, rmse_statistics
 from .sim import Simulator
 from .storage import write_json_atomic
 
 BASELINES = ("open_loop", "fitting", "fitting_delay")
+#: Commands per evaluation episode with dynamic NCPA (10x a training episode: a drift shows).
+DYNAMIC_EVAL_STEPS = 200
+SKIP = 3  # frames 0..SKIP of every episode are left out (the paper drops the first three steps)
+#: Columns of train_log.csv summed into the wall time per episode, with their labels.
+TIME_COLUMNS = (("episode_sim_s", "simulation"), ("episode_agent_s", "acting"), ("episode_dynamics_s", "dynamics"),
+                ("episode_policy_s", "policy"), ("episode_io_s", "I/O"))
+
+
+def controller_row(res: dict, noll, max_command_m: Optional[np.ndarray] = None) -> dict:
+    """Figures of one controller's :func:`run_episodes` result over frames ``SKIP + 1 .. T``."""
+    err = modal_errors(res["ncpa_coeffs"], res["dm_coeffs"])
+    row = {**summarize(res, skip=SKIP),
+           "modal_rmse_nm_median": rmse_statistics(err, SKIP + 1)["median"] * NM,
+           **{f"{c}_rms_nm": v * NM for c, v in mode_class_rms(err, noll, SKIP + 1).items()}}
+    if max_command_m is not None:
+        dm = np.abs(retained(res["dm_coeffs"], SKIP + 1))
+        row["clip_share"] = float(np.mean(dm >= max_command_m * (1 - 1e-6)))
+    return row
+
+
+def time_split(log_path: Path) -> dict[str, float]:
+    """Mean seconds per training episode in each part (``TIME_COLUMNS``), from ``train_log.csv``."""
+    with open(log_path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    def mean(col: str) -> float:
+        vals = [float(r[col]) for r in rows if r.get(col) not in (None, "")]
+        return float(np.mean(vals)) if vals else float("nan")
+
+    out = {label: mean(col) for col, label in TIME_COLUMNS}
+    if not np.isfinite(out["dynamics"]) and not np.isfinite(out["policy"]):  # a log from before the split
+        del out["dynamics"], out["policy"]
+        out["dynamics + policy"] = mean("episode_train_s")
+    return out
 
 
 def evaluate_run(run_dir: Path, episodes: int, seed: int, checkpoint: str = LATEST, num_envs: Optional[int] = None,
-                 engine: Optional[str] = None) -> dict:
-    """Residual RMS and Strehl of the run's agent and of the baselines on the same seeded episodes."""
+                 engine: Optional[str] = None, steps: Optional[int] = None) -> dict:
+    """Figures of the run's agent and of the baselines on the same seeded episodes of ``steps``
+    commands (default: the training episodes' length; ``DYNAMIC_EVAL_STEPS`` for dynamic NCPA)."""
     payload = load_checkpoint(checkpoint_dir(run_dir) / checkpoint)
     cfg = OmegaConf.create(payload["config_yaml"])
     if engine is not None:
         cfg.sim.engine = engine
+    if steps is None and str(cfg.ncpa.mode) == "dynamic":
+        steps = DYNAMIC_EVAL_STEPS
+    if steps is not None:
+        cfg.sim.episode_steps = int(steps)
     sim = Simulator(cfg, num_envs=int(num_envs or cfg.train.get("num_envs", 1)))
     spec = AgentSpec.from_simulator(sim)
-    controllers = {"po4ncpa": load_agent(checkpoint_dir(run_dir) / checkpoint, spec)}
+    agent = load_agent(checkpoint_dir(run_dir) / checkpoint, spec)
+    controllers = {"po4ncpa": agent}
     for name in BASELINES:
         controllers[name] = make_agent(OmegaConf.create({"name": name, "gain": 1.0}), spec)
+    clip_m = float(agent.cfg.max_command) * np.asarray(agent.action_scale)
+    noll = [int(j) for j in sim.optics.noll_indices]
     table = {}
-    for name, agent in controllers.items():
+    for name, ctrl in controllers.items():
         t0 = time.perf_counter()
-        res = run_episodes(sim, agent, seed, range(episodes), keep_images=False)
-        table[name] = {**summarize(res, skip=3), "wall_s": time.perf_counter() - t0}
+        res = run_episodes(sim, ctrl, seed, range(episodes), keep_images=False)
+        table[name] = {**controller_row(res, noll, clip_m if name == "po4ncpa" else None),
+                       "wall_s": time.perf_counter() - t0}
     trainer = payload["trainer"]
+    log_path = Path(run_dir) / "train_log.csv"
     return {"run": str(run_dir), "checkpoint": checkpoint, "eval_seed": seed, "eval_episodes": episodes,
+            "eval_steps": int(cfg.sim.episode_steps),
             "train_episodes": int(trainer.get("episode", 0)), "train_frames": int(trainer.get("frames", 0)),
             "train_wall_s": float(trainer.get("elapsed_s", 0.0)), "coronagraph": str(cfg.coronagraph.type),
             "ncpa": str(cfg.ncpa.mode), "n_modes": int(cfg.dm.n_modes), "pupil_pixels": int(cfg.telescope.pupil_pixels),
             "noise": bool(cfg.camera.noise), "controllers": table,
+            "train_time_per_episode_s": time_split(log_path) if log_path.is_file() else {},
             "po4ncpa_over_open_loop_rms": table["po4ncpa"]["residual_rms_nm"] / table["open_loop"]["residual_rms_nm"]}
 
 
@@ -63,38 +121,98 @@ def format_table(result: dict) -> str:
     lines = [f"bench-learning: {result['coronagraph']} {result['ncpa']}, {result['n_modes']} modes, "
              f"N={result['pupil_pixels']}, noise={'on' if result['noise'] else 'off'}; trained "
              f"{result['train_episodes']} episodes ({result['train_frames']} frames) in {result['train_wall_s'] / 60:.1f} min; "
-             f"evaluated on {result['eval_episodes']} episodes of seed {result['eval_seed']} (frames 4..T)",
-             f"{'controller':<14} {'residual RMS (nm)':>18} {'median (nm)':>12} {'Strehl':>8}"]
+             f"evaluated on {result['eval_episodes']} episodes of seed {result['eval_seed']}, "
+             f"{result.get('eval_steps', '?')} steps (frames {SKIP + 1}..T)",
+             f"{'controller':<14} {'residual RMS':>12} {'Strehl':>8} {'modal RMSE':>10} {'tip/tilt':>9} {'odd':>7} "
+             f"{'even':>7} {'on clip':>8}",
+             f"{'':<14} {'(nm, mean)':>12} {'(mean)':>8} {'(median)':>10} {'(nm)':>9} {'(nm)':>7} {'(nm)':>7}"]
     for name, row in result["controllers"].items():
-        lines.append(f"{name:<14} {row['residual_rms_nm']:>18.1f} {row['residual_rms_nm_median']:>12.1f} {row['strehl']:>8.4f}")
+        clip = f"{100 * row['clip_share']:7.1f}%" if "clip_share" in row else f"{'':>8}"
+        lines.append(f"{name:<14} {row['residual_rms_nm']:>12.1f} {row['strehl']:>8.4f} {row['modal_rmse_nm_median']:>10.1f} "
+                     f"{row['tip_tilt_rms_nm']:>9.1f} {row['odd_rms_nm']:>7.1f} {row['even_rms_nm']:>7.1f} {clip}")
+    split = result.get("train_time_per_episode_s") or {}
+    if split:
+        total = sum(v for v in split.values() if np.isfinite(v))
+        parts = ", ".join(f"{k} {1e3 * v:.0f}" for k, v in split.items() if np.isfinite(v))
+        lines.append(f"training wall time per episode: {1e3 * total:.0f} ms ({parts} ms)")
     ratio = result["po4ncpa_over_open_loop_rms"]
     lines.append(f"po4ncpa / open loop residual RMS = {ratio:.3f} (bar: <= 0.5: {'PASS' if ratio <= 0.5 else 'FAIL'})")
     return "\n".join(lines)
 
 
+def plot_curves(run_dirs: Sequence[Path], path: Path) -> Path:
+    """Validation Strehl of each run against its training wall time (minutes) and against the
+    episode, from ``train_log.csv``; one line per run, labelled by its directory name."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), sharey=True)
+    for run in run_dirs:
+        with open(Path(run) / "train_log.csv", newline="") as fh:
+            rows = [r for r in csv.DictReader(fh) if r.get("val_strehl") not in (None, "")]
+        if not rows:
+            raise ConfigError(f"{run}: train_log.csv has no validation rows (train.validate_every=0?)")
+        val = [float(r["val_strehl"]) for r in rows]
+        axes[0].plot([float(r["wall_time_s"]) / 60 for r in rows], val, "o-", ms=2.5, lw=1, label=Path(run).name)
+        axes[1].plot([int(r["episode"]) + 1 for r in rows], val, "o-", ms=2.5, lw=1, label=Path(run).name)
+    axes[0].set_xlabel("training wall time (min)")
+    axes[1].set_xlabel("training episodes")
+    axes[0].set_ylabel("validation Strehl (mean, frames 4..T)")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m po4ncpa_cli.bench_learning", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--minutes", type=float, default=30.0, help="training wall-time budget (default 30)")
+    parser.add_argument("--minutes", type=float, default=None,
+                        help="training wall-time budget in minutes (default: 30 without --episodes, else none)")
+    parser.add_argument("--episodes", type=int, default=None,
+                        help="training budget in episodes: compare variants on the same screens and episode count")
+    parser.add_argument("--out", type=Path, default=None, help="run directory (default outputs/bench-learning/...)")
     parser.add_argument("--eval-episodes", type=int, default=40, help="evaluation episodes (default 40)")
     parser.add_argument("--eval-seed", type=int, default=1000, help="seed of the evaluation screens (default 1000)")
+    parser.add_argument("--eval-steps", type=int, default=None,
+                        help=f"commands per evaluation episode (default: sim.episode_steps; {DYNAMIC_EVAL_STEPS} with dynamic NCPA)")
     parser.add_argument("--checkpoint", choices=("latest", "best"), default="latest")
     parser.add_argument("--run", type=Path, default=None, help="evaluate this existing run instead of training")
-    parser.add_argument("overrides", nargs="*", help="Hydra overrides of the train config")
+    parser.add_argument("--curves", type=Path, default=None, metavar="PNG",
+                        help="only draw the validation curves of the runs given as arguments into PNG")
+    parser.add_argument("overrides", nargs="*", help="Hydra overrides of the train config (with --curves: run dirs)")
     args = parser.parse_args(argv)
+    if args.curves is not None:
+        try:
+            print(plot_curves([Path(r) for r in args.overrides], args.curves))
+        except (ConfigError, OSError) as exc:
+            print(f"po4ncpa: error: {exc}", file=sys.stderr)
+            return 2
+        return 0
     ckpt = LATEST if args.checkpoint == "latest" else BEST
     try:
         if args.run is None:
             from . import train
 
-            cfg = compose("train", list(args.overrides) + [f"train.max_minutes={args.minutes}"])
-            if not any(o.startswith("train.episodes=") for o in args.overrides):
+            minutes = args.minutes if args.minutes is not None else (30.0 if args.episodes is None else None)
+            budget = [f"train.max_minutes={'null' if minutes is None else minutes}"]
+            if args.episodes is not None:
+                budget.append(f"train.episodes={args.episodes}")
+            cfg = compose("train", list(args.overrides) + budget)
+            if args.episodes is None and not any(o.startswith("train.episodes=") for o in args.overrides):
                 cfg.train.episodes = 10 ** 9  # the wall time is the budget
             stamp = datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
-            cfg.train.run_dir = str(Path("outputs/bench-learning") / f"{cfg.coronagraph.type}_{cfg.ncpa.mode}" / stamp)
+            default_dir = Path("outputs/bench-learning") / f"{cfg.coronagraph.type}_{cfg.ncpa.mode}" / stamp
+            cfg.train.run_dir = str(args.out if args.out is not None else default_dir)
             run_dir = train.run(cfg)
         else:
             run_dir = args.run
-        result = evaluate_run(run_dir, args.eval_episodes, args.eval_seed, ckpt)
+        result = evaluate_run(run_dir, args.eval_episodes, args.eval_seed, ckpt, steps=args.eval_steps)
     except ConfigError as exc:
         print(f"po4ncpa: error: {exc}", file=sys.stderr)
         return 2

@@ -160,6 +160,8 @@ RANGE_CHECKS: list[tuple[str, Any, str]] = [
     ("train.num_envs", lambda v, c: _is_int(v) and v >= 1, "an integer >= 1"),
     ("train.plot_every", lambda v, c: _is_int(v) and v >= 1, "an integer >= 1"),
     ("train.best_window", lambda v, c: _is_int(v) and v >= 1, "an integer >= 1"),
+    ("train.validate_every", lambda v, c: _is_int(v) and v >= 0, "an integer >= 0 (0: no validation)"),
+    ("train.validate_episodes", lambda v, c: _is_int(v) and 1 <= v <= 1000, "an integer in [1, 1000]"),
     ("train.torch_threads", lambda v, c: v is None or (_is_int(v) and v >= 1), "null or an integer >= 1"),
     ("train.progress", lambda v, c: v in ("auto", "bar", "lines", "none"), "one of auto, bar, lines, none"),
     ("train.progress_every", lambda v, c: _is_int(v) and v >= 1, "an integer >= 1"),

@@ -88,6 +88,29 @@ def radial_orders(noll_indices: Sequence[int]) -> np.ndarray:
     return np.array([hcipy.noll_to_zernike(int(j))[0] for j in noll_indices], dtype=int)
 
 
+#: Mode classes of :func:`mode_class_rms`: what the sign ambiguity of a vortex separates.
+MODE_CLASSES = ("tip_tilt", "odd", "even")
+
+
+def mode_classes(noll_indices: Sequence[int]) -> np.ndarray:
+    """Class of each Noll index: ``tip_tilt`` (Noll 2, 3), ``odd`` (other odd radial orders:
+    coma, trefoil, ...) or ``even`` (even radial orders: defocus, astigmatism, ...; the modes
+    whose sign a single coronagraphic image leaves ambiguous behind a vector vortex)."""
+    n = radial_orders(noll_indices)
+    return np.array(["tip_tilt" if int(j) in (2, 3) else ("even" if k % 2 == 0 else "odd")
+                     for j, k in zip(noll_indices, n)])
+
+
+def mode_class_rms(err: np.ndarray, noll_indices: Sequence[int], discard: int = 0) -> dict[str, float]:
+    """RMS OPD (metres) of the part of the residual in each mode class, over the retained frames:
+    ``sqrt(mean_frames sum_{i in class} err_i^2)``; the three squared add up to the mean squared
+    modal RMSE. ``err`` ``(X, T, n_modes)``."""
+    e = retained(err, discard)
+    cls = mode_classes(noll_indices)
+    return {c: float(np.sqrt(np.mean(np.sum(e[..., cls == c] ** 2, axis=-1)))) if np.any(cls == c) else float("nan")
+            for c in MODE_CLASSES}
+
+
 # --------------------------------------------------------------------------------------------
 # Strehl and contrast
 # --------------------------------------------------------------------------------------------

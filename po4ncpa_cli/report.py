@@ -299,7 +299,8 @@ def figure_training_curve(log_path: Path, path: Path) -> Optional[Path]:
     fig, axes = plt.subplots(len(keys), 1, figsize=(7, 2.2 * len(keys)), sharex=True, squeeze=False)
     for ax, key in zip(axes[:, 0], keys):
         y = cols[key]
-        ax.plot(cols[xkey], y, lw=1)
+        ok = np.isfinite(y)  # a sparse column (validation every few episodes) is drawn as a line
+        ax.plot(cols[xkey][ok], y[ok], lw=1, marker="." if ok.sum() < 0.5 * len(y) else None)
         if "loss" in key.lower() and np.nanmin(y) > 0:
             ax.set_yscale("log")
         ax.set_ylabel(key, fontsize=8)

@@ -59,7 +59,12 @@ from .sim import Simulator
 from .storage import atomic_path, run_metadata, write_episodes, write_text_atomic
 
 LOG_COLUMNS = ("episode", "frames", "phase", "mean_strehl", "mean_reward", "mean_residual_rms_nm", "dynamics_loss",
-               "policy_loss", "wall_time_s", "episode_sim_s", "episode_agent_s", "episode_train_s", "episode_io_s")
+               "policy_loss", "wall_time_s", "episode_sim_s", "episode_agent_s", "episode_train_s", "episode_io_s",
+               "episode_dynamics_s", "episode_policy_s", "val_strehl", "val_modal_rmse_nm")
+
+#: First episode index of the validation screens (of the run's seed): disjoint from training
+#: (0, 1, ...) and from ``po4ncpa evaluate`` (``eval.first_episode``, 100000).
+VALIDATION_FIRST_EPISODE = 90000
 
 
 def resume_target(cfg: DictConfig) -> Optional[str]:
@@ -160,8 +165,12 @@ def write_curve(path: Path, rows: list[dict[str, Any]], title: str) -> None:
 
     ep = np.array([r["episode"] for r in rows])
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
-    axes[0].plot(ep, [r["mean_strehl"] for r in rows], lw=0.8)
-    axes[0].set_ylabel("mean Strehl (training episode)")
+    axes[0].plot(ep, [r["mean_strehl"] for r in rows], lw=0.8, label="training episode")
+    val = [(r["episode"], r["val_strehl"]) for r in rows if r.get("val_strehl") is not None]
+    if val:
+        axes[0].plot(*zip(*val), "o-", ms=3, lw=1, label="validation (no exploration)")
+        axes[0].legend(fontsize=8)
+    axes[0].set_ylabel("mean Strehl")
     axes[1].plot(ep, [r["mean_residual_rms_nm"] for r in rows], lw=0.8)
     axes[1].set_ylabel("mean residual RMS (nm)")
     axes[1].set_yscale("log")
@@ -182,6 +191,20 @@ def write_curve(path: Path, rows: list[dict[str, Any]], title: str) -> None:
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=100, format="png")
     plt.close(fig)
+
+
+def validation_run(sim: Simulator, agent, seed: int, n_episodes: int, skip: int = 3) -> dict[str, float]:
+    """The policy without exploration on the validation screens: mean Strehl and median modal
+    RMSE (nm) over frames ``skip + 1 .. T``. Leaves the agent's training state as it was."""
+    explore, agent.explore = agent.explore, False
+    try:
+        res = run_episodes(sim, agent, seed, range(VALIDATION_FIRST_EPISODE, VALIDATION_FIRST_EPISODE + n_episodes),
+                           keep_images=False)
+    finally:
+        agent.explore = explore
+    err = np.asarray(res["ncpa_coeffs"])[:, skip + 1:] - np.asarray(res["dm_coeffs"])[:, skip + 1:]
+    return {"val_strehl": float(np.mean(res["strehl"][:, skip + 1:])),
+            "val_modal_rmse_nm": float(np.median(np.linalg.norm(err, axis=-1)) * 1e9)}
 
 
 def _episodes_to_tensors(episodes: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -342,20 +365,30 @@ def run(cfg: DictConfig) -> Path:
                        "mean_residual_rms_nm": float(res["residual_rms"][i, 1:].mean() * 1e9), **losses,
                        "wall_time_s": 0.0, "episode_sim_s": res["timing"]["simulation_s"] / len(ks),
                        "episode_agent_s": res["timing"]["agent_s"] / len(ks), "episode_train_s": (t2 - t1) / len(ks),
-                       "episode_io_s": 0.0}
+                       "episode_io_s": 0.0, "episode_dynamics_s": agent.last_update_s["dynamics_s"] / len(ks),
+                       "episode_policy_s": agent.last_update_s["policy_s"] / len(ks)}
                 state["log"].append(row)
             state["pending"].extend(to_storage(res, "po4ncpa", seed))
             state["episode"] = ks[-1] + 1
             chunk_s = time.perf_counter() - t0
             done = state["episode"] >= int(tc.episodes) or not budget_left()
 
+            val_every = int(tc.validate_every)
+            score = None
+            if val_every and (state["episode"] // val_every > (state["episode"] - len(ks)) // val_every or done):
+                val = validation_run(sim, agent, seed, int(tc.validate_episodes))
+                state["log"][-1].update(val)
+                if phase != "warmup":
+                    score = val["val_strehl"]
+            elif not val_every:
+                post = [r["mean_strehl"] for r in state["log"] if r["phase"] != "warmup"]
+                if len(post) >= int(tc.best_window):
+                    score = float(np.mean(post[-int(tc.best_window):]))
             # Files: HDF5 chunk, best and latest checkpoints, log, curve.
             t3 = time.perf_counter()
             if len(state["pending"]) >= int(tc.episodes_per_file) or done:
                 flush_episodes()
-            post = [r["mean_strehl"] for r in state["log"] if r["phase"] != "warmup"]
-            if len(post) >= int(tc.best_window):
-                score = float(np.mean(post[-int(tc.best_window):]))
+            if score is not None:
                 if score > state["best_score"]:
                     state["best_score"] = score
                     save_checkpoint(ckpt_dir / BEST, "best", config_yaml,

@@ -60,6 +60,20 @@ def test_radial_orders_of_noll_indices():
     np.testing.assert_array_equal(metrics.radial_orders([2, 3, 4, 5, 6, 7, 11, 22, 37, 55]), [1, 1, 2, 2, 2, 3, 4, 6, 8, 9])
 
 
+def test_mode_classes_and_their_rms_add_up_to_the_modal_rmse():
+    noll = [2, 3, 4, 5, 6, 7, 8, 11, 22]
+    assert list(metrics.mode_classes(noll)) == ["tip_tilt", "tip_tilt", "even", "even", "even", "odd", "odd", "even", "even"]
+    rng = np.random.default_rng(0)
+    err = rng.normal(size=(3, 5, len(noll)))
+    cls = metrics.mode_class_rms(err, noll, discard=1)
+    # By hand: tip/tilt part of frame (0, 1) is sqrt(e0^2 + e1^2), and so on.
+    tt = np.sqrt(np.mean(err[:, 1:, 0] ** 2 + err[:, 1:, 1] ** 2))
+    assert cls["tip_tilt"] == pytest.approx(tt)
+    total = np.mean(metrics.rmse_per_frame(err[:, 1:]) ** 2)
+    assert cls["tip_tilt"] ** 2 + cls["odd"] ** 2 + cls["even"] ** 2 == pytest.approx(total)
+    assert np.isnan(metrics.mode_class_rms(err[..., :2], noll[:2])["even"])
+
+
 def test_strehl_of_mean_psf_by_hand():
     ref = np.zeros((3, 3))
     ref[1, 1] = 10.0

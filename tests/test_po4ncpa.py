@@ -89,17 +89,98 @@ def test_focal_mask_is_applied_to_observations_and_predictions(small_cfg, small_
     assert np.all(agent.transform(raw)[0][outside] == 0) and np.all(agent.transform(raw)[0][agent.mask] != 0)
     # Predictions: the masked output is the one returned, for the ensemble and each member.
     x = torch.randn((agent.dynamics.n_members, 5) + agent.spec.image_shape)
+    c = torch.randn(agent.dynamics.n_members, 5, agent.dynamics.n_context)
     a = torch.randn(agent.dynamics.n_members, 5, agent.n_modes)
-    pred = agent.dynamics(x, x, a, a)
+    pred = agent.dynamics(x, x, c, a)
     m = torch.from_numpy(outside)
     assert torch.all(pred[..., m] == 0) and torch.all(pred[..., ~m] != 0)
-    assert torch.all(agent.dynamics(x[1], x[1], a[1], a[1], member=1)[:, m] == 0)
-    assert torch.all(agent.dynamics.predict_mean(x[0], x[0], a[0], a[0])[:, m] == 0)
-    # Both decoders.
-    mlp = filled_agent(small_cfg, small_sim, network={**agent.cfg.network, "decoder": "mlp"})
-    assert torch.all(mlp.dynamics(x, x, a, a)[..., m] == 0)
+    assert torch.all(agent.dynamics(x[1], x[1], c[1], a[1], member=1)[:, m] == 0)
+    assert torch.all(agent.dynamics.predict_mean(x[0], x[0], c[0], a[0])[:, m] == 0)
+    # Both decoders, each with and without the masked output layer.
+    for decoder in ("quadratic", "mlp"):
+        for masked in (False, True):
+            other = filled_agent(small_cfg, small_sim, network={**agent.cfg.network, "decoder": decoder,
+                                                                 "masked_output": masked})
+            assert torch.all(other.dynamics(x, x, c, a)[..., m] == 0)
     # No mask: every pixel is kept.
     assert focal_mask((33, 33), None).all() and not focal_mask((33, 33), 1.0)[0, 0]
+
+
+def test_masked_output_decoder_predicts_the_same_function_on_fewer_pixels(small_cfg, small_sim):
+    full = make_small_agent(small_cfg, small_sim, network={**small_cfg.agent.network, "masked_output": False})
+    masked = make_small_agent(small_cfg, small_sim, network={**small_cfg.agent.network, "masked_output": True})
+    inside = torch.from_numpy(full.mask)
+    n_in = int(inside.sum())
+    assert masked.dynamics.fc_fields.n_out == masked.dynamics.fields * n_in < full.dynamics.fc_fields.n_out
+    # The same weights on the pixels inside the mask give the same predictions.
+    state = full.dynamics.state_dict()
+    idx = torch.nonzero(inside.reshape(-1)).reshape(-1)
+    w = state["fc_fields.weight"].reshape(full.dynamics.n_members, -1, full.dynamics.fields, inside.numel())
+    state["fc_fields.weight"] = w[..., idx].reshape(full.dynamics.n_members, -1, full.dynamics.fields * n_in)
+    b = state["fc_fields.bias"].reshape(full.dynamics.n_members, 1, full.dynamics.fields, inside.numel())
+    state["fc_fields.bias"] = b[..., idx].reshape(full.dynamics.n_members, 1, full.dynamics.fields * n_in)
+    state["pixel_bias"] = state["pixel_bias"][..., idx]
+    state["pixels"] = masked.dynamics.pixels
+    masked.dynamics.load_state_dict(state)
+    x = torch.randn((full.dynamics.n_members, 5) + full.spec.image_shape)
+    c = torch.randn(full.dynamics.n_members, 5, full.dynamics.n_context)
+    a = torch.randn(full.dynamics.n_members, 5, full.n_modes)
+    torch.testing.assert_close(masked.dynamics(x, x, c, a), full.dynamics(x, x, c, a))
+    assert torch.all(masked.dynamics(x[0], x[0], c[0], a[0], member=0)[:, ~inside] == 0)
+
+
+def test_norm_objective_is_the_square_root_of_each_frames_image_energy():
+    from po4ncpa_cli.agents.po4ncpa import Rollout
+
+    preds = [torch.tensor([[[3.0, 4.0]], [[0.0, 1.0]]]), torch.tensor([[[6.0, 8.0]], [[1.0, 0.0]]])]
+    r = Rollout(predictions=preds, increments=[torch.ones(2, 3), torch.zeros(2, 3)], members=[0, 0])
+    assert float(rollout_loss(r, 0.0, "squared")) == pytest.approx((25 + 1) / 2 + (100 + 1) / 2)
+    assert float(rollout_loss(r, 0.0, "norm")) == pytest.approx((5 + 1) / 2 + (10 + 1) / 2, rel=1e-5)
+    assert float(rollout_loss(r, 0.5, "norm")) == pytest.approx(8.5 + 0.5 * 3, rel=1e-5)
+    with pytest.raises(ValueError, match="policy objective"):
+        rollout_loss(r, 0.0, "cubed")
+    # The command prior (mean over modes of a^2 per step) and the disagreement term (mean over the batch).
+    r.commands = [torch.full((2, 3), 2.0), torch.zeros(2, 3)]
+    r.disagreements = [torch.tensor([1.0, 3.0]), torch.tensor([0.5, 0.5])]
+    assert float(rollout_loss(r, 0.0, "norm", command_penalty=0.1, disagreement_penalty=2.0)) == \
+        pytest.approx(8.5 + 0.1 * 4.0 + 2.0 * (2.0 + 0.5), rel=1e-5)
+
+
+def test_disagreement_is_the_spread_of_two_distinct_members(small_cfg, small_sim):
+    from po4ncpa_cli.agents.po4ncpa import dynamics_inputs, imagine, policy_inputs
+
+    agent = filled_agent(small_cfg, small_sim, disagreement_penalty=1.0, h_min=3, h_max=3)
+    state = agent._batch(agent.replay.sample_states(agent.rng, 4))
+    rng = np.random.default_rng(5)
+    with torch.no_grad():
+        r = imagine(agent.policy, agent.dynamics, state, 3, agent.history, agent.relative, agent.leak,
+                    "random_member", rng, 2.5, disagreement=True)
+        # Recompute step 0 by hand: the fed member and the other one drawn after it.
+        rng = np.random.default_rng(5)
+        member = int(rng.integers(agent.dynamics.n_members))
+        other = int(rng.integers(agent.dynamics.n_members - 1))
+        other += other >= member
+        assert other != member and r.members[0] == member
+        a_tm1, a_tm2 = state["a_tm1"], state["a_tm2"]
+        delta = agent.policy(state["o_t"], state["o_tm1"], policy_inputs(a_tm1, a_tm2, agent.history, agent.relative))
+        ctx, cmd = dynamics_inputs(torch.clamp(a_tm1 + delta, -2.5, 2.5), a_tm1, a_tm2, agent.history, agent.relative)
+        o1 = agent.dynamics(state["o_t"], state["o_tm1"], ctx, cmd, member=member)
+        o2 = agent.dynamics(state["o_t"], state["o_tm1"], ctx, cmd, member=other)
+    torch.testing.assert_close(r.predictions[0], o1)
+    torch.testing.assert_close(r.disagreements[0], torch.sqrt(0.5 * ((o1 - o2) ** 2).sum((-2, -1)) + 1e-12))
+    assert len(r.disagreements) == 3 and all(torch.all(u > 0) for u in r.disagreements)
+
+
+def test_straight_through_clip_passes_the_gradient_of_a_clipped_command():
+    from po4ncpa_cli.agents.po4ncpa import clip_command
+
+    a = torch.tensor([3.0, 1.0, -4.0], requires_grad=True)
+    for straight, grad in ((False, [0.0, 1.0, 0.0]), (True, [1.0, 1.0, 1.0])):
+        a.grad = None
+        out = clip_command(a, 2.5, straight)
+        torch.testing.assert_close(out.detach(), torch.tensor([2.5, 1.0, -2.5]))
+        out.sum().backward()
+        torch.testing.assert_close(a.grad, torch.tensor(grad))
 
 
 # ---- the policy loss is taken on the rollout it trains through ---------------------------------
@@ -125,7 +206,9 @@ def _reference_grads(agent: Po4ncpaAgent, rng_state: dict, member_zero: bool = F
 
 
 def test_policy_loss_is_taken_on_the_same_rollout_it_trains_through(small_cfg, small_sim):
-    agent = filled_agent(small_cfg, small_sim, grad_clip=0.0, rollout_model="mean")
+    # The paper's loss and state (the reference below is written for them).
+    agent = filled_agent(small_cfg, small_sim, grad_clip=0.0, rollout_model="mean", action_history=1,
+                         policy_objective="squared", command_penalty=0.0, disagreement_penalty=0.0)
     before = copy.deepcopy(agent.policy.state_dict())
     rng_state = copy.deepcopy(agent.rng.bit_generator.state)
     ref_loss, ref_grads = _reference_grads(agent, rng_state)

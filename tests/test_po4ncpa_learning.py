@@ -1,6 +1,6 @@
 """PO4NCPA learns: trained for a small budget it beats open loop by a clear margin.
 
-The fast test trains through ``po4ncpa train`` (``po4ncpa_cli.train.run``) on a tiny system (48 px
+The fast tests train through ``po4ncpa train`` (``po4ncpa_cli.train.run``) on a tiny system (48 px
 pupil, 5 modes, no photon noise), reloads the final policy from its checkpoint and compares it
 with open loop on 16 unseen seeded screens; an untrained agent on the same screens is no better
 than open loop, so the margin is learnt. About 75 s of CPU (one thread).
@@ -63,3 +63,18 @@ def test_po4ncpa_learns_with_noise_and_more_modes(tmp_path):
     rms = {k: v["residual_rms_nm"] for k, v in result["controllers"].items()}
     assert untrained["residual_rms_nm"] > 0.95 * rms["open_loop"]
     assert rms["po4ncpa"] < 0.6 * rms["open_loop"], f"po4ncpa {rms['po4ncpa']:.0f} nm vs open loop {rms['open_loop']:.0f} nm"
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="not learnt yet: after 96 episodes the even-mode residual is 225 nm against "
+                   "open loop's 187 nm (docs/learning.md, 'What limits it')")
+def test_vvc_agent_lifts_the_sign_of_even_modes_on_a_tiny_system(tmp_path):
+    """Behind the vector vortex a single image does not tell the sign of an even mode (defocus,
+    astigmatism: Noll 4-6 of the 5 modes here); the agent must learn it from the change between
+    two frames under a known command change. Its even-mode residual must end well below open
+    loop's, not only its tip/tilt."""
+    result, _ = _learning_run(tmp_path, ["coronagraph=vvc"], episodes=96)
+    po4, ol = result["controllers"]["po4ncpa"], result["controllers"]["open_loop"]
+    assert po4["even_rms_nm"] < 0.6 * ol["even_rms_nm"], f"even modes: po4ncpa {po4['even_rms_nm']:.0f} nm, " \
+        f"open loop {ol['even_rms_nm']:.0f} nm"
+    assert po4["tip_tilt_rms_nm"] < ol["tip_tilt_rms_nm"]

@@ -38,7 +38,7 @@ max_command: 2.5
 # DM commands the networks read: 1 = paper's state (o_t, o_{t-1}, a_{t-1}) and dynamics
 # inputs (a_t, a_{t-1}); 2 = also a_{t-2}, the command during o_{t-1} (as a_{t-1} - a_{t-2} with
 # relative inputs; completes the sequential phase diversity: both images come with their commands).
-action_history: 1
+action_history: 2
 # How the commands enter the networks: relative (the dynamics reads the new command as the change
 # a_t - a_{t-1}, and a_{t-1}; the images depend on the residual NCPA - command, so only changes
 # matter) or absolute (a_t and a_{t-1} as they are). The same information either way.
@@ -73,6 +73,22 @@ grad_clip: 0.5
 rollout_model: random_member
 # Weight of sum_h ||delta_h||^2 (action-scale units) in the policy loss (PO4AO: 1e-3 in simulation).
 action_penalty: 0.0
+# Weight of sum_h mean_i a_{h,i}^2 (the command itself, action-scale units) in the policy loss: a
+# prior on the command (an NCPA mode is ~N(0, 1) in these units), against a DM that runs away.
+command_penalty: 0.1
+# Weight of sum_h ||std over the members of o_hat_h|| in the policy loss (pessimism where the
+# ensemble disagrees, against a policy that exploits the models' errors), estimated from a second
+# member drawn per imagined step (> 0 costs one more member forward per step). 0: off.
+disagreement_penalty: 1.0
+# Gradient of the +-max_command clip in imagined rollouts: zero (torch.clamp: a command on the
+# clip gets no gradient, so nothing brings it back) or straight_through (clipped value, gradient
+# as if unclipped).
+clip_gradient: straight_through
+# How each imagined frame's image energy ||o_hat||^2 enters the policy loss: squared (as it is,
+# the paper's reward -||o||^2) or norm (its square root, ||o_hat||). A coronagraphic image is
+# quadratic in a small residual phase, so ||o||^2 ~ phi^4 loses its gradient near convergence;
+# ||o|| ~ phi^2 keeps it (same minimum).
+policy_objective: norm
 # Episodes the replay buffer holds (oldest replaced first); 90 kB per 20-step episode.
 replay_capacity: 1000
 
@@ -83,6 +99,10 @@ network:
   strides: [2, 2]
   # Width of the fully connected bottleneck, where the command vectors join the image features.
   hidden: 128
+  # How the command vectors join the image features at the bottleneck: additive (W_img x + W_v v)
+  # or film (also multiplying them, (W_img x) * (1 + W_g v): a feature can then be the product of
+  # an image change and a command change, which is where the VVC's sign information lies).
+  conditioning: additive
   # Further hidden FC layers after the bottleneck.
   hidden_layers: 1
   # Dynamics decoder: quadratic (the image is the sum of squares of `fields` real focal-plane
@@ -90,3 +110,6 @@ network:
   # fields, enough for the VVC's two polarisations) or mlp (an FC layer to the pixels).
   decoder: quadratic
   fields: 4
+  # The decoder predicts only the pixels inside the focal-plane mask (the others are zero anyway):
+  # the same model at a fraction of the cost of its largest layer.
+  masked_output: true

@@ -15,6 +15,8 @@ train:
   max_minutes: 20
   # Episodes collected side by side (the batched torch engine simulates them at once).
   num_envs: 8
+  # latest.pt (~90 MB once the replay buffer is full) every 40 episodes, not after every batch.
+  checkpoint_every: 40
 
 sim:
   engine: torch

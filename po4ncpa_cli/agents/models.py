@@ -80,6 +80,10 @@ class EnsembleConv2d(nn.Module):
         return torch.stack([self(x[m], member=m) for m in range(self.n_members)])
 
 
+#: How the command vectors join the image features at the bottleneck (:class:`EnsembleCnn`).
+CONDITIONINGS = ("additive", "film")
+
+
 def conv_output_size(size: int, strides: Sequence[int], kernel: int = 3) -> int:
     for s in strides:
         size = (size + 2 * (kernel // 2) - kernel) // s + 1
@@ -96,8 +100,11 @@ class EnsembleCnn(nn.Module):
 
     def __init__(self, n_members: int, image_shape: tuple[int, int], n_channels: int, n_vec: int, n_out: int,
                  channels: Sequence[int], strides: Sequence[int], hidden: int, n_hidden_layers: int,
-                 out_init_scale: float = 1.0, negative_slope: float = 0.01):
+                 out_init_scale: float = 1.0, negative_slope: float = 0.01, conditioning: str = "additive"):
         super().__init__()
+        if conditioning not in CONDITIONINGS:
+            raise ValueError(f"conditioning must be one of {', '.join(CONDITIONINGS)}")
+        self.conditioning = conditioning
         if len(channels) != len(strides) or not channels:
             raise ValueError("channels and strides must be non-empty lists of the same length")
         self.slope = negative_slope
@@ -111,6 +118,8 @@ class EnsembleCnn(nn.Module):
         self.n_features = c_prev * ny * nx
         self.fc_image = EnsembleLinear(n_members, self.n_features, hidden)
         self.fc_vec = EnsembleLinear(n_members, n_vec, hidden)
+        if conditioning == "film":  # starts as the additive form: the gate's weights start at 0
+            self.fc_gate = EnsembleLinear(n_members, n_vec, hidden, init_scale=0.0)
         self.fc_hidden = nn.ModuleList(EnsembleLinear(n_members, hidden, hidden) for _ in range(n_hidden_layers))
         self.fc_out = EnsembleLinear(n_members, hidden, n_out, init_scale=out_init_scale)
 
@@ -119,8 +128,13 @@ class EnsembleCnn(nn.Module):
         for conv in self.convs:
             x = F.leaky_relu(conv(x, member), self.slope)
         x = x.flatten(-3)
-        # FC bottleneck: the command vectors join the image features here.
-        h = F.leaky_relu(self.fc_image(x, member) + self.fc_vec(vectors, member), self.slope)
+        # FC bottleneck: the command vectors join the image features here, added (``additive``)
+        # or also multiplying them (``film``: feature-wise gains 1 + W_g v, so that a feature
+        # can be a product of an image change and a command change: the sign information).
+        h_img = self.fc_image(x, member)
+        if self.conditioning == "film":
+            h_img = h_img * (1.0 + self.fc_gate(vectors, member))
+        h = F.leaky_relu(h_img + self.fc_vec(vectors, member), self.slope)
         for layer in self.fc_hidden:
             h = F.leaky_relu(layer(h, member), self.slope)
         return self.fc_out(h, member)
@@ -152,7 +166,7 @@ class DynamicsEnsemble(nn.Module):
     def __init__(self, n_members: int, image_shape: tuple[int, int], n_context: int, n_command: int,
                  mask: torch.Tensor, channels: Sequence[int], strides: Sequence[int], hidden: int,
                  n_hidden_layers: int, decoder: str = "quadratic", fields: int = 4, residual: bool = True,
-                 negative_slope: float = 0.01):
+                 negative_slope: float = 0.01, masked_output: bool = False, conditioning: str = "additive"):
         super().__init__()
         if decoder not in ("quadratic", "mlp"):
             raise ValueError("decoder must be quadratic or mlp")
@@ -161,8 +175,14 @@ class DynamicsEnsemble(nn.Module):
         self.decoder, self.fields, self.residual, self.slope = decoder, int(fields), residual, negative_slope
         n_pix = self.image_shape[0] * self.image_shape[1]
         self.register_buffer("mask", mask.to(torch.float32).reshape(self.image_shape))
+        # masked_output: the decoder predicts only the pixels inside the mask (the others are 0
+        # anyway); the same predictions at a fraction of the cost of the largest layer.
+        self.masked_output = bool(masked_output)
+        if self.masked_output:
+            self.register_buffer("pixels", torch.nonzero(self.mask.reshape(-1)).reshape(-1))
+            n_pix = int(self.pixels.numel())
         self.trunk = EnsembleCnn(n_members, self.image_shape, 2, n_context, hidden, channels, strides, hidden,
-                                 n_hidden_layers)
+                                 n_hidden_layers, conditioning=conditioning)
         self.fc_command = EnsembleLinear(n_members, n_command, hidden)
         if decoder == "quadratic":
             self.fc_fields = EnsembleLinear(n_members, hidden, self.fields * n_pix)
@@ -184,6 +204,10 @@ class DynamicsEnsemble(nn.Module):
             out = (f ** 2).sum(-2) + bias
         else:
             out = self.fc_out(F.leaky_relu(z, self.slope), member)
+        if self.masked_output:
+            full = out.new_zeros(out.shape[:-1] + (self.mask.numel(),))
+            full[..., self.pixels] = out
+            out = full
         out = out.reshape(obs_now.shape)
         if self.decoder == "mlp" and self.residual:
             out = obs_now + out
@@ -206,11 +230,12 @@ class Policy(nn.Module):
     """
 
     def __init__(self, image_shape: tuple[int, int], n_modes: int, n_vec: int, channels: Sequence[int],
-                 strides: Sequence[int], hidden: int, n_hidden_layers: int, max_increment: float):
+                 strides: Sequence[int], hidden: int, n_hidden_layers: int, max_increment: float,
+                 conditioning: str = "additive"):
         super().__init__()
         self.n_modes, self.n_vec, self.max_increment = n_modes, n_vec, float(max_increment)
         self.net = EnsembleCnn(1, tuple(image_shape), 2, n_vec, n_modes, channels, strides, hidden,
-                               n_hidden_layers, out_init_scale=0.01)
+                               n_hidden_layers, out_init_scale=0.01, conditioning=conditioning)
 
     def forward(self, obs_now: torch.Tensor, obs_prev: torch.Tensor, past_actions: torch.Tensor) -> torch.Tensor:
         images = torch.stack([obs_now, obs_prev], dim=-3)

@@ -40,6 +40,7 @@ Evaluation (``explore = False``) uses the policy alone.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
@@ -49,7 +50,7 @@ from omegaconf import OmegaConf
 
 from ..ncpa import NcpaScreen
 from .base import Agent, AgentSpec
-from .models import DynamicsEnsemble, Policy, per_member_clip_
+from .models import CONDITIONINGS, DynamicsEnsemble, Policy, per_member_clip_
 from .replay import EpisodeReplay
 
 # Random streams of the agent, derived from the one user seed (the simulator uses 1 and 2).
@@ -57,6 +58,10 @@ STREAM_ACTION_SCALE = 101
 STREAM_AGENT = 102
 
 CHECKPOINT_AGENT_VERSION = 1
+
+#: Policy objectives: the image energy ``||o_hat||^2`` of each imagined frame enters the loss as
+#: it is (``squared``: the paper's reward ``-||o||^2``) or as its square root (``norm``).
+POLICY_OBJECTIVES = ("squared", "norm")
 
 _pos_int = lambda v, c: isinstance(v, int) and not isinstance(v, bool) and v >= 1  # noqa: E731
 _nonneg_int = lambda v, c: isinstance(v, int) and not isinstance(v, bool) and v >= 0  # noqa: E731
@@ -82,6 +87,7 @@ AGENT_CHECKS = [(f"agent.{key}", _po4(test), allowed) for key, test, allowed in 
     ("command_inputs", lambda v, c: v in ("relative", "absolute"), "one of relative, absolute"),
     ("network.decoder", lambda v, c: v in ("quadratic", "mlp"), "one of quadratic, mlp"),
     ("network.fields", _pos_int, "an integer >= 1"),
+    ("network.conditioning", lambda v, c: v in CONDITIONINGS, "one of " + ", ".join(CONDITIONINGS)),
     ("warmup_episodes", _nonneg_int, "an integer >= 0"),
     ("warmup_std", lambda v, c: v >= 0, ">= 0"),
     ("explore_std", lambda v, c: v >= 0, ">= 0"),
@@ -94,6 +100,10 @@ AGENT_CHECKS = [(f"agent.{key}", _po4(test), allowed) for key, test, allowed in 
     ("grad_clip", lambda v, c: v is None or v >= 0, "null or >= 0"),
     ("rollout_model", lambda v, c: v in ("mean", "random_member"), "one of mean, random_member"),
     ("action_penalty", lambda v, c: v >= 0, ">= 0"),
+    ("policy_objective", lambda v, c: v in POLICY_OBJECTIVES, "one of " + ", ".join(POLICY_OBJECTIVES)),
+    ("command_penalty", lambda v, c: v >= 0, ">= 0"),
+    ("disagreement_penalty", lambda v, c: v >= 0, ">= 0"),
+    ("clip_gradient", lambda v, c: v in ("zero", "straight_through"), "one of zero, straight_through"),
     ("replay_capacity", _pos_int, "an integer >= 1"),
     ("network.channels", lambda v, c: len(v) >= 1 and all(_pos_int(x, c) for x in v), "a non-empty list of integers >= 1"),
     ("network.strides", lambda v, c: len(v) == len(c.agent.network.channels) and all(x in (1, 2, 3) for x in v),
@@ -155,11 +165,14 @@ def estimate_mode_std(optics, cfg, n_screens: int, seed: int) -> np.ndarray:
 class Rollout:
     """An imagined rollout: ``predictions[h]`` ``(B, ny, nx)`` = o_hat after step h, fed forward as
     the next step's ``o_t``; ``increments[h]`` ``(B, n_modes)`` the policy's output; ``members[h]``
-    the ensemble member used (``-1``: ensemble mean)."""
+    the ensemble member used (``-1``: ensemble mean); ``commands[h]`` ``(B, n_modes)`` the
+    command applied (clipped)."""
 
     predictions: list[torch.Tensor] = field(default_factory=list)
     increments: list[torch.Tensor] = field(default_factory=list)
     members: list[int] = field(default_factory=list)
+    commands: list[torch.Tensor] = field(default_factory=list)
+    disagreements: list[torch.Tensor] = field(default_factory=list)
 
 
 def dynamics_inputs(a_t: torch.Tensor, a_tm1: torch.Tensor, a_tm2: torch.Tensor, history: int,
@@ -185,21 +198,33 @@ def policy_inputs(a_tm1: torch.Tensor, a_tm2: torch.Tensor, history: int, relati
     return torch.cat([a_tm1, a_tm1 - a_tm2 if relative else a_tm2], dim=-1)
 
 
+def clip_command(a: torch.Tensor, max_command: float, straight_through: bool) -> torch.Tensor:
+    """``a`` clipped to ``+-max_command``. ``straight_through``: the value is clipped, the gradient
+    passes as if it were not (a command on the clip still learns which way lowers the loss; with
+    the plain clip its gradient is zero, so nothing in training ever brings it back)."""
+    clipped = torch.clamp(a, -max_command, max_command)
+    return a + (clipped - a).detach() if straight_through else clipped
+
+
 def imagine(policy: Policy, dynamics: DynamicsEnsemble, state: dict[str, torch.Tensor], horizon: int,
             history: int, relative: bool, leak: float, model: str, rng: np.random.Generator,
-            max_command: float = math.inf) -> Rollout:
+            max_command: float = math.inf, straight_through: bool = False, disagreement: bool = False) -> Rollout:
     """Roll the policy forward ``horizon`` steps on the learned dynamics from real ``state``
     (``o_t``, ``o_tm1`` ``(B, ny, nx)``; ``a_tm1``, ``a_tm2`` ``(B, n_modes)``, normalised).
 
     ``model``: ``mean`` feeds forward the ensemble mean (PO4AO); ``random_member`` one member
     drawn per step (PETS-style, resists exploiting one model's errors, and costs one member).
-    Commands are clipped to ``+-max_command`` (action-scale units), as when acting.
+    Commands are clipped to ``+-max_command`` (action-scale units), as when acting
+    (:func:`clip_command`; ``straight_through`` lets the gradient through the clip).
+    ``disagreement``: a second member predicts each step too (the fed-forward prediction is
+    unchanged) and ``disagreements[h]`` ``(B,)`` is ``||o_hat - o_hat'|| / sqrt(2)``, an estimate
+    of ``||std over members of o_hat||``: how far the step has gone where the models part ways.
     """
     o_t, o_tm1, a_tm1, a_tm2 = state["o_t"], state["o_tm1"], state["a_tm1"], state["a_tm2"]
     out = Rollout()
     for _ in range(int(horizon)):
         delta = policy(o_t, o_tm1, policy_inputs(a_tm1, a_tm2, history, relative))
-        a_t = torch.clamp(leak * a_tm1 + delta, -max_command, max_command)
+        a_t = clip_command(leak * a_tm1 + delta, max_command, straight_through)
         context, command = dynamics_inputs(a_t, a_tm1, a_tm2, history, relative)
         if model == "mean":
             member = -1
@@ -207,19 +232,47 @@ def imagine(policy: Policy, dynamics: DynamicsEnsemble, state: dict[str, torch.T
         else:
             member = int(rng.integers(dynamics.n_members))
             o_next = dynamics(o_t, o_tm1, context, command, member=member)
+        if disagreement:
+            # A second member, drawn among the others: half the squared difference of two members
+            # is an unbiased estimate of their variance, at the cost of one member, not all.
+            other = int(rng.integers(dynamics.n_members - 1))
+            other += other >= max(member, 0)
+            o_other = dynamics(o_t, o_tm1, context, command, member=other)
+            out.disagreements.append(torch.sqrt(0.5 * ((o_next - o_other) ** 2).sum(dim=(-2, -1)) + 1e-12))
         out.predictions.append(o_next)
         out.increments.append(delta)
+        out.commands.append(a_t)
         out.members.append(member)
         o_tm1, o_t = o_t, o_next
         a_tm2, a_tm1 = a_tm1, a_t
     return out
 
 
-def rollout_loss(rollout: Rollout, action_penalty: float) -> torch.Tensor:
-    """``mean_b [sum_h ||o_hat_h||^2 + action_penalty sum_h ||delta_h||^2]`` of this very rollout."""
-    loss = sum((p ** 2).sum(dim=(-2, -1)).mean() for p in rollout.predictions)
+def rollout_loss(rollout: Rollout, action_penalty: float, objective: str = "squared",
+                 command_penalty: float = 0.0, disagreement_penalty: float = 0.0) -> torch.Tensor:
+    """``mean_b [sum_h f(||o_hat_h||^2) + action_penalty sum_h ||delta_h||^2
+    + command_penalty sum_h mean_i a_{h,i}^2]`` of this very rollout, ``f`` the identity
+    (``squared``) or ``sqrt`` (``norm``). The command penalty is a prior on the command: in
+    action-scale units an NCPA mode is ~N(0, 1), so ``mean_i a_i^2`` is ~1 at a typical correction
+    and 6.25 on the +-2.5 clip.
+
+    Why ``norm``: a coronagraphic image is quadratic in a small residual phase ``phi``, so
+    ``||o||^2 ~ |phi|^4``: its gradient vanishes as ``|phi|^3`` near convergence and a minibatch's
+    loss is carried by its most aberrated samples. ``||o|| ~ |phi|^2`` is a quadratic bowl in
+    ``phi``, whose gradient stays proportional to the residual: the policy keeps learning the
+    last nanometres. Both have the same minimum (a dark image)."""
+    if objective not in POLICY_OBJECTIVES:
+        raise ValueError(f"policy objective {objective!r}: must be one of {', '.join(POLICY_OBJECTIVES)}")
+    energy = [(p ** 2).sum(dim=(-2, -1)) for p in rollout.predictions]
+    if objective == "norm":
+        energy = [torch.sqrt(e + 1e-6) for e in energy]
+    loss = sum(e.mean() for e in energy)
     if action_penalty:
         loss = loss + action_penalty * sum((d ** 2).sum(-1).mean() for d in rollout.increments)
+    if command_penalty:
+        loss = loss + command_penalty * sum((a ** 2).mean() for a in rollout.commands)
+    if disagreement_penalty:
+        loss = loss + disagreement_penalty * sum(u.mean() for u in rollout.disagreements)
     return loss
 
 
@@ -256,10 +309,12 @@ class Po4ncpaAgent(Agent):
                                              self.n_modes, torch.from_numpy(self.mask), list(net.channels),
                                              list(net.strides), int(net.hidden), int(net.hidden_layers),
                                              decoder=str(net.decoder), fields=int(net.fields),
-                                             residual=bool(cfg.residual_dynamics)).to(self.device)
+                                             residual=bool(cfg.residual_dynamics),
+                                             masked_output=bool(net.get("masked_output", False)),
+                                             conditioning=str(net.get("conditioning", "additive"))).to(self.device)
             self.policy = Policy(tuple(spec.image_shape), self.n_modes, self.history * self.n_modes, list(net.channels),
                                  list(net.strides), int(net.hidden), int(net.hidden_layers),
-                                 float(cfg.max_increment)).to(self.device)
+                                 float(cfg.max_increment), conditioning=str(net.get("conditioning", "additive"))).to(self.device)
         fused = self.device.type in ("cpu", "cuda")
         self.dyn_opt = torch.optim.Adam(self.dynamics.parameters(), lr=float(cfg.dynamics_lr),
                                         weight_decay=float(cfg.dynamics_weight_decay), fused=fused)
@@ -272,6 +327,7 @@ class Po4ncpaAgent(Agent):
         self.explore = False
         self.episodes_seen = 0  # training episodes added to the replay buffer
         self.counters = {"dynamics_steps": 0, "policy_steps": 0}
+        self.last_update_s = {"dynamics_s": 0.0, "policy_s": 0.0}  # wall time of the last update()
         self._prev_obs: Optional[np.ndarray] = None
         self._prev_dm: Optional[np.ndarray] = None
 
@@ -375,8 +431,11 @@ class Po4ncpaAgent(Agent):
         self.dynamics.requires_grad_(False)
         try:
             rollout = imagine(self.policy, self.dynamics, state, horizon, self.history, self.relative, self.leak,
-                              str(self.cfg.rollout_model), self.rng, float(self.cfg.max_command))
-            loss = rollout_loss(rollout, float(self.cfg.action_penalty))
+                              str(self.cfg.rollout_model), self.rng, float(self.cfg.max_command),
+                              straight_through=self.cfg.get("clip_gradient", "zero") == "straight_through",
+                              disagreement=float(self.cfg.get("disagreement_penalty", 0.0)) > 0)
+            loss = rollout_loss(rollout, float(self.cfg.action_penalty), str(self.cfg.get("policy_objective", "squared")),
+                                float(self.cfg.get("command_penalty", 0.0)), float(self.cfg.get("disagreement_penalty", 0.0)))
             self.pol_opt.zero_grad(set_to_none=True)
             loss.backward()
         finally:
@@ -394,8 +453,11 @@ class Po4ncpaAgent(Agent):
             raise RuntimeError("update() before any episode was added")
         self.dynamics.train()
         self.policy.train()
+        t0 = time.perf_counter()
         dyn = [self.dynamics_step() for _ in range(int(self.cfg.dynamics_iters) * n_episodes)]
+        t1 = time.perf_counter()
         pol = [self.policy_step()[0] for _ in range(int(self.cfg.policy_iters) * n_episodes)]
+        self.last_update_s = {"dynamics_s": t1 - t0, "policy_s": time.perf_counter() - t1}
         return {"dynamics_loss": float(np.mean(dyn)) if dyn else float("nan"),
                 "policy_loss": float(np.mean(pol)) if pol else float("nan")}
 
