@@ -50,11 +50,12 @@ from omegaconf import DictConfig, OmegaConf
 
 from .agents import AgentSpec, make_agent
 from .agents.po4ncpa import AGENT_CHECKS, estimate_mode_std
-from .agents.rollout import run_episodes, to_storage
+from .agents.rollout import run_episodes, summarize, to_storage
 from .checkpoint import BEST, LATEST, MALFORMED, CheckpointError, checkpoint_dir, load_checkpoint, save_checkpoint
 from .cli import RunFailure, UserError, check_resume_dir
 from .config import ConfigError, config_differences, first_line, other_run_message, to_yaml, validate
 from .devices import resolve_device
+from .metrics import NM, modal_errors, rmse_statistics
 from .sim import Simulator
 from .storage import atomic_path, run_metadata, write_episodes, write_text_atomic
 
@@ -202,9 +203,8 @@ def validation_run(sim: Simulator, agent, seed: int, n_episodes: int, skip: int 
                            keep_images=False)
     finally:
         agent.explore = explore
-    err = np.asarray(res["ncpa_coeffs"])[:, skip + 1:] - np.asarray(res["dm_coeffs"])[:, skip + 1:]
-    return {"val_strehl": float(np.mean(res["strehl"][:, skip + 1:])),
-            "val_modal_rmse_nm": float(np.median(np.linalg.norm(err, axis=-1)) * 1e9)}
+    rmse = rmse_statistics(modal_errors(res["ncpa_coeffs"], res["dm_coeffs"]), skip + 1)["median"]
+    return {"val_strehl": summarize(res, skip=skip)["strehl"], "val_modal_rmse_nm": rmse * NM}
 
 
 def _episodes_to_tensors(episodes: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -338,6 +338,10 @@ def run(cfg: DictConfig) -> Path:
     last_plot = state["episode"]
     chunk_s = 0.0  # wall time of the last batch of episodes: the budget is not overrun by one more
 
+    def crossed(every: int, n_new: int) -> bool:
+        """The last ``n_new`` episodes took the count past a multiple of ``every``."""
+        return state["episode"] // every > (state["episode"] - n_new) // every
+
     def budget_left() -> bool:
         return budget_s is None or elapsed() + chunk_s < budget_s
 
@@ -375,7 +379,7 @@ def run(cfg: DictConfig) -> Path:
 
             val_every = int(tc.validate_every)
             score = None
-            if val_every and (state["episode"] // val_every > (state["episode"] - len(ks)) // val_every or done):
+            if val_every and (crossed(val_every, len(ks)) or done):
                 val = validation_run(sim, agent, seed, int(tc.validate_episodes))
                 state["log"][-1].update(val)
                 if phase != "warmup":
@@ -394,8 +398,7 @@ def run(cfg: DictConfig) -> Path:
                     save_checkpoint(ckpt_dir / BEST, "best", config_yaml,
                                     agent.state_dict(include_replay=False, include_optimizers=False),
                                     trainer_state(full=False))
-            every = int(tc.checkpoint_every)
-            if state["episode"] // every > (state["episode"] - len(ks)) // every or done:
+            if crossed(int(tc.checkpoint_every), len(ks)) or done:
                 save_checkpoint(ckpt_dir / LATEST, "latest", config_yaml, agent.state_dict(), trainer_state(full=True))
             for row in state["log"][-len(ks):]:
                 row["episode_io_s"] = (time.perf_counter() - t3) / len(ks)
