@@ -300,6 +300,12 @@ class Po4ncpaAgent(Agent):
             raise ValueError("agent.action_history must be 1 or 2")
         self.leak = float(cfg.leak)
         self.relative = cfg.command_inputs == "relative"
+        # Policy-loss options (absent from the config of a run recorded before they existed:
+        # that run's behaviour, the paper's loss).
+        self.objective = str(cfg.get("policy_objective", "squared"))
+        self.command_penalty = float(cfg.get("command_penalty", 0.0))
+        self.disagreement_penalty = float(cfg.get("disagreement_penalty", 0.0))
+        self.straight_through = cfg.get("clip_gradient", "zero") == "straight_through"
         self.mask = focal_mask(tuple(spec.image_shape), None if cfg.obs_mask_radius is None else float(cfg.obs_mask_radius))
         self.transform = ObsTransform(spec, str(cfg.obs_transform), float(cfg.obs_scale), self.mask)
         net = cfg.network
@@ -432,10 +438,9 @@ class Po4ncpaAgent(Agent):
         try:
             rollout = imagine(self.policy, self.dynamics, state, horizon, self.history, self.relative, self.leak,
                               str(self.cfg.rollout_model), self.rng, float(self.cfg.max_command),
-                              straight_through=self.cfg.get("clip_gradient", "zero") == "straight_through",
-                              disagreement=float(self.cfg.get("disagreement_penalty", 0.0)) > 0)
-            loss = rollout_loss(rollout, float(self.cfg.action_penalty), str(self.cfg.get("policy_objective", "squared")),
-                                float(self.cfg.get("command_penalty", 0.0)), float(self.cfg.get("disagreement_penalty", 0.0)))
+                              straight_through=self.straight_through, disagreement=self.disagreement_penalty > 0)
+            loss = rollout_loss(rollout, float(self.cfg.action_penalty), self.objective, self.command_penalty,
+                                self.disagreement_penalty)
             self.pol_opt.zero_grad(set_to_none=True)
             loss.backward()
         finally:
