@@ -25,7 +25,6 @@ The table is also written to ``bench_learning.json`` in the run.
 from __future__ import annotations
 
 import argparse
-import csv
 import sys
 import time
 from datetime import datetime
@@ -40,6 +39,7 @@ from .agents.rollout import run_episodes, summarize
 from .checkpoint import BEST, LATEST, checkpoint_dir, load_agent, load_checkpoint
 from .config import ConfigError, compose
 from .metrics import NM, mode_class_rms, modal_errors, retained, rmse_statistics
+from .report import read_csv_columns
 from .sim import Simulator
 from .storage import write_json_atomic
 
@@ -66,11 +66,10 @@ def controller_row(res: dict, noll, max_command_m: Optional[np.ndarray] = None) 
 
 def time_split(log_path: Path) -> dict[str, float]:
     """Mean seconds per training episode in each part (``TIME_COLUMNS``), from ``train_log.csv``."""
-    with open(log_path, newline="") as fh:
-        rows = list(csv.DictReader(fh))
+    cols = read_csv_columns(log_path)
+
     def mean(col: str) -> float:
-        vals = [float(r[col]) for r in rows if r.get(col) not in (None, "")]
-        return float(np.mean(vals)) if vals else float("nan")
+        return float(np.nanmean(cols[col])) if col in cols else float("nan")
 
     out = {label: mean(col) for col, label in TIME_COLUMNS}
     if not np.isfinite(out["dynamics"]) and not np.isfinite(out["policy"]):  # a log from before the split
@@ -150,13 +149,13 @@ def plot_curves(run_dirs: Sequence[Path], path: Path) -> Path:
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), sharey=True)
     for run in run_dirs:
-        with open(Path(run) / "train_log.csv", newline="") as fh:
-            rows = [r for r in csv.DictReader(fh) if r.get("val_strehl") not in (None, "")]
-        if not rows:
+        cols = read_csv_columns(Path(run) / "train_log.csv")
+        if "val_strehl" not in cols:
             raise ConfigError(f"{run}: train_log.csv has no validation rows (train.validate_every=0?)")
-        val = [float(r["val_strehl"]) for r in rows]
-        axes[0].plot([float(r["wall_time_s"]) / 60 for r in rows], val, "o-", ms=2.5, lw=1, label=Path(run).name)
-        axes[1].plot([int(r["episode"]) + 1 for r in rows], val, "o-", ms=2.5, lw=1, label=Path(run).name)
+        ok = np.isfinite(cols["val_strehl"])
+        val = cols["val_strehl"][ok]
+        axes[0].plot(cols["wall_time_s"][ok] / 60, val, "o-", ms=2.5, lw=1, label=Path(run).name)
+        axes[1].plot(cols["episode"][ok] + 1, val, "o-", ms=2.5, lw=1, label=Path(run).name)
     axes[0].set_xlabel("training wall time (min)")
     axes[1].set_xlabel("training episodes")
     axes[0].set_ylabel("validation Strehl (mean, frames 4..T)")
