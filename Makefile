@@ -28,7 +28,7 @@ $(VENV)/.installed: pyproject.toml
 install: $(VENV)/.installed
 
 demo: install
-	$(PY) -m po4ncpa_cli.demo
+	$(PY) -m po4ncpa_cli.tools.demo
 
 test: install
 	$(PY) -m pytest -q
@@ -37,7 +37,7 @@ test-slow: install
 	$(PY) -m pytest -q -m slow
 
 bench: install
-	$(PY) -m po4ncpa_cli.bench
+	$(PY) -m po4ncpa_cli.tools.bench
 
 wheel-check: install
 	rm -rf build/wheel-check && mkdir -p build/wheel-check
@@ -102,7 +102,7 @@ BENCH_MINUTES ?= 30
 BENCH_EPISODES ?=
 BENCH_EVAL_EPISODES ?= 40
 BENCH_ARGS ?=
-BENCH_LEARNING = $(PY) -m po4ncpa_cli.bench_learning $(if $(BENCH_EPISODES),--episodes $(BENCH_EPISODES),--minutes $(BENCH_MINUTES)) \
+BENCH_LEARNING = $(PY) -m po4ncpa_cli.tools.bench_learning $(if $(BENCH_EPISODES),--episodes $(BENCH_EPISODES),--minutes $(BENCH_MINUTES)) \
   --eval-episodes $(BENCH_EVAL_EPISODES) sim.engine=torch train.num_envs=8 train.progress=lines $(BENCH_ARGS)
 
 .PHONY: bench-learning bench-learning-vvc

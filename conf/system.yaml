@@ -46,7 +46,7 @@ sim:
   engine: hcipy
   # Steps per episode (paper: 20 for training and static evaluation).
   episode_steps: 20
-  # How the torch engine propagates pupil field -> detector (po4ncpa_cli.torch_engine):
+  # How the torch engine propagates pupil field -> detector (po4ncpa_cli.optics.torch_engine):
   # lowrank (the default: a truncated SVD of the linear operator per charge, fastest measured),
   # dense (the full operator, ~2 GB at N = 128 for the VVC), transforms (batched HCIPy
   # multi-scale vortex transforms, no truncation).

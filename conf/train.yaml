@@ -39,7 +39,7 @@ train:
   progress_every: 10
   # Run directory outside Hydra (tests, scripts); null: Hydra's output directory.
   run_dir: null
-  # Same as the top-level `resume` (kept for scripts that call po4ncpa_cli.train.run).
+  # Same as the top-level `resume` (kept for scripts that call po4ncpa_cli.commands.train.run).
   resume: null
 
 # Continue the train run in this directory from its latest checkpoint: `po4ncpa train resume=<dir>`

@@ -9,7 +9,7 @@ logging.getLogger("numexpr.utils").setLevel(logging.WARNING)
 
 
 def make_env(*overrides: str, num_envs: int = 1, cfg=None):
-    """Environment composed from Hydra ``overrides``; see :func:`po4ncpa_cli.env.make_env`."""
-    from .env import make_env as _make_env
+    """Environment composed from Hydra ``overrides``; see :func:`po4ncpa_cli.sim.env.make_env`."""
+    from .sim.env import make_env as _make_env
 
     return _make_env(*overrides, num_envs=num_envs, cfg=cfg)

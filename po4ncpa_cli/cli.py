@@ -8,62 +8,29 @@ exit status 2, and no traceback.
 
 from __future__ import annotations
 
-import errno
-import importlib
 import os
-import re
 import sys
-from pathlib import Path
 from typing import Callable, Optional, Sequence
 
-from .config import CONF_MODULE, HYDRA_VERSION_BASE, ConfigError, compose, first_line, with_local_searchpath
+from .config.compose import CONF_MODULE, HYDRA_VERSION_BASE, compose, with_local_searchpath
+from .errors import EXIT_FAILURE, EXIT_USAGE, ConfigError, UserError, exit_on_error, fail, first_line, os_error_line
+from .io.resume import check_existing_run, expand_resume
 
-# subcommand -> (module providing ``run(cfg)``, one-line description)
-SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "train": ("po4ncpa_cli.train", "train an agent (default PO4NCPA) by interacting with the simulation"),
-    "evaluate": ("po4ncpa_cli.evaluate", "evaluate a trained run and the baselines: po4ncpa evaluate run=<dir>"),
-    "report": ("po4ncpa_cli.report", "figures and report.md from a run or eval directory: po4ncpa report run=<dir>"),
-    "inspect": ("po4ncpa_cli.inspection", "pupil, Lyot stop, PSFs, contrast and NCPA statistics before any training"),
+# subcommand -> one-line description
+SUBCOMMANDS: dict[str, str] = {
+    "train": "train an agent (default PO4NCPA) by interacting with the simulation",
+    "evaluate": "evaluate a trained run and the baselines: po4ncpa evaluate run=<dir>",
+    "report": "figures and report.md from a run or eval directory: po4ncpa report run=<dir>",
+    "inspect": "pupil, Lyot stop, PSFs, contrast and NCPA statistics before any training",
 }
-
-EXIT_USAGE = 2
-#: Exit status of a run that failed on its own (full disk, diverged training): one line, no traceback.
-EXIT_FAILURE = 1
-
-
-class UserError(RuntimeError):
-    """A mistake of the user's (bad path, missing checkpoint, ...): one line, no traceback, exit 2."""
-
-
-class RunFailure(RuntimeError):
-    """A run that cannot go on (training diverged, ...): one line, no traceback, exit 1.
-
-    The message says what happened and what was kept (e.g. the last good checkpoint).
-    """
-
-
-def os_error_line(exc: OSError) -> str:
-    """One line for an OS error met while a job runs (full disk, read-only or missing path)."""
-    text = str(exc).strip().splitlines()
-    what = exc.strerror or (text[0] if text else type(exc).__name__)
-    where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
-    hint = ""
-    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
-        hint = "; files written before are intact (every write is atomic); free some space and rerun"
-    return f"{where}{what}{hint}"
 
 
 def usage() -> str:
     lines = ["usage: po4ncpa <subcommand> [overrides ...] [--help] [--cfg job] [-m]", "", "subcommands:"]
-    lines += [f"  {name:<9} {desc}" for name, (_, desc) in SUBCOMMANDS.items()]
+    lines += [f"  {name:<9} {desc}" for name, desc in SUBCOMMANDS.items()]
     lines += ["", "Examples:", "  po4ncpa train coronagraph=svc ncpa=dynamic", "  po4ncpa evaluate run=outputs/train/svc_static/<time>",
               "  po4ncpa train --help"]
     return "\n".join(lines)
-
-
-def fail(message: str, code: int = EXIT_USAGE) -> None:
-    print(f"po4ncpa: error: {message}", file=sys.stderr)
-    sys.exit(code)
 
 
 # Hydra flags after which the next argument is a value, not an override.
@@ -99,7 +66,7 @@ def _expand_sweeps(overrides: list[str]) -> list[list[str]]:
     try:
         parsed = OverridesParser.create().parse_overrides(overrides)
     except Exception as exc:
-        raise ConfigError(str(exc).strip().splitlines()[0]) from None
+        raise ConfigError(first_line(exc)) from None
     base, variants = [], []
     for i, ov in enumerate(parsed):
         if ov.is_sweep_override():
@@ -117,58 +84,6 @@ def _expand_sweeps(overrides: list[str]) -> list[list[str]]:
     return out
 
 
-def override_key(override: str) -> str:
-    """``coronagraph`` for ``coronagraph=vvc``, ``train.episodes`` for ``+train.episodes=3``."""
-    return override.lstrip("+~").split("=", 1)[0].strip()
-
-
-def _hydra_value(path: str) -> str:
-    return path if re.fullmatch(r"[\w./-]+", path) else "'" + path.replace("\\", "\\\\").replace("'", "\\'") + "'"
-
-
-def check_resume_dir(run: Path, shown: str) -> Path:
-    """``<run>/checkpoints/latest.pt``; one-line :class:`UserError` (``resume=<shown>: ...``) for a
-    directory that is absent or holds no checkpoint."""
-    if not run.is_dir():
-        raise UserError(f"resume={shown}: no such directory")
-    latest = run / "checkpoints" / "latest.pt"
-    if not latest.is_file():
-        raise UserError(f"resume={shown}: no checkpoint to resume from ({latest} is missing)")
-    return latest
-
-
-def expand_resume(rest: list[str], overrides: list[str], multirun: bool) -> list[str]:
-    """``po4ncpa train resume=<dir> [overrides]``: the run's own overrides (``<dir>/.hydra/
-    overrides.yaml``) first, then the given ones (which win), then ``hydra.run.dir=<dir>``, so the
-    resumed job composes the run's config and writes into the run. Unchanged without ``resume=``.
-    Raises :class:`UserError` (one line) for a directory that is absent or holds no checkpoint."""
-    target = next((o.split("=", 1)[1] for o in overrides
-                   if override_key(o) in ("resume", "train.resume") and "=" in o
-                   and o.split("=", 1)[1].strip() not in ("", "null", "None")), None)
-    if target is None:
-        return rest
-    if multirun:
-        raise UserError(f"resume={target}: resume one run at a time (without -m)")
-    run = Path(target).expanduser()
-    check_resume_dir(run, target)
-    saved: list = []
-    saved_path = run / ".hydra" / "overrides.yaml"
-    if saved_path.is_file():
-        import yaml
-
-        try:
-            saved = yaml.safe_load(saved_path.read_text()) or []
-        except (yaml.YAMLError, OSError, UnicodeDecodeError) as exc:
-            raise UserError(f"{saved_path}: unreadable ({first_line(exc)})") from None
-        if not isinstance(saved, list) or not all(isinstance(o, str) for o in saved):
-            raise UserError(f"{saved_path}: not a list of overrides")
-    given = {override_key(o) for o in overrides}
-    keep = [o for o in saved if override_key(o) not in given | {"resume", "train.resume"}
-            and not override_key(o).startswith("hydra")]
-    run_dir = [] if "hydra.run.dir" in given else [f"hydra.run.dir={_hydra_value(str(run))}"]
-    return keep + list(rest) + run_dir
-
-
 def check_overrides(config_name: str, overrides: list[str], multirun: bool) -> None:
     """Compose and validate as the job will; raises :class:`ConfigError` with one line."""
     for variant in (_expand_sweeps(overrides) if multirun else [overrides]):
@@ -176,38 +91,7 @@ def check_overrides(config_name: str, overrides: list[str], multirun: bool) -> N
         if multirun:
             _check_job_dir_name(cfg)
         if config_name == "train":
-            _check_existing_run(cfg, multirun)
-
-
-def _check_existing_run(cfg, multirun: bool) -> None:
-    """A training aimed at a directory that holds a run (a resume, a relaunch, a rerun sweep) must
-    have that run's config; checked before Hydra overwrites the run's ``.hydra/``. The run's
-    config is read from its ``.hydra/config.yaml`` (plain YAML); ``train.run`` checks it again
-    against the checkpoint itself."""
-    from omegaconf import OmegaConf
-
-    from .config import config_differences, other_run_message
-
-    try:
-        target = OmegaConf.select(cfg, "resume") or OmegaConf.select(cfg, "train.resume")
-        if target:
-            run_dir = Path(str(target))
-        elif multirun:
-            run_dir = Path(str(cfg.hydra.sweep.dir)) / str(cfg.hydra.sweep.subdir)
-        else:
-            run_dir = Path(str(cfg.hydra.run.dir))
-    except Exception:  # a directory that needs run-time values: train.run checks it
-        return
-    saved_path = run_dir / ".hydra" / "config.yaml"
-    if not (run_dir / "checkpoints" / "latest.pt").is_file() or not saved_path.is_file():
-        return
-    try:
-        saved = OmegaConf.load(saved_path)
-    except Exception as exc:  # YAML errors come in several types
-        raise ConfigError(f"{saved_path}: unreadable config ({first_line(exc)})") from None
-    diff = config_differences(saved, cfg)
-    if diff:
-        raise ConfigError(other_run_message(run_dir, diff))
+            check_existing_run(cfg, multirun)
 
 
 #: Longest file name most file systems allow, in bytes.
@@ -227,22 +111,6 @@ def _check_job_dir_name(cfg) -> None:
         raise ConfigError(f"the job directories of this multirun would be named after {len(longest.encode())} bytes of "
                           f"overrides (the file system allows {NAME_MAX}): move fixed settings into a config file "
                           "(experiment=..., local=...) or name the jobs by number: 'hydra.sweep.subdir=${hydra.job.num}'")
-
-
-def hydra_task(run: Callable) -> Callable:
-    """Wrap ``run(cfg)`` so user mistakes inside a job exit with one line and status 2."""
-
-    def task(cfg):
-        try:
-            return run(cfg)
-        except (ConfigError, UserError) as exc:  # includes storage.StorageError
-            fail(str(exc))
-        except RunFailure as exc:
-            fail(str(exc), EXIT_FAILURE)
-        except OSError as exc:
-            fail(os_error_line(exc), EXIT_FAILURE)
-
-    return task
 
 
 def _submitit_job_line(text: str) -> str:
@@ -284,15 +152,17 @@ def _guard_hydra_os_errors() -> None:
     hydra_utils.run_and_report = run_and_report
 
 
-def load_subcommand(sub: str):
-    """The module behind a subcommand (imported only when a job runs)."""
-    module_name = SUBCOMMANDS[sub][0]
-    try:
-        return importlib.import_module(module_name)
-    except ModuleNotFoundError as exc:
-        if exc.name == module_name:
-            raise UserError(f"'po4ncpa {sub}' is not implemented yet in this version") from None
-        raise
+def subcommand_run(sub: str) -> Callable:
+    """The ``run(cfg)`` of a subcommand, imported only when a job runs (``--help`` stays fast)."""
+    if sub == "train":
+        from .commands.train import run
+    elif sub == "evaluate":
+        from .commands.evaluate import run
+    elif sub == "report":
+        from .commands.report import run
+    else:
+        from .commands.inspect import run
+    return run
 
 
 def main(argv: Optional[Sequence[str]] = None) -> None:
@@ -326,19 +196,15 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     rest = rest + with_local_searchpath(overrides)[len(overrides):]
     sys.argv = [f"po4ncpa {sub}"] + rest
     app = hydra.main(config_path=f"pkg://{CONF_MODULE}", config_name=sub, version_base=HYDRA_VERSION_BASE)(
-        hydra_task(lambda cfg: load_subcommand(sub).run(cfg)))
+        exit_on_error(lambda cfg: subcommand_run(sub)(cfg)))
     try:
         app()
     except ValueError as exc:  # Hydra's own argument checks (e.g. -m with --cfg), raised before any job
-        fail(str(exc).strip().splitlines()[0] if str(exc).strip() else "invalid arguments")
+        fail(first_line(exc) if str(exc).strip() else "invalid arguments")
     except BrokenPipeError:  # output piped into `head` and the like: stop quietly
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         sys.exit(EXIT_FAILURE)
 
 
 if __name__ == "__main__":  # pragma: no cover
-    # `python -m po4ncpa_cli.cli`: run the imported module's main, whose UserError (and the other
-    # classes) are the ones the subcommands raise; this file run as __main__ has copies of its own.
-    from po4ncpa_cli.cli import main as _main
-
-    _main()
+    main()

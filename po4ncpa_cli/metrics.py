@@ -2,7 +2,7 @@
 
 Conventions
 -----------
-* Modal coefficients are metres of RMS OPD per orthonormal mode (see :mod:`po4ncpa_cli.optics`),
+* Modal coefficients are metres of RMS OPD per orthonormal mode (see :mod:`po4ncpa_cli.optics.system`),
   so the Euclidean norm of a coefficient vector is the RMS OPD of that modal wavefront.
 * ``err`` has shape ``(X, T, n_modes)``: X episodes, T frames, n modes; frame ``t`` pairs the
   NCPA of frame ``t`` with the DM command acting on frame ``t`` (Eq. 3:
@@ -153,7 +153,7 @@ def summarize_controller(episodes: Sequence[Mapping[str, Any]], discard: int, re
                          contrast_fn) -> dict[str, Any]:
     """The ``summary.json`` entry of one controller from its evaluation episodes.
 
-    ``episodes``: dicts as written to / read from the episode files (:mod:`po4ncpa_cli.storage`),
+    ``episodes``: dicts as written to / read from the episode files (:mod:`po4ncpa_cli.io.storage`),
     with ``ncpa_coeffs``/``dm_coeffs`` ``(T, n)`` metres, ``strehl`` ``(T,)``, ``images``
     ``(T, ny, nx)`` and the per-episode means over the retained frames ``mean_psf`` and
     ``mean_image_noiseless`` ``(ny, nx)`` photons. ``reference_psf`` ``(ny, nx)`` photons is the

@@ -7,7 +7,7 @@ import functools
 import pytest
 
 from po4ncpa_cli.config import compose
-from po4ncpa_cli.optics import OpticalSystem
+from po4ncpa_cli.optics.system import OpticalSystem
 
 
 def tiny_training(noise: bool, *extra: str) -> list[str]:

@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
-from po4ncpa_cli import evaluate as ev
+from po4ncpa_cli.commands import evaluate as ev
 from po4ncpa_cli.config import compose, to_yaml
-from po4ncpa_cli.storage import read_episodes
+from po4ncpa_cli.io.storage import read_episodes
 
 #: A tiny system: 48-pixel pupil, 6 modes; fast enough for the default test run.
 TINY = ("telescope=tiny", "dm.n_modes=6")
@@ -114,7 +114,7 @@ def test_evaluation_is_reproducible_and_avoids_training_screens(static_eval, tmp
     for a, b in zip(first, second):
         np.testing.assert_array_equal(a["images"], b["images"])
     # The training screens of the same seed (episodes 0, 1, ...) are others.
-    from po4ncpa_cli.sim import Simulator
+    from po4ncpa_cli.sim.simulator import Simulator
 
     sim = Simulator(OmegaConf.load(eval_dir / "config.yaml"), num_envs=1)
     sim.reset_one(0, 0, 0)

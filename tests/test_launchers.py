@@ -112,7 +112,7 @@ def test_site_default_applies_to_every_run(tmp_path):
 
 def test_compose_finds_site_configs(site, monkeypatch):
     """The compose API (what tests and scripts use) sees the same site configs as the CLI."""
-    from po4ncpa_cli.config import compose, local_options
+    from po4ncpa_cli.config.compose import compose, local_options
 
     monkeypatch.chdir(site)
     assert {"default", "slurm", "workstation"} <= set(local_options())
@@ -155,8 +155,8 @@ train: {episodes: 2, best_window: 1, torch_threads: 1, progress: lines, progress
 def test_train_sweep(tmp_path, launcher):
     """``po4ncpa train -m seed=0,1 coronagraph=svc,vvc``: four trainings, one directory each, named
     after its overrides, each a complete run (the experiment file comes from ``<cwd>/conf``)."""
-    from po4ncpa_cli.checkpoint import load_checkpoint
-    from po4ncpa_cli.storage import read_episodes
+    from po4ncpa_cli.io.checkpoint import load_checkpoint
+    from po4ncpa_cli.io.storage import read_episodes
 
     (tmp_path / "conf" / "local").mkdir(parents=True)
     (tmp_path / "conf" / "experiment").mkdir()

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from po4ncpa_cli.config import compose
-from po4ncpa_cli.optics import OpticalSystem
+from po4ncpa_cli.optics.system import OpticalSystem
 
 from .conftest import cached_optics
 

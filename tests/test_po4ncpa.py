@@ -15,12 +15,14 @@ import pytest
 import torch
 
 from po4ncpa_cli.agents import AgentSpec, make_agent
-from po4ncpa_cli.agents.po4ncpa import Po4ncpaAgent, dynamics_inputs, estimate_mode_std, focal_mask, rollout_loss
+from po4ncpa_cli.agents.imagination import dynamics_inputs, rollout_loss
+from po4ncpa_cli.agents.po4ncpa import Po4ncpaAgent, focal_mask
+from po4ncpa_cli.ncpa.statistics import estimate_mode_std
 from po4ncpa_cli.agents.replay import EpisodeReplay
-from po4ncpa_cli.agents.rollout import run_episodes, summarize
-from po4ncpa_cli.checkpoint import CheckpointError, load_agent, load_checkpoint, save_checkpoint
+from po4ncpa_cli.runner import run_episodes, summarize
+from po4ncpa_cli.io.checkpoint import CheckpointError, load_agent, load_checkpoint, save_checkpoint
 from po4ncpa_cli.config import compose
-from po4ncpa_cli.sim import Simulator
+from po4ncpa_cli.sim.simulator import Simulator
 
 SMALL = ["telescope=tiny", "dm.n_modes=3", "camera.noise=false", "sim.episode_steps=6",
          "agent.network.channels=[4,8]", "agent.network.hidden=16", "agent.ensemble_size=3", "agent.minibatch=8",
@@ -130,7 +132,7 @@ def test_masked_output_decoder_predicts_the_same_function_on_fewer_pixels(small_
 
 
 def test_norm_objective_is_the_square_root_of_each_frames_image_energy():
-    from po4ncpa_cli.agents.po4ncpa import Rollout
+    from po4ncpa_cli.agents.imagination import Rollout
 
     preds = [torch.tensor([[[3.0, 4.0]], [[0.0, 1.0]]]), torch.tensor([[[6.0, 8.0]], [[1.0, 0.0]]])]
     r = Rollout(predictions=preds, increments=[torch.ones(2, 3), torch.zeros(2, 3)], members=[0, 0])
@@ -147,7 +149,7 @@ def test_norm_objective_is_the_square_root_of_each_frames_image_energy():
 
 
 def test_disagreement_is_the_spread_of_two_distinct_members(small_cfg, small_sim):
-    from po4ncpa_cli.agents.po4ncpa import dynamics_inputs, imagine, policy_inputs
+    from po4ncpa_cli.agents.imagination import dynamics_inputs, imagine, policy_inputs
 
     agent = filled_agent(small_cfg, small_sim, disagreement_penalty=1.0, h_min=3, h_max=3)
     state = agent._batch(agent.replay.sample_states(agent.rng, 4))
@@ -172,7 +174,7 @@ def test_disagreement_is_the_spread_of_two_distinct_members(small_cfg, small_sim
 
 
 def test_straight_through_clip_passes_the_gradient_of_a_clipped_command():
-    from po4ncpa_cli.agents.po4ncpa import clip_command
+    from po4ncpa_cli.agents.imagination import clip_command
 
     a = torch.tensor([3.0, 1.0, -4.0], requires_grad=True)
     for straight, grad in ((False, [0.0, 1.0, 0.0]), (True, [1.0, 1.0, 1.0])):
@@ -412,7 +414,7 @@ def test_run_episodes_gives_every_episode_its_own_screen_and_frames(small_cfg, s
     assert not np.allclose(c[0], c[1]) and not np.allclose(c[1], c[2])
     again = run_episodes(small_sim, OpenLoop(spec), seed=3, episodes=[1])
     assert np.array_equal(again["ncpa_coeffs"][0], res["ncpa_coeffs"][1])
-    s = summarize(res, skip=1)
+    s = summarize(res, discard=2)
     assert s["frames"] == 3 * (T - 1) and s["residual_rms_nm"] > 0
 
 

@@ -1,6 +1,6 @@
 """PO4NCPA learns: trained for a small budget it beats open loop by a clear margin.
 
-The fast tests train through ``po4ncpa train`` (``po4ncpa_cli.train.run``) on a tiny system (48 px
+The fast tests train through ``po4ncpa train`` (``po4ncpa_cli.commands.train.run``) on a tiny system (48 px
 pupil, 5 modes, no photon noise), reloads the final policy from its checkpoint and compares it
 with open loop on 16 unseen seeded screens; an untrained agent on the same screens is no better
 than open loop, so the margin is learnt. About 75 s of CPU (one thread).
@@ -13,12 +13,12 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from po4ncpa_cli import train
+from po4ncpa_cli.commands import train
 from po4ncpa_cli.agents import AgentSpec, make_agent
-from po4ncpa_cli.agents.rollout import run_episodes, summarize
-from po4ncpa_cli.bench_learning import evaluate_run
+from po4ncpa_cli.runner import run_episodes, summarize
+from po4ncpa_cli.tools.bench_learning import evaluate_run
 from po4ncpa_cli.config import compose
-from po4ncpa_cli.sim import Simulator
+from po4ncpa_cli.sim.simulator import Simulator
 
 TINY = ["telescope=tiny", "dm.n_modes=5", "camera.noise=false", "sim.engine=torch", "device=cpu", "train.num_envs=8",
         "train.progress=none", "train.torch_threads=1", "train.keep_episode_files=0",
@@ -40,10 +40,10 @@ def _learning_run(tmp_path, overrides, episodes, eval_episodes=16):
     # The same agent untrained, on the same screens and noise: the margin must be learnt.
     sim = Simulator(cfg, num_envs=8)
     fresh = make_agent(cfg.agent, AgentSpec.from_simulator(sim), device="cpu", seed=int(cfg.seed))
-    from po4ncpa_cli.agents.po4ncpa import estimate_mode_std
+    from po4ncpa_cli.ncpa.statistics import estimate_mode_std
 
     fresh.set_action_scale(estimate_mode_std(sim.optics, cfg, 16, int(cfg.seed)))
-    untrained = summarize(run_episodes(sim, fresh, 1000, range(eval_episodes), keep_images=False), skip=3)
+    untrained = summarize(run_episodes(sim, fresh, 1000, range(eval_episodes), keep_images=False))
     return result, untrained
 
 

@@ -10,8 +10,11 @@ from pathlib import Path
 
 import pytest
 
-from po4ncpa_cli import evaluate as ev
-from po4ncpa_cli import report as rp
+from po4ncpa_cli.commands import evaluate as ev
+from po4ncpa_cli.commands import report as rp
+from po4ncpa_cli.report import markdown as md
+from po4ncpa_cli.report.figures import FIGURES
+from po4ncpa_cli.report.paper import PAPER
 from po4ncpa_cli.config import compose
 from tests.test_evaluate import QUICK, make_dummy_run
 
@@ -40,10 +43,10 @@ def _links(markdown: str) -> list[str]:
 def test_report_renders_figures_and_table_from_a_tiny_run(tiny_runs):
     _, runs = tiny_runs
     run, eval_dir, summary = runs["svc_static"]
-    (path,) = rp.report_path(run)  # a train run directory: its latest evaluation
+    (path,) = md.report_path(run)  # a train run directory: its latest evaluation
     assert path == eval_dir / "report.md"
     text = path.read_text()
-    for fig in rp.FIGURES:  # the training curve too: the run has a CSV log
+    for fig in FIGURES:  # the training curve too: the run has a CSV log
         assert (eval_dir / fig).stat().st_size > 5000, fig
         assert f"]({fig})" in text
     for link in _links(text):
@@ -63,7 +66,7 @@ def test_report_renders_figures_and_table_from_a_tiny_run(tiny_runs):
 def test_report_of_a_dynamic_run_uses_the_dynamic_paper_values(tiny_runs):
     _, runs = tiny_runs
     _, eval_dir, _ = runs["vvc_dynamic"]
-    text = rp.write_report(eval_dir).read_text()
+    text = md.write_report(eval_dir).read_text()
     assert text.startswith("# VVC, dynamic NCPA")
     row = next(line for line in text.splitlines() if line.startswith("| fitting + delay |"))
     assert "| 99.62 |" in row
@@ -73,7 +76,7 @@ def test_report_of_a_dynamic_run_uses_the_dynamic_paper_values(tiny_runs):
 
 def test_index_over_a_directory_of_runs(tiny_runs):
     root, runs = tiny_runs
-    paths = rp.report_path(root)
+    paths = md.report_path(root)
     assert paths[-1] == root / "index.md" and len(paths) == 3
     text = (root / "index.md").read_text()
     # SVC static first, then VVC dynamic (the paper's order); links relative to the root.
@@ -103,7 +106,7 @@ def test_report_is_rebuilt_from_copied_eval_directory(tiny_runs, tmp_path):
     copy = shutil.copytree(eval_dir, tmp_path / "copy")
     for png in copy.glob("*.png"):
         png.unlink()
-    text = rp.write_report(copy).read_text()
+    text = md.write_report(copy).read_text()
     assert (copy / "psf_contrast.png").is_file() and "modal_rms.png" in text
     json.loads((copy / "summary.json").read_text())
 
@@ -111,7 +114,7 @@ def test_report_is_rebuilt_from_copied_eval_directory(tiny_runs, tmp_path):
 @pytest.mark.skipif(not PAPER_TEX.is_file(), reason="the paper's .tex is not beside the repository")
 def test_paper_numbers_are_those_of_the_paper_text():
     tex = PAPER_TEX.read_text()
-    for (cor, mode), controllers in rp.PAPER.items():
+    for (cor, mode), controllers in PAPER.items():
         for name, values in controllers.items():
             for key, value in values.items():
                 text = f"{value:g}" if key != "rmse_std_nm" else f"{value:.0f}"

@@ -63,7 +63,7 @@ def test_baseline_evaluation_is_bit_identical_and_seeded(tmp_path):
     run = make_baseline_run(tmp_path)
     po4ncpa("evaluate", f"run={run}", *EVAL, cwd=tmp_path, hash_seed="1")
     po4ncpa("evaluate", f"run={run}", *EVAL, cwd=tmp_path, hash_seed="2")
-    from po4ncpa_cli.evaluate import evaluate_run  # another seed: in-process is enough
+    from po4ncpa_cli.commands.evaluate import evaluate_run  # another seed: in-process is enough
 
     evaluate_run(run, [*EVAL, "eval.seed=1"], log=lambda *a: None)
     first, second, other = eval_files(run)
@@ -83,7 +83,7 @@ TRAIN = tiny_training(True, "train.episodes=3", "train.episodes_per_file=1", "tr
 
 def training_datasets(run_dir: Path) -> dict[str, np.ndarray]:
     """Every dataset of a run's episode files, and its final network weights."""
-    from po4ncpa_cli.checkpoint import load_checkpoint
+    from po4ncpa_cli.io.checkpoint import load_checkpoint
 
     out = {f"{p.name}/{k}": v for p in sorted((run_dir / "episodes").glob("*.h5")) for k, v in datasets(p).items()}
     agent = load_checkpoint(run_dir / "checkpoints" / "latest.pt")["agent"]
@@ -92,7 +92,7 @@ def training_datasets(run_dir: Path) -> dict[str, np.ndarray]:
 
 
 def train_in_process(run_dir: Path, *extra: str) -> Path:
-    from po4ncpa_cli.train import run
+    from po4ncpa_cli.commands.train import run
 
     return run(compose("train", [*TRAIN, f"train.run_dir={run_dir}", *extra]))
 

@@ -18,9 +18,9 @@ import h5py
 import numpy as np
 import pytest
 
-from po4ncpa_cli.checkpoint import load_checkpoint
+from po4ncpa_cli.io.checkpoint import load_checkpoint
 from po4ncpa_cli.config import compose
-from po4ncpa_cli.storage import read_episodes
+from po4ncpa_cli.io.storage import read_episodes
 
 from .conftest import tiny_training
 
@@ -91,7 +91,7 @@ def assert_same_run(a: Path, b: Path) -> None:
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     """An uninterrupted 6-episode run (in-process)."""
-    from po4ncpa_cli.train import run
+    from po4ncpa_cli.commands.train import run
 
     root = tmp_path_factory.mktemp("reference")
     return run(compose("train", SMALL + EVERY + ["train.episodes=6", "train.progress=none", f"train.run_dir={root / 'run'}"]))
@@ -173,14 +173,14 @@ def test_full_disk_then_rerun_resumes_without_loss(tmp_path, reference, monkeypa
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(dst))
         return original(src, dst)
 
-    monkeypatch.setattr("po4ncpa_cli.storage.os.replace", replace)
+    monkeypatch.setattr("po4ncpa_cli.io.storage.os.replace", replace)
     assert run_cli(args) == 1
     err = [line for line in capfd.readouterr().err.splitlines() if line.strip()]
     assert len(err) == 1 and "No space left on device" in err[0], err
     stopped_at = checkpoint_episode(run_dir)
     assert 1 <= stopped_at < 6
     h5_episodes(run_dir)  # all readable
-    monkeypatch.setattr("po4ncpa_cli.storage.os.replace", original)
+    monkeypatch.setattr("po4ncpa_cli.io.storage.os.replace", original)
     assert run_cli(args) == 0
     assert f"resuming {run_dir} at episode {stopped_at}" in capfd.readouterr().out
     assert_complete(run_dir, 6)
@@ -188,7 +188,7 @@ def test_full_disk_then_rerun_resumes_without_loss(tmp_path, reference, monkeypa
 
 
 def test_progress_is_a_line_every_n_episodes_off_a_terminal(capsys):
-    from po4ncpa_cli.train import Progress
+    from po4ncpa_cli.commands.train import Progress
 
     progress = Progress("auto", total=6, initial=0, every=2)  # pytest's stderr is not a terminal
     assert progress.bar is None and progress.mode == "lines"

@@ -71,7 +71,7 @@ def episode(k: int = 0, steps: int = 3, n_modes: int = 5) -> dict:
 
 
 def write_good_h5(path: Path, k: int = 0) -> Path:
-    from po4ncpa_cli.storage import write_episodes
+    from po4ncpa_cli.io.storage import write_episodes
 
     return write_episodes(path, [episode(k)], {"config_yaml": "seed: 0\n", "seed": 0})
 
@@ -148,13 +148,13 @@ def no_canary(tmp: Path) -> None:
 
 
 def read_bad_h5(tmp: Path) -> None:
-    from po4ncpa_cli.storage import read_episodes
+    from po4ncpa_cli.io.storage import read_episodes
 
     read_episodes(tmp / "bad.h5")
 
 
 def checkpoint_payload(**agent) -> dict:
-    from po4ncpa_cli.checkpoint import FORMAT, VERSION
+    from po4ncpa_cli.io.checkpoint import FORMAT, VERSION
 
     return {"format": FORMAT, "version": VERSION, "kind": "latest", "config_yaml": "seed: 0\n", "packages": "{}",
             "agent": agent, "trainer": {}, "rng": {}}
@@ -200,7 +200,7 @@ def foreign_checkpoint(tmp: Path) -> None:
 
 
 def load_bad_checkpoint(tmp: Path) -> None:
-    from po4ncpa_cli.checkpoint import load_checkpoint
+    from po4ncpa_cli.io.checkpoint import load_checkpoint
 
     load_checkpoint(tmp / "run" / "checkpoints" / "latest.pt")
 
@@ -247,7 +247,7 @@ def resumable_run(tmp: Path) -> None:
 def evaluated_run(tmp: Path) -> Path:
     """A baseline run (agent = open loop) with one tiny evaluation; its eval directory."""
     from po4ncpa_cli.config import compose, to_yaml
-    from po4ncpa_cli.evaluate import evaluate_run
+    from po4ncpa_cli.commands.evaluate import evaluate_run
 
     run = tmp / "run"
     (run / ".hydra").mkdir(parents=True)
@@ -288,7 +288,7 @@ _HELD_LOCKS: list = []
 
 def run_dir_in_use(tmp: Path) -> None:
     """Another po4ncpa train holds the run directory's lock (here: this process, on another fd)."""
-    from po4ncpa_cli.train import lock_run_dir
+    from po4ncpa_cli.io.resume import lock_run_dir
 
     (tmp / "run").mkdir()
     _HELD_LOCKS.append(lock_run_dir(tmp / "run"))
@@ -342,7 +342,7 @@ def full_disk_after(n_writes: int):
                 raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(dst))
             return original(src, dst)
 
-        monkeypatch.setattr("po4ncpa_cli.storage.os.replace", replace)
+        monkeypatch.setattr("po4ncpa_cli.io.storage.os.replace", replace)
 
     return inject
 
@@ -356,8 +356,8 @@ def training_files_intact(min_episode: int) -> Callable[[Path], None]:
 
         import torch
 
-        from po4ncpa_cli.checkpoint import load_checkpoint
-        from po4ncpa_cli.storage import read_episodes
+        from po4ncpa_cli.io.checkpoint import load_checkpoint
+        from po4ncpa_cli.io.storage import read_episodes
 
         run = tmp / "run"
         latest = load_checkpoint(run / "checkpoints" / "latest.pt")
@@ -380,11 +380,11 @@ def full_disk_on_replace(monkeypatch, tmp: Path) -> None:
     def replace(src, dst):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(dst))
 
-    monkeypatch.setattr("po4ncpa_cli.storage.os.replace", replace)
+    monkeypatch.setattr("po4ncpa_cli.io.storage.os.replace", replace)
 
 
 def earlier_h5_intact(tmp: Path) -> None:
-    from po4ncpa_cli.storage import read_episodes
+    from po4ncpa_cli.io.storage import read_episodes
 
     episodes, _ = read_episodes(tmp / "good.h5")
     assert len(episodes) == 1 and episodes[0]["episode"] == 0
@@ -541,7 +541,7 @@ CASES: list[Case] = [
     Case("report-foreign-h5", "evaluation whose episode files have a foreign layout", ["report", "run={tmp}/run"],
          "po4ncpa: error: {tmp}/run/eval/.../episodes_open_loop.h5: unreadable episode file ('Dataset' object has no "
          "attribute 'keys')", setup=evaluation_with(episodes_not_a_group_h5)),
-    # ---- episode files (HDF5), read by po4ncpa_cli.storage.read_episodes
+    # ---- episode files (HDF5), read by po4ncpa_cli.io.storage.read_episodes
     Case("h5-missing", "episode file that does not exist", ["read_episodes('bad.h5')  # no such file"],
          "StorageError: {tmp}/bad.h5: no such episode file", kind="api", call=read_bad_h5, exit="StorageError"),
     Case("h5-empty", "empty episode file", ["read_episodes('bad.h5')"],
@@ -573,7 +573,7 @@ CASES: list[Case] = [
          "OSError: [Errno 28] No space left on device: '{tmp}/good.h5'", kind="api",
          setup=overwrite_good_h5_on_full_disk, inject=full_disk_on_replace, call=rewrite_good_h5,
          check=earlier_h5_intact, exit="OSError"),
-    # ---- checkpoints, read by po4ncpa_cli.checkpoint.load_checkpoint (weights_only)
+    # ---- checkpoints, read by po4ncpa_cli.io.checkpoint.load_checkpoint (weights_only)
     Case("ckpt-pickled-code", "checkpoint carrying pickled code (would create a file)", ["load_checkpoint(...)"],
          "CheckpointError: {tmp}/run/checkpoints/latest.pt: refused: the file holds something other than tensors "
          "and plain data (possibly code), which is never executed (...)", kind="api",
@@ -598,7 +598,7 @@ CASES: list[Case] = [
 
 
 def _read_pickled_h5(tmp: Path) -> None:
-    from po4ncpa_cli.storage import read_episodes
+    from po4ncpa_cli.io.storage import read_episodes
 
     episodes, attrs = read_episodes(tmp / "bad.h5")
     assert isinstance(attrs["config_yaml"], (bytes, np.void)) and "extra" in episodes[0]

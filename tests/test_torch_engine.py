@@ -18,9 +18,10 @@ import torch
 
 from po4ncpa_cli.config import ConfigError, compose
 from po4ncpa_cli.devices import resolve_device
-from po4ncpa_cli.ncpa import STREAM_NCPA, NcpaScreen, episode_seed
-from po4ncpa_cli.sim import Simulator
-from po4ncpa_cli.torch_engine import MultiScaleVortex, TorchEngine
+from po4ncpa_cli.ncpa.screens import STREAM_NCPA, NcpaScreen, episode_seed
+from po4ncpa_cli.sim.simulator import Simulator
+from po4ncpa_cli.ncpa.torch_screens import TorchNcpa
+from po4ncpa_cli.optics.torch_engine import MultiScaleVortex, TorchEngine
 
 from .conftest import cached_optics
 
@@ -202,7 +203,7 @@ def test_simulator_matches_hcipy_reference_without_noise():
 def test_static_screens_are_hcipys_for_the_same_seed():
     optics = cached_optics("telescope=tiny")
     engine = TorchEngine(optics)
-    ncpa = engine.make_ncpa(optics.cfg.ncpa, 3, 0.1, 5)
+    ncpa = TorchNcpa(engine, optics.cfg.ncpa, 0.1, 3, 5)
     ref = NcpaScreen(optics, optics.cfg.ncpa, 0.1)
     for b in range(3):
         ncpa.reset(b, episode_seed(7, b, STREAM_NCPA))
@@ -218,7 +219,7 @@ def test_static_screens_are_hcipys_for_the_same_seed():
 def test_target_rms_rescales_each_screen():
     optics = cached_optics("telescope=tiny", "ncpa=dynamic", "ncpa.target_rms_nm=266")
     engine = TorchEngine(optics)
-    ncpa = engine.make_ncpa(optics.cfg.ncpa, 2, 0.1, 5)
+    ncpa = TorchNcpa(engine, optics.cfg.ncpa, 0.1, 2, 5)
     for b in range(2):
         ncpa.reset(b, episode_seed(0, b, STREAM_NCPA))
     np.testing.assert_allclose(engine.rms(ncpa.opd).numpy(), 266e-9, rtol=1e-5)
@@ -228,7 +229,7 @@ def frozen_flow(wind_m_s, direction_deg=0.0, n=4):
     optics = cached_optics("telescope=tiny", "ncpa=dynamic", f"ncpa.wind_speed_m_s={wind_m_s}",
                            f"ncpa.wind_direction_deg={direction_deg}")
     engine = TorchEngine(optics, method="transforms")
-    ncpa = engine.make_ncpa(optics.cfg.ncpa, n, 0.1, 12)
+    ncpa = TorchNcpa(engine, optics.cfg.ncpa, 0.1, n, 12)
     for b in range(n):
         ncpa.reset(b, episode_seed(0, b, STREAM_NCPA))
     rngs = [copy.deepcopy(r) for _, r in sorted(ncpa._pending.items())]
@@ -274,9 +275,9 @@ def test_dynamic_screens_have_the_static_statistics():
     optics = cached_optics("telescope=tiny", "ncpa=dynamic")
     engine = TorchEngine(optics, method="transforms")
     n = 128
-    dyn = engine.make_ncpa(optics.cfg.ncpa, n, 0.1, 30)
+    dyn = TorchNcpa(engine, optics.cfg.ncpa, 0.1, n, 30)
     static_cfg = compose("system", ("telescope=tiny", "ncpa=static")).ncpa
-    sta = engine.make_ncpa(static_cfg, n, 0.1, 30)
+    sta = TorchNcpa(engine, static_cfg, 0.1, n, 30)
     for b in range(n):
         dyn.reset(b, episode_seed(1, b, STREAM_NCPA))
         sta.reset(b, episode_seed(2, b, STREAM_NCPA))
@@ -311,7 +312,7 @@ def test_cuda_engine_matches_hcipy():
 def test_operator_disk_cache_round_trip(tmp_path, monkeypatch):
     """``$PO4NCPA_OPERATOR_CACHE``: a second engine reads the operators back (tensors only,
     ``weights_only=True``) and gives the same images as the one that built them."""
-    import po4ncpa_cli.torch_engine as te
+    import po4ncpa_cli.optics.torch_engine as te
 
     optics = cached_optics("telescope=tiny", "coronagraph=vvc")
     opd = random_opds(optics, n_screens=1)
@@ -326,7 +327,7 @@ def test_operator_disk_cache_round_trip(tmp_path, monkeypatch):
 
 
 def test_engine_options_come_from_the_config():
-    from po4ncpa_cli.sim import make_engine
+    from po4ncpa_cli.sim.simulator import make_engine
 
     cfg = compose("system", ["telescope=tiny", "sim.engine=torch", "sim.torch_method=transforms",
                              "sim.torch_rank_rtol=1e-4"])

@@ -11,10 +11,11 @@ import numpy as np
 import pytest
 import torch
 
-from po4ncpa_cli.checkpoint import load_checkpoint
+from po4ncpa_cli.io.checkpoint import load_checkpoint
 from po4ncpa_cli.config import ConfigError, compose
-from po4ncpa_cli.storage import read_episodes
-from po4ncpa_cli.train import LOG_COLUMNS, run
+from po4ncpa_cli.io.storage import read_episodes
+from po4ncpa_cli.commands.train import run
+from po4ncpa_cli.io.train_log import LOG_COLUMNS
 
 SMALL = ["telescope=tiny", "dm.n_modes=3", "camera.noise=false", "sim.episode_steps=5",
          "agent.network.channels=[4,8]", "agent.network.hidden=16", "agent.ensemble_size=2", "agent.minibatch=8",

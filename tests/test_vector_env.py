@@ -9,7 +9,7 @@ from gymnasium.vector import AutoresetMode
 
 from po4ncpa_cli import make_env
 from po4ncpa_cli.config import compose
-from po4ncpa_cli.vector_env import NcpaVectorEnv
+from po4ncpa_cli.sim.vector_env import NcpaVectorEnv
 
 TINY = ("telescope=tiny", "sim.episode_steps=3")
 

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+from ..errors import ConfigError
 from .base import Agent, AgentSpec
 from .baselines import Fitting, FittingDelay, OpenLoop
 
+#: The baselines, by ``agent.name`` (each configured by ``conf/agent/<name>.yaml``).
 BASELINES = {"open_loop": OpenLoop, "fitting": Fitting, "fitting_delay": FittingDelay}
 
 
@@ -17,9 +19,16 @@ def make_agent(agent_cfg, spec: AgentSpec, device=None, seed: int = 0) -> Agent:
         from .po4ncpa import Po4ncpaAgent
 
         return Po4ncpaAgent(spec, agent_cfg, device=device, seed=seed)
-    from ..config import ConfigError
-
     raise ConfigError(f"agent.name={name!r} is not allowed: must be one of po4ncpa, {', '.join(BASELINES)}")
 
 
-__all__ = ["Agent", "AgentSpec", "BASELINES", "make_agent"]
+def make_baseline(name: str, spec: AgentSpec) -> Agent:
+    """The baseline ``name`` with its own config, ``conf/agent/<name>.yaml``."""
+    from ..config.compose import agent_config
+
+    if name not in BASELINES:
+        raise ConfigError(f"baseline {name!r} is not allowed: must be one of {', '.join(BASELINES)}")
+    return BASELINES[name](spec, agent_config(name))
+
+
+__all__ = ["Agent", "AgentSpec", "BASELINES", "make_agent", "make_baseline"]

@@ -25,7 +25,7 @@ Actions
 -------
 Commands are handled in units of a per-mode scale ``s`` (metres, ``(n_modes,)``): the RMS of
 each mode's NCPA coefficient over ``action_scale_screens`` seeded screens
-(:func:`estimate_mode_std`). The policy outputs an *increment*:
+(:func:`po4ncpa_cli.ncpa.statistics.estimate_mode_std`, set by the trainer). The policy outputs an *increment*:
 ``a_t = leak * a_{t-1} + s * delta``, ``|delta_i| <= max_increment`` (tanh). Why increments:
 the image depends on the residual ``NCPA - a_{t-1}`` only, so the best increment is a function
 of the images alone, whatever the absolute command is (an absolute-command policy must also learn
@@ -39,35 +39,29 @@ Evaluation (``explore = False``) uses the policy alone.
 
 from __future__ import annotations
 
-import math
 import time
-from dataclasses import dataclass, field
 from typing import Any, Optional
 
 import numpy as np
 import torch
 from omegaconf import OmegaConf
 
-from ..ncpa import NcpaScreen
+from ..config.checks import is_int
 from .base import Agent, AgentSpec
+from .imagination import POLICY_OBJECTIVES, Rollout, dynamics_inputs, imagine, policy_inputs, rollout_loss
 from .models import CONDITIONINGS, DynamicsEnsemble, Policy, per_member_clip_
 from .replay import EpisodeReplay
 
-# Random streams of the agent, derived from the one user seed (the simulator uses 1 and 2).
-STREAM_ACTION_SCALE = 101
+# The agent's random stream, derived from the one user seed (the others: po4ncpa_cli.ncpa.screens).
 STREAM_AGENT = 102
 
 CHECKPOINT_AGENT_VERSION = 1
 
-#: Policy objectives: the image energy ``||o_hat||^2`` of each imagined frame enters the loss as
-#: it is (``squared``: the paper's reward ``-||o||^2``) or as its square root (``norm``).
-POLICY_OBJECTIVES = ("squared", "norm")
-
-_pos_int = lambda v, c: isinstance(v, int) and not isinstance(v, bool) and v >= 1  # noqa: E731
-_nonneg_int = lambda v, c: isinstance(v, int) and not isinstance(v, bool) and v >= 0  # noqa: E731
+_pos_int = lambda v, c: is_int(v) and v >= 1  # noqa: E731
+_nonneg_int = lambda v, c: is_int(v) and v >= 0  # noqa: E731
 _po4 = lambda test: (lambda v, c: c.agent.name != "po4ncpa" or test(v, c))  # noqa: E731
 
-#: Range checks of ``conf/agent/po4ncpa.yaml`` for :func:`po4ncpa_cli.config.validate`.
+#: Range checks of ``conf/agent/po4ncpa.yaml`` for :func:`po4ncpa_cli.config.checks.validate`.
 AGENT_CHECKS = [(f"agent.{key}", _po4(test), allowed) for key, test, allowed in [
     ("ensemble_size", _pos_int, "an integer >= 1"),
     ("h_min", _pos_int, "an integer >= 1"),
@@ -110,6 +104,8 @@ AGENT_CHECKS = [(f"agent.{key}", _po4(test), allowed) for key, test, allowed in 
      "a list of strides in {1, 2, 3}, as long as agent.network.channels"),
     ("network.hidden", _pos_int, "an integer >= 1"),
     ("network.hidden_layers", _nonneg_int, "an integer >= 0"),
+    ("network.masked_output", lambda v, c: isinstance(v, bool), "true or false"),
+    ("residual_dynamics", lambda v, c: isinstance(v, bool), "true or false"),
 ]]
 
 
@@ -144,136 +140,6 @@ class ObsTransform:
         if self.transform == "cbrt":
             x = np.cbrt(x)
         return (self.scale * x * self.mask).astype(np.float32)
-
-
-def estimate_mode_std(optics, cfg, n_screens: int, seed: int) -> np.ndarray:
-    """Per-mode RMS (metres, ``(n_modes,)``) of the NCPA modal coefficients over ``n_screens``
-    screens of ``cfg.ncpa`` drawn from their own seed stream (independent of training and
-    evaluation screens). Zero-mean by symmetry, so the RMS about zero is the standard deviation."""
-    screen = NcpaScreen(optics, cfg.ncpa, 1.0 / float(cfg.camera.frame_rate_hz))
-    coeffs = []
-    for k in range(int(n_screens)):
-        screen.reset(np.random.SeedSequence([int(seed), STREAM_ACTION_SCALE, k]))
-        coeffs.append(optics.project(screen.opd))
-    return np.sqrt(np.mean(np.square(coeffs), axis=0))
-
-
-# ------------------------------------------------------------------------------------------------
-# Imagined rollouts
-# ------------------------------------------------------------------------------------------------
-@dataclass
-class Rollout:
-    """An imagined rollout: ``predictions[h]`` ``(B, ny, nx)`` = o_hat after step h, fed forward as
-    the next step's ``o_t``; ``increments[h]`` ``(B, n_modes)`` the policy's output; ``members[h]``
-    the ensemble member used (``-1``: ensemble mean); ``commands[h]`` ``(B, n_modes)`` the
-    command applied (clipped)."""
-
-    predictions: list[torch.Tensor] = field(default_factory=list)
-    increments: list[torch.Tensor] = field(default_factory=list)
-    members: list[int] = field(default_factory=list)
-    commands: list[torch.Tensor] = field(default_factory=list)
-    disagreements: list[torch.Tensor] = field(default_factory=list)
-
-
-def dynamics_inputs(a_t: torch.Tensor, a_tm1: torch.Tensor, a_tm2: torch.Tensor, history: int,
-                    relative: bool) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(context, command)`` vectors of the dynamics model from ``a_t, a_{t-1}, a_{t-2}``.
-
-    ``relative``: command ``a_t - a_{t-1}``, context ``[a_{t-1}]`` (+ ``a_{t-1} - a_{t-2}``);
-    else command ``a_t``, context ``[a_{t-1}]`` (+ ``a_{t-2}``). Both carry exactly the
-    paper's inputs ``(a_t, a_{t-1})`` (+ ``a_{t-2}`` if ``history == 2``); the relative form
-    states what the images depend on (the residual changes by the command change).
-    """
-    if relative:
-        command, older = a_t - a_tm1, a_tm1 - a_tm2
-    else:
-        command, older = a_t, a_tm2
-    return torch.cat([a_tm1] + ([older] if history == 2 else []), dim=-1), command
-
-
-def policy_inputs(a_tm1: torch.Tensor, a_tm2: torch.Tensor, history: int, relative: bool) -> torch.Tensor:
-    """Command vector the policy reads: ``[a_{t-1}]`` (+ ``a_{t-1} - a_{t-2}`` or ``a_{t-2}``)."""
-    if history == 1:
-        return a_tm1
-    return torch.cat([a_tm1, a_tm1 - a_tm2 if relative else a_tm2], dim=-1)
-
-
-def clip_command(a: torch.Tensor, max_command: float, straight_through: bool) -> torch.Tensor:
-    """``a`` clipped to ``+-max_command``. ``straight_through``: the value is clipped, the gradient
-    passes as if it were not (a command on the clip still learns which way lowers the loss; with
-    the plain clip its gradient is zero, so nothing in training ever brings it back)."""
-    clipped = torch.clamp(a, -max_command, max_command)
-    return a + (clipped - a).detach() if straight_through else clipped
-
-
-def imagine(policy: Policy, dynamics: DynamicsEnsemble, state: dict[str, torch.Tensor], horizon: int,
-            history: int, relative: bool, leak: float, model: str, rng: np.random.Generator,
-            max_command: float = math.inf, straight_through: bool = False, disagreement: bool = False) -> Rollout:
-    """Roll the policy forward ``horizon`` steps on the learned dynamics from real ``state``
-    (``o_t``, ``o_tm1`` ``(B, ny, nx)``; ``a_tm1``, ``a_tm2`` ``(B, n_modes)``, normalised).
-
-    ``model``: ``mean`` feeds forward the ensemble mean (PO4AO); ``random_member`` one member
-    drawn per step (PETS-style, resists exploiting one model's errors, and costs one member).
-    Commands are clipped to ``+-max_command`` (action-scale units), as when acting
-    (:func:`clip_command`; ``straight_through`` lets the gradient through the clip).
-    ``disagreement``: a second member predicts each step too (the fed-forward prediction is
-    unchanged) and ``disagreements[h]`` ``(B,)`` is ``||o_hat - o_hat'|| / sqrt(2)``, an estimate
-    of ``||std over members of o_hat||``: how far the step has gone where the models part ways.
-    """
-    o_t, o_tm1, a_tm1, a_tm2 = state["o_t"], state["o_tm1"], state["a_tm1"], state["a_tm2"]
-    out = Rollout()
-    for _ in range(int(horizon)):
-        delta = policy(o_t, o_tm1, policy_inputs(a_tm1, a_tm2, history, relative))
-        a_t = clip_command(leak * a_tm1 + delta, max_command, straight_through)
-        context, command = dynamics_inputs(a_t, a_tm1, a_tm2, history, relative)
-        if model == "mean":
-            member = -1
-            o_next = dynamics.predict_mean(o_t, o_tm1, context, command)
-        else:
-            member = int(rng.integers(dynamics.n_members))
-            o_next = dynamics(o_t, o_tm1, context, command, member=member)
-        if disagreement:
-            # A second member, drawn among the others: half the squared difference of two members
-            # is an unbiased estimate of their variance, at the cost of one member, not all.
-            other = int(rng.integers(dynamics.n_members - 1))
-            other += other >= max(member, 0)
-            o_other = dynamics(o_t, o_tm1, context, command, member=other)
-            out.disagreements.append(torch.sqrt(0.5 * ((o_next - o_other) ** 2).sum(dim=(-2, -1)) + 1e-12))
-        out.predictions.append(o_next)
-        out.increments.append(delta)
-        out.commands.append(a_t)
-        out.members.append(member)
-        o_tm1, o_t = o_t, o_next
-        a_tm2, a_tm1 = a_tm1, a_t
-    return out
-
-
-def rollout_loss(rollout: Rollout, action_penalty: float, objective: str = "squared",
-                 command_penalty: float = 0.0, disagreement_penalty: float = 0.0) -> torch.Tensor:
-    """``mean_b [sum_h f(||o_hat_h||^2) + action_penalty sum_h ||delta_h||^2
-    + command_penalty sum_h mean_i a_{h,i}^2]`` of this very rollout, ``f`` the identity
-    (``squared``) or ``sqrt`` (``norm``). The command penalty is a prior on the command: in
-    action-scale units an NCPA mode is ~N(0, 1), so ``mean_i a_i^2`` is ~1 at a typical correction
-    and 6.25 on the +-2.5 clip.
-
-    Why ``norm``: a coronagraphic image is quadratic in a small residual phase ``phi``, so
-    ``||o||^2 ~ |phi|^4``: its gradient vanishes as ``|phi|^3`` near convergence and a minibatch's
-    loss is carried by its most aberrated samples. ``||o|| ~ |phi|^2`` is a quadratic bowl in
-    ``phi``, whose gradient stays proportional to the residual: the policy keeps learning the
-    last nanometres. Both have the same minimum (a dark image)."""
-    if objective not in POLICY_OBJECTIVES:
-        raise ValueError(f"policy objective {objective!r}: must be one of {', '.join(POLICY_OBJECTIVES)}")
-    energy = [(p ** 2).sum(dim=(-2, -1)) for p in rollout.predictions]
-    if objective == "norm":
-        energy = [torch.sqrt(e + 1e-6) for e in energy]
-    loss = sum(e.mean() for e in energy)
-    if action_penalty:
-        loss = loss + action_penalty * sum((d ** 2).sum(-1).mean() for d in rollout.increments)
-    if command_penalty:
-        loss = loss + command_penalty * sum((a ** 2).mean() for a in rollout.commands)
-    if disagreement_penalty:
-        loss = loss + disagreement_penalty * sum(u.mean() for u in rollout.disagreements)
-    return loss
 
 
 # ------------------------------------------------------------------------------------------------

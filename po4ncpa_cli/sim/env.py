@@ -4,7 +4,7 @@
 * ``make_env(*overrides)`` composes the same config as the CLI and returns one.
 
 Episode ``k`` after ``reset(seed=s)`` uses NCPA screen and photon noise seeded by ``(s, k)``
-(see :mod:`po4ncpa_cli.ncpa`); each further ``reset()`` moves to the next episode, so every
+(see :mod:`po4ncpa_cli.ncpa.screens`); each further ``reset()`` moves to the next episode, so every
 episode draws a new static screen. ``reset(options={"episode": k})`` jumps to episode ``k``;
 ``reset(options={"ncpa_coeffs": c})`` makes the NCPA exactly the modal sum ``c`` (shape
 ``(n_modes,)``, metres), static, for that episode.
@@ -25,8 +25,8 @@ import gymnasium as gym
 import numpy as np
 from omegaconf import DictConfig
 
-from .config import compose
-from .sim import Simulator
+from ..config import compose
+from .simulator import Simulator
 
 
 def _unbatch(info: dict, b: int = 0) -> dict:

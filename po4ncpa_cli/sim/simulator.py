@@ -4,11 +4,11 @@ One step of sub-environment ``b``: the DM command is applied, the NCPA advances 
 the image is taken. So a command computed from frame t acts on frame t+1 (the paper's one-frame
 delay). Residual OPD = NCPA - DM (metres).
 
-The Gymnasium environments in :mod:`po4ncpa_cli.env` are thin wrappers around this class.
+The Gymnasium environments in :mod:`po4ncpa_cli.sim.env` are thin wrappers around this class.
 
 With ``sim.engine=hcipy`` (the reference) every sub-environment has its own
-:class:`~po4ncpa_cli.ncpa.NcpaScreen` and NumPy arithmetic. With ``sim.engine=torch`` the whole
-frame is batched on the engine's device: the NCPA (:class:`~po4ncpa_cli.torch_engine.TorchNcpa`,
+:class:`~po4ncpa_cli.ncpa.screens.NcpaScreen` and NumPy arithmetic. With ``sim.engine=torch`` the whole
+frame is batched on the engine's device: the NCPA (:class:`~po4ncpa_cli.ncpa.torch_screens.TorchNcpa`,
 the same screens for the same seeds in static mode), DM, residual, projections, Strehl and
 images; the photon noise still uses each sub-environment's own NumPy generator (the same streams
 as the reference). Its ``info`` arrays are computed in the engine's real dtype (float32 by
@@ -22,10 +22,10 @@ from typing import Optional
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from .camera import Camera
-from .config import ConfigError
-from .ncpa import STREAM_NCPA, STREAM_NOISE, NcpaScreen, episode_seed
-from .optics import OpticalSystem
+from ..optics.camera import Camera, frame_time_s
+from ..errors import ConfigError
+from ..ncpa.screens import STREAM_NCPA, STREAM_NOISE, NcpaScreen, episode_seed
+from ..optics.system import OpticalSystem
 
 
 def make_engine(cfg: DictConfig, optics: OpticalSystem):
@@ -33,8 +33,8 @@ def make_engine(cfg: DictConfig, optics: OpticalSystem):
     if cfg.sim.engine == "hcipy":
         return optics.engine
     if cfg.sim.engine == "torch":
-        from .devices import resolve_device
-        from .torch_engine import DEFAULT_METHOD, DEFAULT_RANK_RTOL, TorchEngine
+        from ..devices import resolve_device
+        from ..optics.torch_engine import DEFAULT_METHOD, DEFAULT_RANK_RTOL, TorchEngine
 
         # A run recorded before sim.torch_* existed used the defaults.
         return TorchEngine(optics, device=resolve_device(cfg.device),
@@ -58,11 +58,13 @@ class Simulator:
         self.optics = optics if optics is not None else OpticalSystem.from_config(cfg)
         self.engine = make_engine(cfg, self.optics)
         self.camera = Camera(cfg.camera)
-        self.frame_time_s = 1.0 / float(cfg.camera.frame_rate_hz)
+        self.frame_time_s = frame_time_s(cfg.camera)
         self.max_command_m = float(cfg.dm.max_command_m)
-        self.batched = hasattr(self.engine, "make_ncpa")
+        self.batched = cfg.sim.engine == "torch"
         if self.batched:
-            self.ncpa = self.engine.make_ncpa(cfg.ncpa, self.num_envs, self.frame_time_s, planned_frames(cfg))
+            from ..ncpa.torch_screens import TorchNcpa
+
+            self.ncpa = TorchNcpa(self.engine, cfg.ncpa, self.frame_time_s, self.num_envs, planned_frames(cfg))
             self.screens = [_ScreenView(self.ncpa, b) for b in range(self.num_envs)]
             self._coeffs_cache = None
         else:
@@ -73,6 +75,10 @@ class Simulator:
         # Expected noise-free frame without aberration: the observation's reference.
         self.reference_obs = (self.optics.reference_image + self.camera.offset).astype(np.float32)
         self.reward_scale = 1.0 / self.optics.offaxis_peak_photons
+        # The last observe()'s residual OPD (B, npix) metres (engine array) and noise-free science
+        # images (B, ny, nx) photons, without background: what an evaluation averages.
+        self.last_residual = None
+        self.last_noiseless: Optional[np.ndarray] = None
 
     # ---- episodes ------------------------------------------------------------------------
     def reset_one(self, b: int, seed: int, episode: int, ncpa_coeffs: Optional[np.ndarray] = None) -> None:
@@ -131,6 +137,7 @@ class Simulator:
         ncpa = np.stack([s.opd for s in screens])
         residual = ncpa - self.optics.opd_from_coeffs(self.dm[envs])
         images = self.engine.science_images(residual)
+        self.last_residual, self.last_noiseless = residual, images
         obs = np.stack([self.camera.expose(images[i], self.noise_rngs[b]) for i, b in enumerate(envs)])
         reward = -np.sum(((obs - self.reference_obs) * self.reward_scale) ** 2, axis=(-2, -1))
         frames = np.array([s.frame for s in screens])
@@ -154,6 +161,7 @@ class Simulator:
         ncpa = self.ncpa.opd if every else self.ncpa.opd.index_select(0, sel)   # (b, n_support) metres
         residual = eng.residual(ncpa, self.dm[envs])
         images = _to_numpy(self.engine.science_images(residual))
+        self.last_residual, self.last_noiseless = residual, images
         obs = self.camera.expose_batch(images, [self.noise_rngs[b] for b in envs])
         reward = -np.sum(((obs - self.reference_obs) * self.reward_scale) ** 2, axis=(-2, -1))
         if every:  # the projection changes only with the screens (static: once per episode)

@@ -13,35 +13,9 @@ from pathlib import Path
 import numpy as np
 from omegaconf import DictConfig
 
-from .metrics import raw_contrast
-from .ncpa import STREAM_NCPA, NcpaScreen, episode_seed
-from .optics import OpticalSystem
-
-
-def screen_statistics(optics: OpticalSystem, cfg: DictConfig, n_screens: int, seed: int) -> dict[str, np.ndarray]:
-    """Per-screen statistics of ``n_screens`` static screens (episodes 0..n-1 of ``seed``).
-
-    Returns arrays of shape ``(n_screens,)``: ``rms_m`` (piston removed), ``tt_removed_rms_m``,
-    ``open_loop_strehl``, ``fitting_strehl`` (after the weighted least-squares fit of the modes),
-    and ``fitting_rms_m``.
-    """
-    static = cfg.ncpa.copy()
-    static.mode = "static"
-    screen = NcpaScreen(optics, static, 1.0 / float(cfg.camera.frame_rate_hz))
-    out: dict[str, list] = {k: [] for k in ("rms_m", "tt_removed_rms_m", "open_loop_strehl", "fitting_strehl", "fitting_rms_m")}
-    for k in range(n_screens):
-        screen.reset(episode_seed(seed, k, STREAM_NCPA))
-        opd = screen.opd
-        coeffs = optics.project(opd)
-        fit_res = opd - optics.opd_from_coeffs(coeffs)
-        tt = np.zeros_like(coeffs)
-        tt[: min(2, len(tt))] = coeffs[: min(2, len(tt))] if cfg.dm.first_noll == 2 else 0.0
-        out["rms_m"].append(optics.rms(opd))
-        out["tt_removed_rms_m"].append(optics.rms(opd - optics.opd_from_coeffs(tt)))
-        out["open_loop_strehl"].append(optics.strehl(opd))
-        out["fitting_strehl"].append(optics.strehl(fit_res))
-        out["fitting_rms_m"].append(optics.rms(fit_res))
-    return {k: np.asarray(v, dtype=float) for k, v in out.items()}
+from ..metrics import raw_contrast
+from ..ncpa.statistics import screen_statistics
+from ..optics.system import OpticalSystem
 
 
 def write_figures(optics: OpticalSystem, out_dir: Path) -> list[Path]:

@@ -33,8 +33,7 @@ from typing import Any, Optional
 
 import torch
 
-from .cli import UserError
-from .config import first_line
+from ..errors import UserError, first_line
 from .storage import atomic_path, package_versions
 
 FORMAT = "po4ncpa-checkpoint"
@@ -103,7 +102,7 @@ def load_agent(path: Path | str, spec, device=None):
     comes back in evaluation mode (no exploration)."""
     from omegaconf import OmegaConf
 
-    from .agents.po4ncpa import Po4ncpaAgent
+    from ..agents.po4ncpa import Po4ncpaAgent
 
     payload = load_checkpoint(path)
     state = payload["agent"]

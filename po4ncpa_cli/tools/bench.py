@@ -9,7 +9,7 @@ Prints, in one run, at ``telescope.pupil_pixels`` = 128 (default):
    memory: resident set size of its own process (``resource.getrusage``) and, on a GPU,
    ``torch.cuda.max_memory_allocated``. Each figure is measured in a fresh subprocess.
 2. Wall time of the paper's static evaluation protocol (500 episodes x 20 steps, the PO4NCPA agent
-   and the three baselines on the same screens, ``po4ncpa_cli.evaluate.simulate`` with the torch
+   and the three baselines on the same screens, ``po4ncpa_cli.commands.evaluate.simulate`` with the torch
    engine) and of one dynamic episode of 5000 steps for the four controllers. The agent is the
    real ``Po4ncpaAgent`` (its configured networks, untrained weights: the cost of a forward
    pass does not depend on the weights).
@@ -69,7 +69,7 @@ def _setup(job: dict[str, Any]) -> None:
 def worker_env(job: dict[str, Any]) -> dict[str, Any]:
     """Frames per second of one engine through the Gymnasium API."""
     _setup(job)
-    from .env import make_env
+    from ..sim.env import make_env
 
     over = list(BASE) + [f"coronagraph={job['coronagraph']}", f"ncpa={job['ncpa']}", f"sim.engine={job['engine']}",
                          f"telescope.pupil_pixels={job['pixels']}", f"device={job['device']}"]
@@ -116,13 +116,13 @@ def worker_env(job: dict[str, Any]) -> dict[str, Any]:
 
 
 def worker_protocol(job: dict[str, Any]) -> dict[str, Any]:
-    """Wall time of the evaluation protocol (``po4ncpa_cli.evaluate.simulate``), torch engine."""
+    """Wall time of the evaluation protocol (``po4ncpa_cli.evaluation.simulate``), torch engine."""
     _setup(job)
-    from .agents import AgentSpec, make_agent
-    from .config import compose
-    from .evaluate import Protocol, controller_labels, simulate
-    from .sim import Simulator
-    from omegaconf import OmegaConf
+    from ..agents import AgentSpec, make_agent, make_baseline
+    from ..config import compose
+    from ..devices import resolve_device
+    from ..evaluation import Protocol, controller_labels, simulate
+    from ..sim.simulator import Simulator
 
     mode, episodes, steps, nb = job["ncpa"], int(job["episodes"]), int(job["steps"]), int(job["batch_episodes"])
     over = list(BASE) + ["run=bench", "eval=paper", f"ncpa={mode}", f"coronagraph={job['coronagraph']}",
@@ -136,14 +136,10 @@ def worker_protocol(job: dict[str, Any]) -> dict[str, Any]:
     labels = controller_labels(cfg)
     sim = Simulator(cfg, num_envs=len(labels) * min(nb, protocol.episodes))
     spec = AgentSpec.from_simulator(sim)
-    from .devices import resolve_device
-
     device = resolve_device(str(cfg.device))
-    controllers = {}
-    for label in labels:
-        agent_cfg = cfg.agent if label == str(cfg.agent.name) else OmegaConf.create(
-            {"name": label, "gain": 1.0} if label == "fitting_delay" else {"name": label})
-        controllers[label] = make_agent(agent_cfg, spec, device=device, seed=0)
+    # The run's agent untrained (acting costs the same) and the baselines, as po4ncpa evaluate builds them.
+    controllers = {label: make_agent(cfg.agent, spec, device=device, seed=0) if label == str(cfg.agent.name)
+                   else make_baseline(label, spec) for label in labels}
     build_s = time.perf_counter() - t0
     t1 = time.perf_counter()
     simulate(cfg, controllers, protocol, sim, log=lambda *a, **k: None)
@@ -158,10 +154,11 @@ def worker_method(job: dict[str, Any]) -> dict[str, Any]:
     _setup(job)
     import torch
 
-    from .config import compose
-    from .ncpa import STREAM_NCPA, episode_seed
-    from .optics import OpticalSystem
-    from .torch_engine import TorchEngine
+    from ..config import compose
+    from ..ncpa.screens import STREAM_NCPA, episode_seed
+    from ..optics.system import OpticalSystem
+    from ..ncpa.torch_screens import TorchNcpa
+    from ..optics.torch_engine import TorchEngine
 
     cfg = compose("system", list(BASE) + [f"coronagraph={job['coronagraph']}", f"telescope.pupil_pixels={job['pixels']}"])
     optics = OpticalSystem.from_config(cfg)
@@ -172,7 +169,7 @@ def worker_method(job: dict[str, Any]) -> dict[str, Any]:
     else:
         eng = TorchEngine(optics, device=job["device"], method=job["method"])
     build_s = time.perf_counter() - t0
-    ncpa = eng.make_ncpa(cfg.ncpa, B, 0.1, 2)
+    ncpa = TorchNcpa(eng, cfg.ncpa, 0.1, B, 2)
     for b in range(B):
         ncpa.reset(b, episode_seed(0, b, STREAM_NCPA))
     opd = ncpa.opd
@@ -197,7 +194,7 @@ WORKERS = {"env": worker_env, "protocol": worker_protocol, "method": worker_meth
 
 
 def _run(job: dict[str, Any], timeout_s: float) -> dict[str, Any]:
-    cmd = [sys.executable, "-m", "po4ncpa_cli.bench", "--worker", json.dumps(job)]
+    cmd = [sys.executable, "-m", "po4ncpa_cli.tools.bench", "--worker", json.dumps(job)]
     # Both engines get the same number of threads: torch's, and the BLAS / OpenMP / numexpr pools
     # that NumPy, SciPy and HCIPy use.
     n = str(job["threads"])
@@ -225,7 +222,7 @@ def _mem(r: dict[str, Any]) -> str:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m po4ncpa_cli.bench", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m po4ncpa_cli.tools.bench", description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="short version (fewer frames, protocol extrapolated)")
     p.add_argument("--batch", type=int, default=64, help="torch sub-environments (default 64)")
     p.add_argument("--pixels", type=int, default=128, help="telescope.pupil_pixels (default 128)")
@@ -289,7 +286,7 @@ def main(argv=None) -> int:
         eps = 500 // scale
         nb = 16  # 4 controllers x 16 episodes = 64 sub-environments
         dyn_steps = 1000 if args.quick else 5000
-        print(f"\n2. Evaluation protocol, torch engine (po4ncpa_cli.evaluate.simulate; 4 controllers x {nb} episodes"
+        print(f"\n2. Evaluation protocol, torch engine (po4ncpa_cli.commands.evaluate.simulate; 4 controllers x {nb} episodes"
               f" = {4 * nb} sub-environments per batch)")
         results["protocol"] = {}
         for cor in ("svc", "vvc"):

@@ -11,7 +11,7 @@ Conventions
 * Modal coefficients are metres of RMS OPD: the modes are orthonormal under the aperture-weighted
   mean, so ``||c||_2`` is the RMS OPD over the pupil of ``sum_i c_i mode_i``.
 * Images are ``(ny, nx)`` arrays of photons per pixel per frame (noise-free here; noise is added
-  by :mod:`po4ncpa_cli.camera`).
+  by :mod:`po4ncpa_cli.optics.camera`).
 """
 
 from __future__ import annotations

@@ -36,7 +36,7 @@ from typing import Any, Iterator, Mapping, Sequence
 import h5py
 import numpy as np
 
-from .cli import UserError
+from ..errors import UserError, first_line
 
 SCHEMA = "po4ncpa-episodes"
 SCHEMA_VERSION = 1
@@ -168,8 +168,7 @@ def read_episodes(path: Path | str) -> tuple[list[dict[str, Any]], dict[str, Any
     except StorageError:
         raise
     except (OSError, KeyError, ValueError, TypeError, AttributeError, RuntimeError) as exc:
-        text = str(exc).strip().splitlines()
-        raise StorageError(f"{path}: unreadable or corrupt HDF5 file ({text[0] if text else type(exc).__name__})") from None
+        raise StorageError(f"{path}: unreadable or corrupt HDF5 file ({first_line(exc)})") from None
     return episodes, attrs
 
 
@@ -191,6 +190,6 @@ def write_text_atomic(path: Path | str, text: str) -> Path:
 
 def run_metadata(cfg) -> dict[str, Any]:
     """Root attributes every episode file of a run carries: resolved config YAML and seed."""
-    from .config import to_yaml
+    from ..config import to_yaml
 
     return {"config_yaml": to_yaml(cfg), "seed": int(cfg.seed)}

@@ -5,6 +5,11 @@ from __future__ import annotations
 import numpy as np
 
 
+def frame_time_s(camera_cfg) -> float:
+    """Seconds between two frames (and between two DM commands): ``1 / camera.frame_rate_hz``."""
+    return 1.0 / float(camera_cfg.frame_rate_hz)
+
+
 class Camera:
     """Turns noise-free star images into detector frames.
 

@@ -17,11 +17,13 @@ from __future__ import annotations
 import hcipy
 import numpy as np
 
-from .optics import OpticalSystem
+from ..optics.system import OpticalSystem
 
 # Independent random streams derived from the one user seed.
 STREAM_NCPA = 1
 STREAM_NOISE = 2
+#: Screens of the per-mode NCPA statistics that scale the agent's commands (estimate_mode_std).
+STREAM_ACTION_SCALE = 101
 
 
 def episode_seed(seed: int, episode: int, stream: int) -> np.random.SeedSequence:

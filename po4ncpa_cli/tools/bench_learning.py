@@ -1,20 +1,23 @@
 """``make bench-learning``: train PO4NCPA on a budget, then compare it with the baselines.
 
-    python -m po4ncpa_cli.bench_learning [--episodes N] [--minutes M] [--eval-episodes 40] [overrides ...]
-    python -m po4ncpa_cli.bench_learning --run <run dir> [--eval-episodes 40]   # evaluate only
+    python -m po4ncpa_cli.tools.bench_learning [--episodes N] [--minutes M] [--eval-episodes 40] [overrides ...]
+    python -m po4ncpa_cli.tools.bench_learning --run <run dir> [--eval-episodes 40]   # evaluate only
 
-Training is ``po4ncpa train`` (:func:`po4ncpa_cli.train.run`) into
+Training is ``po4ncpa train`` (:func:`po4ncpa_cli.commands.train.run`) into
 ``outputs/bench-learning/<coronagraph>_<ncpa>/<time>/`` (or ``--out``). The budget is
 ``--episodes`` (the same screens and the same number of episodes for every variant, whatever the
 machine's load: use it to compare variants) or ``--minutes`` of wall time, whichever ends first.
-Evaluation runs the trained policy (the latest checkpoint: the final policy, without
-exploration) and the three baselines on the same ``--eval-episodes`` screens of seed
-``--eval-seed`` (independent of the training screens) with the same photon-noise seeds, and
-prints, over frames 4..T of every episode (the paper drops the first three steps):
+Evaluation is ``po4ncpa evaluate`` (:mod:`po4ncpa_cli.evaluation`, into ``<run>/eval/<time>/``)
+of the trained policy (the latest checkpoint by default: the final policy, without exploration)
+and the three baselines on the same ``--eval-episodes`` screens of seed ``--eval-seed``
+(episodes 0, 1, ...; independent of the training screens) with the same photon-noise seeds,
+episodes of ``--eval-steps`` commands. It prints, over the kept frames ``t >= 3`` of every
+episode (:data:`po4ncpa_cli.runner.FIRST_KEPT_FRAME`; the paper drops the first three steps):
 
-* mean residual RMS (nm, whole residual) and mean Strehl of each controller;
-* median modal RMSE (nm, the 54 controlled modes) and its part in each mode class (tip/tilt,
-  other odd radial orders, even radial orders; :func:`po4ncpa_cli.metrics.mode_class_rms`);
+* the Strehl of the time-averaged PSF and the median modal RMSE (nm, the controlled modes), the
+  very figures ``po4ncpa evaluate`` reports for the same run and screens;
+* the mean residual RMS (nm, whole residual) and the modal residual of each mode class
+  (tip/tilt, other odd radial orders, even radial orders; :func:`po4ncpa_cli.metrics.mode_class_rms`);
 * the share of PO4NCPA's commands on the +-``agent.max_command`` clip;
 * the training wall time per episode, split into simulation, acting, dynamics training, policy
   training and I/O (mean over the run, from ``train_log.csv``).
@@ -26,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from datetime import datetime
 from pathlib import Path
 from typing import Optional, Sequence
@@ -34,32 +36,33 @@ from typing import Optional, Sequence
 import numpy as np
 from omegaconf import OmegaConf
 
-from .agents import AgentSpec, make_agent
-from .agents.rollout import run_episodes, summarize
-from .checkpoint import BEST, LATEST, checkpoint_dir, load_agent, load_checkpoint
-from .config import ConfigError, compose
-from .metrics import NM, mode_class_rms, modal_errors, retained, rmse_statistics
-from .report import read_csv_columns
-from .sim import Simulator
-from .storage import write_json_atomic
+from ..commands.evaluate import evaluate_run as po4ncpa_evaluate
+from ..commands.evaluate import load_run_config
+from ..config import compose
+from ..errors import ConfigError, UserError
+from ..io.checkpoint import BEST, LATEST, checkpoint_dir, load_checkpoint
+from ..io.storage import read_episodes, write_json_atomic
+from ..io.train_log import read_csv_columns
+from ..metrics import NM, mode_class_rms, modal_errors, retained
+from ..runner import FIRST_KEPT_FRAME
 
-BASELINES = ("open_loop", "fitting", "fitting_delay")
 #: Commands per evaluation episode with dynamic NCPA (10x a training episode: a drift shows).
 DYNAMIC_EVAL_STEPS = 200
-SKIP = 3  # frames 0..SKIP of every episode are left out (the paper drops the first three steps)
 #: Columns of train_log.csv summed into the wall time per episode, with their labels.
 TIME_COLUMNS = (("episode_sim_s", "simulation"), ("episode_agent_s", "acting"), ("episode_dynamics_s", "dynamics"),
                 ("episode_policy_s", "policy"), ("episode_io_s", "I/O"))
 
 
-def controller_row(res: dict, noll, max_command_m: Optional[np.ndarray] = None) -> dict:
-    """Figures of one controller's :func:`run_episodes` result over frames ``SKIP + 1 .. T``."""
-    err = modal_errors(res["ncpa_coeffs"], res["dm_coeffs"])
-    row = {**summarize(res, skip=SKIP),
-           "modal_rmse_nm_median": rmse_statistics(err, SKIP + 1)["median"] * NM,
-           **{f"{c}_rms_nm": v * NM for c, v in mode_class_rms(err, noll, SKIP + 1).items()}}
+def controller_row(summary_row: dict, episodes: list[dict], noll, max_command_m: Optional[np.ndarray] = None) -> dict:
+    """Figures of one controller: its ``summary.json`` row and its episodes, over the kept frames."""
+    d = FIRST_KEPT_FRAME
+    err = modal_errors(np.stack([e["ncpa_coeffs"] for e in episodes]), np.stack([e["dm_coeffs"] for e in episodes]))
+    rms = retained(np.stack([e["residual_rms"] for e in episodes]), d) * NM
+    row = {"strehl": summary_row["strehl_percent"] / 100, "modal_rmse_nm_median": summary_row["median_rmse_nm"],
+           "residual_rms_nm": float(rms.mean()), "residual_rms_nm_median": float(np.median(rms)),
+           **{f"{c}_rms_nm": v * NM for c, v in mode_class_rms(err, noll, d).items()}}
     if max_command_m is not None:
-        dm = np.abs(retained(res["dm_coeffs"], SKIP + 1))
+        dm = np.abs(retained(np.stack([e["dm_coeffs"] for e in episodes]), d))
         row["clip_share"] = float(np.mean(dm >= max_command_m * (1 - 1e-6)))
     return row
 
@@ -80,38 +83,38 @@ def time_split(log_path: Path) -> dict[str, float]:
 
 def evaluate_run(run_dir: Path, episodes: int, seed: int, checkpoint: str = LATEST, num_envs: Optional[int] = None,
                  engine: Optional[str] = None, steps: Optional[int] = None) -> dict:
-    """Figures of the run's agent and of the baselines on the same seeded episodes of ``steps``
-    commands (default: the training episodes' length; ``DYNAMIC_EVAL_STEPS`` for dynamic NCPA)."""
+    """``po4ncpa evaluate`` of the run's agent and the baselines on episodes ``0 .. episodes - 1``
+    of seed ``seed``, each of ``steps`` commands (default: the training episodes' length;
+    ``DYNAMIC_EVAL_STEPS`` for dynamic NCPA), frames ``t < FIRST_KEPT_FRAME`` left out; the
+    figures of each controller (:func:`controller_row`) and of the training."""
+    run_dir = Path(run_dir)
+    run_cfg = load_run_config(run_dir)
+    mode = str(run_cfg.ncpa.mode)
+    if steps is None:
+        steps = DYNAMIC_EVAL_STEPS if mode == "dynamic" else int(run_cfg.sim.episode_steps)
+    overrides = [f"eval.{mode}.episodes={episodes}", f"eval.{mode}.steps={int(steps) + 1}",
+                 f"eval.{mode}.discard={FIRST_KEPT_FRAME}", f"eval.seed={seed}", "eval.first_episode=0",
+                 f"evaluate.checkpoint={'latest' if checkpoint == LATEST else 'best'}", "evaluate.report=false",
+                 "evaluate.progress_every_s=0"]
+    overrides += [f"evaluate.batch_episodes={num_envs}"] if num_envs else []
+    overrides += [f"evaluate.engine={engine}"] if engine else []
+    eval_dir, summary = po4ncpa_evaluate(run_dir, overrides, log=lambda *a, **k: None)
     payload = load_checkpoint(checkpoint_dir(run_dir) / checkpoint)
-    cfg = OmegaConf.create(payload["config_yaml"])
-    if engine is not None:
-        cfg.sim.engine = engine
-    if steps is None and str(cfg.ncpa.mode) == "dynamic":
-        steps = DYNAMIC_EVAL_STEPS
-    if steps is not None:
-        cfg.sim.episode_steps = int(steps)
-    sim = Simulator(cfg, num_envs=int(num_envs or cfg.train.get("num_envs", 1)))
-    spec = AgentSpec.from_simulator(sim)
-    agent = load_agent(checkpoint_dir(run_dir) / checkpoint, spec)
-    controllers = {"po4ncpa": agent}
-    for name in BASELINES:
-        controllers[name] = make_agent(OmegaConf.create({"name": name, "gain": 1.0}), spec)
-    clip_m = float(agent.cfg.max_command) * np.asarray(agent.action_scale)
-    noll = [int(j) for j in sim.optics.noll_indices]
+    agent_cfg = OmegaConf.create(payload["agent"]["agent_config_yaml"])
+    clip_m = float(agent_cfg.max_command) * payload["agent"]["action_scale"].numpy()
+    noll = summary["noll_indices"]
     table = {}
-    for name, ctrl in controllers.items():
-        t0 = time.perf_counter()
-        res = run_episodes(sim, ctrl, seed, range(episodes), keep_images=False)
-        table[name] = {**controller_row(res, noll, clip_m if name == "po4ncpa" else None),
-                       "wall_s": time.perf_counter() - t0}
+    for name in summary["controller_order"]:
+        eps, _ = read_episodes(eval_dir / summary["files"][name])
+        table[name] = controller_row(summary["controllers"][name], eps, noll, clip_m if name == "po4ncpa" else None)
     trainer = payload["trainer"]
-    log_path = Path(run_dir) / "train_log.csv"
-    return {"run": str(run_dir), "checkpoint": checkpoint, "eval_seed": seed, "eval_episodes": episodes,
-            "eval_steps": int(cfg.sim.episode_steps),
+    log_path = run_dir / "train_log.csv"
+    return {"run": str(run_dir), "eval_dir": str(eval_dir), "checkpoint": checkpoint, "eval_seed": seed,
+            "eval_episodes": episodes, "eval_steps": int(steps), "eval_wall_s": float(summary["wall_time_s"]),
             "train_episodes": int(trainer.get("episode", 0)), "train_frames": int(trainer.get("frames", 0)),
-            "train_wall_s": float(trainer.get("elapsed_s", 0.0)), "coronagraph": str(cfg.coronagraph.type),
-            "ncpa": str(cfg.ncpa.mode), "n_modes": int(cfg.dm.n_modes), "pupil_pixels": int(cfg.telescope.pupil_pixels),
-            "noise": bool(cfg.camera.noise), "controllers": table,
+            "train_wall_s": float(trainer.get("elapsed_s", 0.0)), "coronagraph": str(run_cfg.coronagraph.type),
+            "ncpa": mode, "n_modes": int(run_cfg.dm.n_modes), "pupil_pixels": int(run_cfg.telescope.pupil_pixels),
+            "noise": bool(run_cfg.camera.noise), "controllers": table,
             "train_time_per_episode_s": time_split(log_path) if log_path.is_file() else {},
             "po4ncpa_over_open_loop_rms": table["po4ncpa"]["residual_rms_nm"] / table["open_loop"]["residual_rms_nm"]}
 
@@ -121,13 +124,13 @@ def format_table(result: dict) -> str:
              f"N={result['pupil_pixels']}, noise={'on' if result['noise'] else 'off'}; trained "
              f"{result['train_episodes']} episodes ({result['train_frames']} frames) in {result['train_wall_s'] / 60:.1f} min; "
              f"evaluated on {result['eval_episodes']} episodes of seed {result['eval_seed']}, "
-             f"{result.get('eval_steps', '?')} steps (frames {SKIP + 1}..T)",
-             f"{'controller':<14} {'residual RMS':>12} {'Strehl':>8} {'modal RMSE':>10} {'tip/tilt':>9} {'odd':>7} "
+             f"{result.get('eval_steps', '?')} commands (frames t >= {FIRST_KEPT_FRAME})",
+             f"{'controller':<14} {'residual RMS':>12} {'Strehl':>10} {'modal RMSE':>10} {'tip/tilt':>9} {'odd':>7} "
              f"{'even':>7} {'on clip':>8}",
-             f"{'':<14} {'(nm, mean)':>12} {'(mean)':>8} {'(median)':>10} {'(nm)':>9} {'(nm)':>7} {'(nm)':>7}"]
+             f"{'':<14} {'(nm, mean)':>12} {'(mean PSF)':>10} {'(median)':>10} {'(nm)':>9} {'(nm)':>7} {'(nm)':>7}"]
     for name, row in result["controllers"].items():
         clip = f"{100 * row['clip_share']:7.1f}%" if "clip_share" in row else f"{'':>8}"
-        lines.append(f"{name:<14} {row['residual_rms_nm']:>12.1f} {row['strehl']:>8.4f} {row['modal_rmse_nm_median']:>10.1f} "
+        lines.append(f"{name:<14} {row['residual_rms_nm']:>12.1f} {row['strehl']:>10.4f} {row['modal_rmse_nm_median']:>10.1f} "
                      f"{row['tip_tilt_rms_nm']:>9.1f} {row['odd_rms_nm']:>7.1f} {row['even_rms_nm']:>7.1f} {clip}")
     split = result.get("train_time_per_episode_s") or {}
     if split:
@@ -158,7 +161,7 @@ def plot_curves(run_dirs: Sequence[Path], path: Path) -> Path:
         axes[1].plot(cols["episode"][ok] + 1, val, "o-", ms=2.5, lw=1, label=Path(run).name)
     axes[0].set_xlabel("training wall time (min)")
     axes[1].set_xlabel("training episodes")
-    axes[0].set_ylabel("validation Strehl (mean, frames 4..T)")
+    axes[0].set_ylabel(f"validation Strehl (mean, frames t >= {FIRST_KEPT_FRAME})")
     for ax in axes:
         ax.grid(alpha=0.3)
     axes[1].legend(fontsize=7)
@@ -170,7 +173,7 @@ def plot_curves(run_dirs: Sequence[Path], path: Path) -> Path:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m po4ncpa_cli.bench_learning", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m po4ncpa_cli.tools.bench_learning", description=__doc__.split("\n\n")[0])
     parser.add_argument("--minutes", type=float, default=None,
                         help="training wall-time budget in minutes (default: 30 without --episodes, else none)")
     parser.add_argument("--episodes", type=int, default=None,
@@ -196,7 +199,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ckpt = LATEST if args.checkpoint == "latest" else BEST
     try:
         if args.run is None:
-            from . import train
+            from ..commands import train
 
             minutes = args.minutes if args.minutes is not None else (30.0 if args.episodes is None else None)
             budget = [f"train.max_minutes={'null' if minutes is None else minutes}"]
@@ -212,7 +215,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         else:
             run_dir = args.run
         result = evaluate_run(run_dir, args.eval_episodes, args.eval_seed, ckpt, steps=args.eval_steps)
-    except ConfigError as exc:
+    except (ConfigError, UserError) as exc:
         print(f"po4ncpa: error: {exc}", file=sys.stderr)
         return 2
     write_json_atomic(Path(run_dir) / "bench_learning.json", result)

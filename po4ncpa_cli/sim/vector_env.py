@@ -1,4 +1,4 @@
-"""Batched Gymnasium environment: ``B`` copies of the system in one :class:`~po4ncpa_cli.sim.Simulator`.
+"""Batched Gymnasium environment: ``B`` copies of the system in one :class:`~po4ncpa_cli.sim.simulator.Simulator`.
 
 ``make_env(*overrides, num_envs=B)`` returns a :class:`NcpaVectorEnv` (``gymnasium.vector.VectorEnv``).
 Use ``sim.engine=torch`` to propagate the ``B`` wavefronts at once (the HCIPy reference engine
@@ -9,7 +9,7 @@ Episodes
 Each sub-environment has its own NCPA screen and photon-noise stream. Sub-environment ``b`` plays
 episodes ``b, b + B, b + 2B, ...`` of the base seed: its ``j``-th episode since
 ``reset(seed=s)`` is episode ``k = b + B j``, seeded by ``episode_seed(s, k, ...)`` exactly as
-the ``k``-th episode of a :class:`~po4ncpa_cli.env.NcpaEnv` reset with ``seed=s``. So the ``B``
+the ``k``-th episode of a :class:`~po4ncpa_cli.sim.env.NcpaEnv` reset with ``seed=s``. So the ``B``
 sub-environments never repeat each other's screens, and ``B`` vector episodes cover the same
 screens as ``B`` single-environment episodes (``NcpaEnv.reset(options={"episode": k})``
 reproduces any of them). Episodes are ``sim.episode_steps`` steps long (truncation; nothing
@@ -42,7 +42,7 @@ from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 from omegaconf import DictConfig
 
-from .sim import Simulator
+from .simulator import Simulator
 
 
 def _with_masks(info: dict, mask: np.ndarray) -> dict:

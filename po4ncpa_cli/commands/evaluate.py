@@ -1,0 +1,217 @@
+"""``po4ncpa evaluate run=<train run directory>``: the paper's evaluation protocol (Sec. 3).
+
+Rebuilds the system from ``<run>/.hydra/config.yaml`` (overrides replace its values key by key),
+loads the trained agent from the run's checkpoint, and runs it with the three baselines (open
+loop, fitting, fitting + delay) on the same NCPA screens and photon-noise seeds
+(:mod:`po4ncpa_cli.evaluation`): episode ``k`` of every controller is episode
+``eval.first_episode + k`` of seed ``eval.seed`` (the run's seed by default).
+
+Protocol (``eval=quick`` default, ``eval=paper``): ``eval.<mode>.episodes`` episodes of
+``eval.<mode>.steps`` frames for ``ncpa.mode`` = static or dynamic; frames
+``t < eval.<mode>.discard`` are left out of every metric.
+
+Writes into ``<run>/eval/<time>/``:
+
+* ``episodes_<controller>.h5``: the episodes (layout of :mod:`po4ncpa_cli.io.storage`, documented
+  in the README), with per-episode noise-free mean images over the retained frames;
+* ``summary.json``: the metrics of :mod:`po4ncpa_cli.metrics` per controller and the run's
+  metadata (keys documented in the README);
+* ``report.md`` and figures (:mod:`po4ncpa_cli.report`) unless ``evaluate.report=false``.
+
+An interrupted evaluation (Ctrl-C, SIGTERM) leaves no partial file and no summary.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+from contextlib import contextmanager
+from datetime import datetime
+from pathlib import Path
+from typing import Any, Iterator, Optional, Sequence
+
+from omegaconf import DictConfig, OmegaConf
+
+from ..agents import BASELINES
+from ..config import compose, validate
+from ..config.checks import is_int
+from ..errors import ConfigError, UserError, exit_on_error, first_line
+from ..evaluation import evaluate
+from ..io.checkpoint import load_checkpoint
+from ..report.markdown import write_report
+
+#: Top-level keys of the evaluate config that are the evaluation's own, never the run's.
+EVAL_KEYS = ("run", "eval", "evaluate")
+
+
+def new_eval_dir(run_dir: Path) -> Path:
+    """A fresh ``<run>/eval/<time>`` (``_1``, ``_2``, ... appended if that second is taken)."""
+    base = Path(run_dir) / "eval" / datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
+    path, k = base, 0
+    while True:
+        try:
+            path.mkdir(parents=True)
+            return path
+        except FileExistsError:
+            k += 1
+            path = base.with_name(f"{base.name}_{k}")
+
+
+# --------------------------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------------------------
+EXTRA_CHECKS = [
+    ("eval.static.episodes", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
+    ("eval.dynamic.episodes", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
+    ("eval.static.steps", lambda v, c: is_int(v) and v >= 2, "an integer >= 2"),
+    ("eval.dynamic.steps", lambda v, c: is_int(v) and v >= 2, "an integer >= 2"),
+    ("eval.static.discard", lambda v, c: is_int(v) and 0 <= v < c.eval.static.steps,
+     "an integer in [0, eval.static.steps)"),
+    ("eval.dynamic.discard", lambda v, c: is_int(v) and 0 <= v < c.eval.dynamic.steps,
+     "an integer in [0, eval.dynamic.steps)"),
+    ("eval.seed", lambda v, c: v is None or (is_int(v) and v >= 0), "null or a non-negative integer"),
+    ("eval.first_episode", lambda v, c: is_int(v) and v >= 0, "a non-negative integer"),
+    ("evaluate.batch_episodes", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
+    ("evaluate.engine", lambda v, c: v in (None, "hcipy", "torch"), "null, hcipy or torch"),
+    ("evaluate.controllers", lambda v, c: len(v) >= 1 and len(set(v)) == len(v)
+     and all(x in ("agent", *BASELINES) for x in v),
+     f"a non-empty list of distinct names from: agent, {', '.join(BASELINES)}"),
+]
+
+
+def load_run_config(run_dir) -> DictConfig:
+    """The resolved config a train run saved; one-line :class:`UserError` otherwise.
+
+    ``<run>/.hydra/config.yaml`` (Hydra's record of the job), or, for a run written elsewhere
+    (``train.run_dir``), the config recorded in its checkpoint (``best.pt``, else ``latest.pt``).
+    """
+    if run_dir is None or str(run_dir) in ("", "???", "None"):
+        raise UserError("run= is required: the train run directory to evaluate, "
+                        "e.g. po4ncpa evaluate run=outputs/train/svc_static/<time>")
+    path = Path(str(run_dir))
+    if not path.is_dir():
+        raise UserError(f"run={run_dir}: no such directory")
+    cfg_path = path / ".hydra" / "config.yaml"
+    if cfg_path.is_file():
+        try:
+            cfg = OmegaConf.load(cfg_path)
+        except Exception as exc:  # YAML errors come in several types
+            raise UserError(f"{cfg_path}: unreadable config ({first_line(exc)})") from None
+    else:
+        found = [path / "checkpoints" / name for name in ("best.pt", "latest.pt") if (path / "checkpoints" / name).is_file()]
+        if not found:
+            raise UserError(f"run={run_dir}: not a train run directory (no .hydra/config.yaml)")
+        cfg_path = found[0]
+        cfg = OmegaConf.create(load_checkpoint(cfg_path)["config_yaml"])
+    if not isinstance(cfg, DictConfig) or "coronagraph" not in cfg or "ncpa" not in cfg:
+        raise UserError(f"{cfg_path}: not a po4ncpa train config (no coronagraph / ncpa sections)")
+    return cfg
+
+
+def evaluation_config(run_cfg: DictConfig, composed: DictConfig, overrides: Sequence[str] = ()) -> DictConfig:
+    """The config an evaluation runs with: the run's config, the command-line ``overrides``.
+
+    ``composed`` is the composed ``evaluate`` config (it holds the overridden values, typed, and
+    the ``eval`` / ``evaluate`` / ``run`` sections). A group override (``coronagraph=vvc``)
+    replaces the run's whole section; a key override (``sim.engine=torch``) that one key
+    (``~key`` deletions are refused). ``experiment=`` and ``hydra...`` overrides never touch the
+    run's system.
+    """
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    cfg = OmegaConf.create(OmegaConf.to_container(run_cfg, resolve=True))
+    try:
+        parsed = OverridesParser.create().parse_overrides(list(overrides))
+    except Exception as exc:
+        raise ConfigError(first_line(exc)) from None
+    for ov in parsed:
+        key = ov.key_or_group
+        top = key.split(".")[0].split("/")[0]
+        if top in EVAL_KEYS or top in ("hydra", "experiment") or key.startswith("hydra/"):
+            continue
+        if ov.is_delete():
+            raise ConfigError(f"~{key}: deleting keys of the run's config is not supported; override the value instead")
+        value = OmegaConf.select(composed, key.replace("/", "."), throw_on_missing=False)
+        if isinstance(value, DictConfig):
+            value = OmegaConf.to_container(value, resolve=True)
+        OmegaConf.update(cfg, key.replace("/", "."), value, merge=False, force_add=True)
+    for key in ("eval", "evaluate"):
+        cfg[key] = OmegaConf.to_container(composed[key], resolve=True)
+    run = OmegaConf.select(composed, "run", throw_on_missing=False)
+    cfg.run = None if run is None else str(run)
+    user_keys = {ov.key_or_group for ov in parsed}
+    if cfg.evaluate.get("engine") is not None and not ({"sim.engine", "sim"} & user_keys):
+        cfg.sim.engine = cfg.evaluate.engine  # an explicit sim.engine= wins
+    validate(cfg, EXTRA_CHECKS)
+    return cfg
+
+
+@contextmanager
+def terminate_as_interrupt() -> Iterator[None]:
+    """Turn SIGTERM into ``KeyboardInterrupt`` so temporary files are cleaned up on the way out."""
+    def handler(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread (e.g. some launchers): leave signals alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def evaluate_run(run_dir, overrides: Sequence[str] = (), composed: Optional[DictConfig] = None,
+                 log=print) -> tuple[Path, dict[str, Any]]:
+    """``po4ncpa evaluate run=<run_dir> <overrides>`` from Python: ``(eval_dir, summary)``.
+
+    ``composed``: the composed ``evaluate`` config when the caller has it (the CLI); otherwise it
+    is composed here from ``overrides`` exactly as the CLI does. Writes the report unless
+    ``evaluate.report=false``. On an interrupt (Ctrl-C, SIGTERM) nothing partial is left and
+    an eval directory still empty is removed.
+    """
+    run_cfg = load_run_config(run_dir)
+    if composed is None:
+        composed = compose("evaluate", [o for o in overrides if not o.startswith("run=")] + [f"run={run_dir}"])
+    cfg = evaluation_config(run_cfg, composed, overrides)
+    run_dir = Path(str(run_dir))
+    eval_dir = new_eval_dir(run_dir)
+    try:
+        with terminate_as_interrupt():
+            summary, _ = evaluate(cfg, run_dir, eval_dir, overrides=overrides, log=log)
+    except BaseException:
+        for d in (eval_dir, eval_dir.parent):  # <run>/eval/<time>, then <run>/eval, if left empty
+            if d.is_dir() and not any(d.iterdir()):
+                d.rmdir()
+        raise
+    if cfg.evaluate.report:
+        write_report(eval_dir)
+    return eval_dir, summary
+
+
+@exit_on_error
+def run(cfg: DictConfig) -> dict[str, Any]:
+    """Entry point of ``po4ncpa evaluate`` (a Hydra task): user mistakes exit 2 with one line."""
+    from hydra.core.hydra_config import HydraConfig
+
+    run_value = OmegaConf.select(cfg, "run", throw_on_missing=False)
+    load_run_config(run_value)  # one-line errors before anything else
+    overrides = list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else []
+    try:
+        eval_dir, summary = evaluate_run(run_value, overrides, composed=cfg)
+    except KeyboardInterrupt:
+        print("po4ncpa evaluate: interrupted; no partial file was left", file=sys.stderr)
+        sys.exit(130)
+    print_summary(summary)
+    print(f"po4ncpa evaluate: summary {eval_dir / 'summary.json'}")
+    if (eval_dir / "report.md").is_file():
+        print(f"po4ncpa evaluate: report {eval_dir / 'report.md'}")
+    return summary
+
+
+def print_summary(summary: dict) -> None:
+    for name, s in summary["controllers"].items():
+        print(f"  {name:<14} Strehl {s['strehl_percent']:.2f} % (median instantaneous {s['strehl_median_percent']:.2f} %), "
+              f"median RMSE {s['median_rmse_nm']:.1f} +- {s['rmse_std_nm']:.1f} nm", file=sys.stdout)

@@ -1,0 +1,31 @@
+"""``po4ncpa report run=<run or eval directory>``: the paper's figures and ``report.md``.
+
+* ``run=<eval dir>`` (holds ``summary.json``): report of that evaluation.
+* ``run=<train run dir>``: report of its latest evaluation (``<run>/eval/<time>/``).
+* ``run=<directory of runs>`` (e.g. ``outputs/paper``): a report for each run's latest
+  evaluation and an ``index.md`` comparing them all with the paper.
+
+Figures and text: :mod:`po4ncpa_cli.report`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+from ..errors import UserError, exit_on_error
+from ..report.markdown import report_path
+
+
+@exit_on_error
+def run(cfg: DictConfig) -> list[Path]:
+    """Entry point of ``po4ncpa report``: user mistakes exit 2 with one line."""
+    target = OmegaConf.select(cfg, "run", throw_on_missing=False)
+    if target is None or str(target) in ("", "???"):
+        raise UserError("run= is required: an eval directory, a train run directory or a directory of runs, "
+                        "e.g. po4ncpa report run=outputs/train/svc_static/<time>")
+    paths = report_path(Path(str(target)))
+    for p in paths:
+        print(f"po4ncpa report: {p}")
+    return paths

@@ -1,0 +1,221 @@
+"""Config checks: types against small OmegaConf structured schemas, values against allowed ranges.
+
+One style for every check: a :data:`RANGE_CHECKS` row ``(key, test(value, cfg), what is allowed)``;
+a subcommand or an agent adds rows of its own (``validate(cfg, extra_checks)``), built with the same
+predicates (:func:`is_int`, :func:`is_number`). A failed check raises :class:`ConfigError` with one
+line naming the key, the value and what is allowed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Optional, Sequence
+
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from ..errors import ConfigError, first_line
+
+
+# --------------------------------------------------------------------------------------------
+# Typed schemas (types only; defaults and documentation live in the YAML files).
+# --------------------------------------------------------------------------------------------
+@dataclass
+class TelescopeSchema:
+    name: str
+    diameter_m: float
+    pupil_pixels: int
+    segmented: bool
+    spider_width_m: float
+    crane_arm: bool
+    crane_width_m: float
+    crane_arm_index: int
+    supersampling: int
+    wavelength_m: float
+
+
+@dataclass
+class LyotSchema:
+    outer_diameter: float
+    inner_diameter: float
+    spider_oversize: float
+
+
+@dataclass
+class CoronagraphSchema:
+    type: str
+    charge: int
+    vortex_q: int
+    lyot: LyotSchema
+
+
+@dataclass
+class NcpaSchema:
+    mode: str
+    r0_m: float
+    r0_wavelength_m: float
+    L0_m: float
+    wind_speed_m_s: float
+    wind_direction_deg: float
+    oversampling: int
+    target_rms_nm: Optional[float]
+
+
+@dataclass
+class DmSchema:
+    n_modes: int
+    first_noll: int
+    max_command_m: float
+
+
+@dataclass
+class CameraSchema:
+    pixels_per_lambda_d: float
+    field_lambda_d: float
+    star_photons: float
+    background_photons: float
+    noise: bool
+    subtract_background: bool
+    frame_rate_hz: float
+
+
+@dataclass
+class SimSchema:
+    engine: str
+    episode_steps: int
+    torch_method: str
+    torch_rank_rtol: float
+
+
+SCHEMAS: dict[str, type] = {
+    "telescope": TelescopeSchema,
+    "coronagraph": CoronagraphSchema,
+    "ncpa": NcpaSchema,
+    "dm": DmSchema,
+    "camera": CameraSchema,
+    "sim": SimSchema,
+}
+
+# Largest Noll index HCIPy's Zernike generator is used for here (radial order 20).
+MAX_NOLL = 231
+
+# (key, test, what is allowed). Tests take the value and the whole config.
+RANGE_CHECKS: list[tuple[str, Any, str]] = [
+    ("seed", lambda v, c: isinstance(v, int) and v >= 0, "a non-negative integer"),
+    ("device", lambda v, c: v in ("auto", "cpu", "cuda"), "one of auto, cpu, cuda"),
+    ("telescope.diameter_m", lambda v, c: v > 0, "> 0 metres"),
+    ("telescope.pupil_pixels", lambda v, c: 16 <= v <= 2048, "an integer in [16, 2048]"),
+    ("telescope.spider_width_m", lambda v, c: 0 <= v < c.telescope.diameter_m / 4, ">= 0 and < D/4"),
+    ("telescope.crane_width_m", lambda v, c: 0 <= v < c.telescope.diameter_m / 4, ">= 0 and < D/4"),
+    ("telescope.crane_arm_index", lambda v, c: 0 <= v <= 5, "an integer in [0, 5]"),
+    ("telescope.supersampling", lambda v, c: 1 <= v <= 16, "an integer in [1, 16]"),
+    ("telescope.wavelength_m", lambda v, c: 0 < v < 1e-3, "in (0, 1e-3) metres"),
+    ("coronagraph.type", lambda v, c: v in ("svc", "vvc", "none"), "one of svc, vvc, none"),
+    ("coronagraph.charge", lambda v, c: v != 0 and abs(v) <= 16, "a non-zero integer, |charge| <= 16"),
+    ("coronagraph.vortex_q", lambda v, c: 2 <= v <= 4096, "an integer in [2, 4096]"),
+    ("coronagraph.lyot.outer_diameter", lambda v, c: 0 < v <= 1.2, "in (0, 1.2] (units of D)"),
+    ("coronagraph.lyot.inner_diameter", lambda v, c: 0 <= v < c.coronagraph.lyot.outer_diameter,
+     ">= 0 and < coronagraph.lyot.outer_diameter"),
+    ("coronagraph.lyot.spider_oversize", lambda v, c: 0 <= v < 0.25, "in [0, 0.25) (units of D)"),
+    ("ncpa.mode", lambda v, c: v in ("static", "dynamic"), "one of static, dynamic"),
+    ("ncpa.r0_m", lambda v, c: v > 0, "> 0 metres"),
+    ("ncpa.r0_wavelength_m", lambda v, c: v > 0, "> 0 metres"),
+    ("ncpa.L0_m", lambda v, c: v > 0, "> 0 metres"),
+    ("ncpa.wind_speed_m_s", lambda v, c: v >= 0, ">= 0 m/s"),
+    ("ncpa.oversampling", lambda v, c: 1 <= v <= 64, "an integer in [1, 64]"),
+    ("ncpa.target_rms_nm", lambda v, c: v is None or v > 0, "null or > 0 nm"),
+    ("dm.first_noll", lambda v, c: v >= 2, "an integer >= 2 (piston, Noll 1, is never controlled)"),
+    ("dm.n_modes", lambda v, c: 1 <= v <= MAX_NOLL - c.dm.first_noll + 1,
+     f"an integer in [1, {MAX_NOLL} - dm.first_noll + 1] (the basis has Noll indices up to {MAX_NOLL})"),
+    ("dm.max_command_m", lambda v, c: v > 0, "> 0 metres"),
+    ("camera.pixels_per_lambda_d", lambda v, c: 0.5 <= v <= 64, "in [0.5, 64]"),
+    ("camera.field_lambda_d", lambda v, c: 0 < v <= 64, "in (0, 64]"),
+    ("camera.star_photons", lambda v, c: v > 0, "> 0 photons per frame"),
+    ("camera.background_photons", lambda v, c: v >= 0, ">= 0 photons per pixel per frame"),
+    ("camera.frame_rate_hz", lambda v, c: v > 0, "> 0 Hz"),
+    ("sim.engine", lambda v, c: v in ("hcipy", "torch"), "one of hcipy, torch"),
+    ("sim.episode_steps", lambda v, c: v >= 1, "an integer >= 1"),
+    ("sim.torch_method", lambda v, c: v in ("lowrank", "dense", "transforms"), "one of lowrank, dense, transforms"),
+    ("sim.torch_rank_rtol", lambda v, c: 0 < v < 1, "in (0, 1)"),
+    # Subcommand sections (absent keys are skipped, so each applies where its section exists).
+    ("inspect.screens", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
+    ("train.episodes", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
+    ("train.max_minutes", lambda v, c: v is None or (is_number(v) and v > 0), "null or > 0 minutes"),
+    ("train.keep_episode_files", lambda v, c: is_int(v) and v >= 0, "an integer >= 0"),
+    ("train.episodes_per_file", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
+    ("train.checkpoint_every", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
+    ("train.num_envs", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
+    ("train.plot_every", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
+    ("train.best_window", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
+    ("train.validate_every", lambda v, c: is_int(v) and v >= 0, "an integer >= 0 (0: no validation)"),
+    ("train.validate_episodes", lambda v, c: is_int(v) and 1 <= v <= 1000, "an integer in [1, 1000]"),
+    ("train.torch_threads", lambda v, c: v is None or (is_int(v) and v >= 1), "null or an integer >= 1"),
+    ("train.progress", lambda v, c: v in ("auto", "bar", "lines", "none"), "one of auto, bar, lines, none"),
+    ("train.progress_every", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
+]
+
+
+def is_int(v: Any) -> bool:
+    """An integer, not a bool (``true`` is no episode count)."""
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def is_number(v: Any) -> bool:
+    """An int or a float, not a bool."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _non_finite_key(node: Any, prefix: str = "") -> Optional[tuple[str, float]]:
+    """The first ``(key, value)`` in a config holding NaN or +-inf (``None`` if all finite)."""
+    if isinstance(node, DictConfig):
+        for key in node.keys():
+            if str(key) == "hydra" and not prefix:
+                continue
+            if OmegaConf.is_missing(node, key):
+                continue
+            try:
+                child = node[key]
+            except OmegaConfBaseException:
+                continue
+            found = _non_finite_key(child, f"{prefix}{key}.")
+            if found:
+                return found
+    elif OmegaConf.is_list(node):
+        for i, child in enumerate(node):
+            found = _non_finite_key(child, f"{prefix[:-1]}[{i}].")
+            if found:
+                return found
+    elif isinstance(node, float) and not math.isfinite(node):
+        return prefix[:-1], node
+    return None
+
+
+def validate(cfg: DictConfig, extra_checks: Sequence[tuple[str, Any, str]] = ()) -> None:
+    """Check types and ranges of every known key; raise :class:`ConfigError` on the first problem.
+
+    ``extra_checks`` lets a subcommand add ``(key, test(value, cfg), allowed)`` checks of its own
+    (keys absent from ``cfg`` are skipped).
+    """
+    for section, schema in SCHEMAS.items():
+        if section not in cfg:
+            continue
+        try:
+            OmegaConf.merge(OmegaConf.structured(schema), cfg[section])
+        except OmegaConfBaseException as exc:
+            key = getattr(exc, "full_key", None) or section
+            key = key if key.startswith(section) else f"{section}.{key}"
+            raise ConfigError(f"{key}: {first_line(exc)}") from None
+    bad = _non_finite_key(cfg)
+    if bad:
+        raise ConfigError(f"{bad[0]}={bad[1]!r} is not allowed: must be a finite number")
+    for key, test, allowed in list(RANGE_CHECKS) + list(extra_checks):
+        value = OmegaConf.select(cfg, key, default="__absent__")
+        if isinstance(value, str) and value == "__absent__":
+            continue
+        try:
+            ok = bool(test(value, cfg))
+        except TypeError:
+            ok = False
+        if not ok:
+            raise ConfigError(f"{key}={value!r} is not allowed: must be {allowed}")

@@ -1,0 +1,81 @@
+"""Every user-facing error of po4ncpa, and how it becomes one line.
+
+This module is the ground floor: every other module may import it, and it imports nothing of the
+package. The console script (:mod:`po4ncpa_cli.cli`) prints any of these as one line
+``po4ncpa: error: <message>``, without traceback, and exits with :data:`EXIT_USAGE` (a mistake of
+the user's) or :data:`EXIT_FAILURE` (a run that failed on its own).
+"""
+
+from __future__ import annotations
+
+import errno
+import functools
+import sys
+from typing import Callable, NoReturn
+
+#: Exit status of a user mistake (bad override, path, file).
+EXIT_USAGE = 2
+#: Exit status of a run that failed on its own (full disk, diverged training).
+EXIT_FAILURE = 1
+
+
+class ConfigError(ValueError):
+    """A user mistake in the configuration; its message is one line naming the key and what is allowed."""
+
+
+class UserError(RuntimeError):
+    """A mistake of the user's (bad path, missing checkpoint, ...): one line, no traceback, exit 2."""
+
+
+class RunFailure(RuntimeError):
+    """A run that cannot go on (training diverged, ...): one line, no traceback, exit 1.
+
+    The message says what happened and what was kept (e.g. the last good checkpoint).
+    """
+
+
+def first_line(exc: BaseException) -> str:
+    """The first line of an exception's message (its type name when the message is empty)."""
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__
+
+
+def os_error_line(exc: OSError) -> str:
+    """One line for an OS error met while a job runs (full disk, read-only or missing path)."""
+    what = exc.strerror or first_line(exc)
+    where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+    hint = ""
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        hint = "; files written before are intact (every write is atomic); free some space and rerun"
+    return f"{where}{what}{hint}"
+
+
+def fail(message: str, code: int = EXIT_USAGE) -> NoReturn:
+    """Print ``po4ncpa: error: <message>`` on stderr and exit with ``code``."""
+    print(f"po4ncpa: error: {message}", file=sys.stderr)
+    sys.exit(code)
+
+
+def exit_on_error(run: Callable) -> Callable:
+    """``run(cfg)`` whose user mistakes exit with one line and status 2, and whose failures (a
+    :class:`RunFailure`, an OS error such as a full disk) with one line and status 1.
+
+    The console script wraps every subcommand's job in it; ``po4ncpa evaluate`` and ``report``
+    have it on their ``run`` too, so a script calling them directly gets the same one line.
+    """
+    if getattr(run, "_exits_on_error", False):
+        return run
+
+    @functools.wraps(run)
+    def task(cfg):
+        try:
+            return run(cfg)
+        except (ConfigError, UserError) as exc:  # StorageError and CheckpointError are UserErrors
+            fail(str(exc))
+        except RunFailure as exc:
+            fail(str(exc), EXIT_FAILURE)
+        except OSError as exc:
+            fail(os_error_line(exc), EXIT_FAILURE)
+
+    task._exits_on_error = True
+    return task

@@ -1,0 +1,191 @@
+"""All of resuming a training: which directory, whether it holds a run, whether it is this run.
+
+``po4ncpa train resume=<run dir>`` (``train.resume`` is the same key, kept for scripts) continues
+that run from ``<run>/checkpoints/latest.pt``; a training started in a directory that already holds
+a checkpoint (a relaunch with the same ``hydra.run.dir``, as a SLURM requeue does) resumes too.
+The CLI expands ``resume=`` into the run's own overrides (:func:`expand_resume`) and refuses a
+config that is not the run's before Hydra writes into the directory (:func:`check_existing_run`);
+the training checks the config against the checkpoint itself (:func:`check_same_run`), holds the
+directory's lock (:func:`lock_run_dir`) and removes what a killed process left
+(:func:`remove_stale_files`).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import re
+from pathlib import Path
+from typing import Any, Optional
+
+from omegaconf import DictConfig, OmegaConf
+
+from ..errors import ConfigError, UserError, first_line
+from .checkpoint import LATEST, CheckpointError, checkpoint_dir
+
+#: The two keys naming the run to resume (the same setting).
+RESUME_KEYS = ("resume", "train.resume")
+#: Top-level sections a resumed training may change: its budget and progress (train), where it
+#: runs (device), the resume key itself and Hydra's settings.
+RESUME_MAY_CHANGE = ("train", "device", "resume", "hydra")
+
+
+def resume_target(cfg: DictConfig) -> Optional[str]:
+    """The directory ``resume=`` (or ``train.resume=``) names, or None."""
+    value = OmegaConf.select(cfg, "resume") or OmegaConf.select(cfg, "train.resume")
+    return None if value in (None, "") else str(value)
+
+
+def check_resume_dir(run: Path, shown: str) -> Path:
+    """``<run>/checkpoints/latest.pt``; one-line :class:`UserError` (``resume=<shown>: ...``) for a
+    directory that is absent or holds no checkpoint."""
+    if not run.is_dir():
+        raise UserError(f"resume={shown}: no such directory")
+    latest = checkpoint_dir(run) / LATEST
+    if not latest.is_file():
+        raise UserError(f"resume={shown}: no checkpoint to resume from ({latest} is missing)")
+    return latest
+
+
+# ------------------------------------------------------------------------------------------------
+# Is it the same run?
+# ------------------------------------------------------------------------------------------------
+def _flatten(node: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(node, dict):
+        out: dict[str, Any] = {}
+        for k, v in node.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: node}
+
+
+def config_differences(saved: DictConfig, cfg: DictConfig) -> list[tuple[str, Any, Any]]:
+    """``(key, saved value, new value)`` for every key outside :data:`RESUME_MAY_CHANGE` that differs."""
+    absent = "<absent>"
+
+    def flat(c: DictConfig) -> dict[str, Any]:
+        c = OmegaConf.masked_copy(c, [k for k in c.keys() if k not in RESUME_MAY_CHANGE])
+        return _flatten(OmegaConf.to_container(c, resolve=True))
+
+    a, b = flat(saved), flat(cfg)
+    return [(k, a.get(k, absent), b.get(k, absent)) for k in sorted(set(a) | set(b)) if a.get(k, absent) != b.get(k, absent)]
+
+
+def _refuse_other_run(run_dir: Path | str, saved: DictConfig, cfg: DictConfig) -> None:
+    diff = config_differences(saved, cfg)
+    if diff:
+        key, was, now = diff[0]
+        more = f" (and {len(diff) - 1} more)" if len(diff) > 1 else ""
+        raise ConfigError(f"{run_dir} holds a run trained with {key}={was!r}, not {now!r}{more}: resume it with its "
+                          f"own config (po4ncpa train resume={run_dir}) or train in another directory")
+
+
+def check_same_run(payload: dict[str, Any], cfg: DictConfig, run_dir: Path) -> None:
+    """:class:`ConfigError` (one line) unless ``cfg`` is the config the checkpoint was trained with."""
+    try:
+        saved = OmegaConf.create(payload["config_yaml"])
+    except Exception as exc:  # a checkpoint whose config does not parse
+        raise CheckpointError(f"{checkpoint_dir(run_dir) / LATEST}: unreadable config in checkpoint "
+                              f"({first_line(exc)})") from None
+    _refuse_other_run(run_dir, saved, cfg)
+
+
+def check_existing_run(cfg: DictConfig, multirun: bool) -> None:
+    """A training aimed at a directory that holds a run (a resume, a relaunch, a rerun sweep) must
+    have that run's config; checked by the CLI before Hydra overwrites the run's ``.hydra/``. The
+    run's config is read from its ``.hydra/config.yaml`` (plain YAML); the training checks it
+    again against the checkpoint (:func:`check_same_run`)."""
+    try:
+        target = resume_target(cfg)
+        if target:
+            run_dir = Path(target)
+        elif multirun:
+            run_dir = Path(str(cfg.hydra.sweep.dir)) / str(cfg.hydra.sweep.subdir)
+        else:
+            run_dir = Path(str(cfg.hydra.run.dir))
+    except Exception:  # a directory that needs run-time values: the training checks it
+        return
+    saved_path = run_dir / ".hydra" / "config.yaml"
+    if not (checkpoint_dir(run_dir) / LATEST).is_file() or not saved_path.is_file():
+        return
+    try:
+        saved = OmegaConf.load(saved_path)
+    except Exception as exc:  # YAML errors come in several types
+        raise ConfigError(f"{saved_path}: unreadable config ({first_line(exc)})") from None
+    _refuse_other_run(run_dir, saved, cfg)
+
+
+# ------------------------------------------------------------------------------------------------
+# The command line of a resume
+# ------------------------------------------------------------------------------------------------
+def override_key(override: str) -> str:
+    """``coronagraph`` for ``coronagraph=vvc``, ``train.episodes`` for ``+train.episodes=3``."""
+    return override.lstrip("+~").split("=", 1)[0].strip()
+
+
+def _hydra_value(path: str) -> str:
+    return path if re.fullmatch(r"[\w./-]+", path) else "'" + path.replace("\\", "\\\\").replace("'", "\\'") + "'"
+
+
+def expand_resume(rest: list[str], overrides: list[str], multirun: bool) -> list[str]:
+    """``po4ncpa train resume=<dir> [overrides]``: the run's own overrides (``<dir>/.hydra/
+    overrides.yaml``) first, then the given ones (which win), then ``hydra.run.dir=<dir>``, so the
+    resumed job composes the run's config and writes into the run. Unchanged without ``resume=``.
+    Raises :class:`UserError` (one line) for a directory that is absent or holds no checkpoint."""
+    target = next((o.split("=", 1)[1] for o in overrides
+                   if override_key(o) in RESUME_KEYS and "=" in o
+                   and o.split("=", 1)[1].strip() not in ("", "null", "None")), None)
+    if target is None:
+        return rest
+    if multirun:
+        raise UserError(f"resume={target}: resume one run at a time (without -m)")
+    run = Path(target).expanduser()
+    check_resume_dir(run, target)
+    saved: list = []
+    saved_path = run / ".hydra" / "overrides.yaml"
+    if saved_path.is_file():
+        import yaml
+
+        try:
+            saved = yaml.safe_load(saved_path.read_text()) or []
+        except (yaml.YAMLError, OSError, UnicodeDecodeError) as exc:
+            raise UserError(f"{saved_path}: unreadable ({first_line(exc)})") from None
+        if not isinstance(saved, list) or not all(isinstance(o, str) for o in saved):
+            raise UserError(f"{saved_path}: not a list of overrides")
+    given = {override_key(o) for o in overrides}
+    keep = [o for o in saved if override_key(o) not in given | set(RESUME_KEYS)
+            and not override_key(o).startswith("hydra")]
+    run_dir = [] if "hydra.run.dir" in given else [f"hydra.run.dir={_hydra_value(str(run))}"]
+    return keep + list(rest) + run_dir
+
+
+# ------------------------------------------------------------------------------------------------
+# The directory while a training runs in it
+# ------------------------------------------------------------------------------------------------
+def lock_run_dir(run_dir: Path):
+    """Hold ``<run>/train.lock`` for the life of the process (released by the OS, even on SIGKILL)."""
+    fh = open(run_dir / "train.lock", "a+")
+    try:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.seek(0)
+        owner = fh.read().strip() or "another process"
+        fh.close()
+        raise UserError(f"{run_dir} is in use by another po4ncpa train ({owner}); wait for it or use another directory") from None
+    fh.seek(0)
+    fh.truncate()
+    fh.write(f"pid {os.getpid()}\n")
+    fh.flush()
+    return fh
+
+
+def remove_stale_files(run_dir: Path, keep_episode_files: list[str]) -> list[Path]:
+    """Temporary files of a killed writer, and episode files the checkpoint does not list (written
+    after it, so written again by the resumed run); returns what was removed."""
+    removed = []
+    for folder in (run_dir, checkpoint_dir(run_dir), run_dir / "episodes"):
+        removed += [p for p in folder.glob("*.tmp-*") if p.is_file()]
+    removed += [p for p in (run_dir / "episodes").glob("train_*.h5") if p.name not in keep_episode_files]
+    for p in removed:
+        p.unlink(missing_ok=True)
+    return removed

@@ -1,0 +1,64 @@
+"""The one episode loop: evaluation figures pinned across refactorings, and ``make bench-learning``
+reporting exactly what ``po4ncpa evaluate`` reports for the same run and screens."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from po4ncpa_cli.commands import evaluate as ev
+from po4ncpa_cli.commands.train import run as train
+from po4ncpa_cli.config import compose
+from po4ncpa_cli.io.storage import read_episodes
+from po4ncpa_cli.runner import FIRST_KEPT_FRAME
+from po4ncpa_cli.tools.bench_learning import evaluate_run as bench_evaluate
+
+from .conftest import tiny_training
+from .test_evaluate import make_dummy_run
+
+#: Figures of the three baselines on a tiny VVC with dynamic NCPA, without photon noise (3
+#: episodes of 12 frames, the first 3 left out, reference HCIPy engine), as the package computed
+#: them before its restructuring into one episode loop (commit a89911c); the episode files and
+#: summary of a trained agent on fixed seeds were checked bit-identical then too. Without noise:
+#: a Poisson draw turns a last-bit difference of its mean (BLAS threads, vector instructions)
+#: into a whole photon. Tolerance 1e-9 relative: float64 arithmetic, summed in another order.
+PINNED = {
+    "open_loop": {"strehl_percent": 87.59404377863085, "median_rmse_nm": 612.7964848914421,
+                  "images_sum": 8403877695.34977, "mean_psf_sum": 10570448473.69039},
+    "fitting": {"strehl_percent": 98.73580718547305, "median_rmse_nm": 0.0,
+                "images_sum": 4554104210.031992, "mean_psf_sum": 10560240156.018356},
+    "fitting_delay": {"strehl_percent": 98.70002773089546, "median_rmse_nm": 34.12248586529591,
+                      "images_sum": 4566385224.418705, "mean_psf_sum": 10560232639.688522},
+}
+
+
+def test_evaluation_figures_are_pinned(tmp_path):
+    run = make_dummy_run(tmp_path, "coronagraph=vvc", "ncpa=dynamic", "camera.noise=false", agent="fitting_delay")
+    eval_dir, summary = ev.evaluate_run(run, ["eval.dynamic.episodes=3", "eval.dynamic.steps=12", "eval.dynamic.discard=3",
+                                              "evaluate.batch_episodes=2", "evaluate.engine=hcipy", "evaluate.report=false",
+                                              "evaluate.controllers=[open_loop,fitting,fitting_delay]"], log=lambda *a: None)
+    for name, pinned in PINNED.items():
+        s = summary["controllers"][name]
+        eps, _ = read_episodes(eval_dir / summary["files"][name])
+        got = {"strehl_percent": s["strehl_percent"], "median_rmse_nm": s["median_rmse_nm"],
+               "images_sum": float(sum(e["images"].astype(np.float64).sum() for e in eps)),
+               "mean_psf_sum": float(sum(e["mean_psf"].sum() for e in eps))}
+        assert got == pytest.approx(pinned, rel=1e-9, abs=1e-9), name
+
+
+def test_bench_learning_reports_what_po4ncpa_evaluate_reports(tmp_path):
+    cfg = compose("train", tiny_training(True, "coronagraph=vvc", "train.episodes=2", "train.num_envs=2",
+                                         f"train.run_dir={tmp_path / 'run'}"))
+    run_dir = train(cfg)
+    bench = bench_evaluate(run_dir, episodes=3, seed=7, num_envs=2)
+    steps = int(cfg.sim.episode_steps)
+    _, summary = ev.evaluate_run(run_dir, ["eval.static.episodes=3", f"eval.static.steps={steps + 1}",
+                                           f"eval.static.discard={FIRST_KEPT_FRAME}", "eval.seed=7", "eval.first_episode=0",
+                                           "evaluate.checkpoint=latest", "evaluate.batch_episodes=2", "evaluate.report=false"],
+                                 log=lambda *a: None)
+    assert list(bench["controllers"]) == summary["controller_order"] == ["po4ncpa", "open_loop", "fitting", "fitting_delay"]
+    for name, row in bench["controllers"].items():
+        s = summary["controllers"][name]
+        assert row["strehl"] == s["strehl_percent"] / 100 and row["modal_rmse_nm_median"] == s["median_rmse_nm"], name
+    # Different screens give different figures: the comparison above is not between constants.
+    assert bench["controllers"]["open_loop"]["strehl"] != bench["controllers"]["fitting"]["strehl"]
