@@ -90,6 +90,7 @@ def test_slurm_site_config_composes(site):
     assert launcher["max_num_timeout"] >= 1
 
 
+@pytest.mark.slow  # 18 s; test_joblib_sweep_through_site_config covers a site config in a sweep
 def test_site_default_applies_to_every_run(tmp_path):
     """``conf/local/default.yaml`` is picked up from the working directory and from
     ``$PO4NCPA_CONF_DIR``, without any override."""

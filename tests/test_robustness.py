@@ -533,7 +533,8 @@ CASES: list[Case] = [
          "po4ncpa: error: run={tmp}/nowhere: no such directory"),
     Case("sweep-job-fails-submitit", "a job of a multirun (submitit) fails at run time",
          ["evaluate", "-m", "run={tmp}/nowhere", "hydra/launcher=submitit_local", "hydra.sweep.dir={tmp}/sweep"],
-         "po4ncpa: error: run={tmp}/nowhere: no such directory (Job ... (task: 0) of the sweep)", exit=1),
+         "po4ncpa: error: run={tmp}/nowhere: no such directory (Job ... (task: 0) of the sweep)", exit=1,
+         marks=[pytest.mark.slow]),  # 27 s: submitit starts a process per job; the joblib case above stays fast
     # ---- episode files given to po4ncpa report (through an evaluation directory)
     Case("report-truncated-h5", "evaluation whose episode files are truncated", ["report", "run={tmp}/run"],
          "po4ncpa: error: {tmp}/run/eval/.../episodes_open_loop.h5: unreadable episode file (...)",
