@@ -13,7 +13,8 @@ import sys
 from typing import Callable, Optional, Sequence
 
 from .config.compose import CONF_MODULE, HYDRA_VERSION_BASE, compose, with_local_searchpath
-from .errors import EXIT_FAILURE, EXIT_USAGE, ConfigError, UserError, exit_on_error, fail, first_line, os_error_line
+from .errors import (EXIT_FAILURE, EXIT_INTERRUPT, EXIT_USAGE, INTERRUPTED, ConfigError, UserError, exit_on_error,
+                     fail, first_line, os_error_line)
 from .io.resume import check_existing_run, expand_resume
 
 # subcommand -> one-line description
@@ -166,6 +167,14 @@ def subcommand_run(sub: str) -> Callable:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> None:
+    """The console script; Ctrl-C at any moment ends it with one line and status 130."""
+    try:
+        _main(argv)
+    except KeyboardInterrupt:
+        fail(INTERRUPTED, EXIT_INTERRUPT)
+
+
+def _main(argv: Optional[Sequence[str]] = None) -> None:
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] not in SUBCOMMANDS:
         if args and args[0] in ("-h", "--help"):

@@ -17,6 +17,11 @@ from typing import Callable, NoReturn
 EXIT_USAGE = 2
 #: Exit status of a run that failed on its own (full disk, diverged training).
 EXIT_FAILURE = 1
+#: Exit status of an interrupted command (Ctrl-C), as a shell gives for SIGINT.
+EXIT_INTERRUPT = 130
+#: What an interrupted command says (every file it wrote before is complete: writes are atomic).
+INTERRUPTED = ("interrupted; every file written before is complete (writes are atomic); a training "
+               "continues from its last checkpoint when relaunched the same way or with resume=<run dir>")
 
 
 class ConfigError(ValueError):

@@ -229,3 +229,25 @@ def test_real_full_disk_then_more_space_resumes(tmp_path, reference):
     assert (tmp_path / "second.rc").read_text().strip() == "0", (tmp_path / "second.out").read_text()[-3000:]
     assert_complete(tmp_path / "final", 6)
     assert_same_run(tmp_path / "final", reference)
+
+
+def test_ctrl_c_during_training_is_one_line_130_and_resumes(tmp_path, reference):
+    """SIGINT (Ctrl-C) in the middle of a training: one line, exit 130, no traceback, no temporary
+    file; the same command again resumes and ends as the uninterrupted run."""
+    run_dir = tmp_path / "run"
+    args = cli(*SMALL, *EVERY, "train.episodes=6", "train.progress=none", f"hydra.run.dir={run_dir}")
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 300
+    while checkpoint_episode(run_dir) < 2 and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before it could be interrupted:\n" + proc.stderr.read()[-2000:]
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-3000:]
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("po4ncpa: error: interrupted") and "resume" in lines[0], lines
+    assert not list(run_dir.rglob("*.tmp-*")), "temporary files left behind"
+    done = subprocess.run(args, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert_complete(run_dir, 6)
+    assert_same_run(run_dir, reference)

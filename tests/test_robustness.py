@@ -399,6 +399,30 @@ def rewrite_good_h5(tmp: Path) -> None:
     write_good_h5(tmp / "good.h5", k=5)
 
 
+def _env_call(action: str) -> Callable[[Path], None]:
+    """An API case on a fresh tiny environment: ``action`` is Python run with ``env`` and ``np``."""
+    def call(tmp: Path) -> None:
+        from po4ncpa_cli import make_env
+
+        env = make_env(*TINY)
+        exec(action, {"env": env, "np": np})  # noqa: S102 - the test's own literal code
+
+    return call
+
+
+def _env_unchanged_after_bad_reset(tmp: Path) -> None:
+    """A refused reset leaves the environment as it was: the episode running before goes on."""
+    from po4ncpa_cli import make_env
+
+    env = make_env(*TINY)
+    env.reset(seed=3)
+    before = env.sim.screens[0].opd.copy()
+    with pytest.raises(ValueError):
+        env.reset(options={"ncpa_coeffs": np.zeros(4)})
+    assert np.array_equal(env.sim.screens[0].opd, before)
+    env.step(np.zeros(5))
+
+
 # --------------------------------------------------------------------------------------------
 # The cases (the table of docs/bad-inputs.md, in this order)
 # --------------------------------------------------------------------------------------------
@@ -595,6 +619,20 @@ CASES: list[Case] = [
     Case("h5-pickled-code", "episode file holding a pickle in an attribute and a dataset", ["read_episodes('bad.h5')"],
          "read as bytes, never unpickled", kind="api", setup=pickled_code_h5, check=no_canary, exit="0 (data)",
          call=lambda tmp: _read_pickled_h5(tmp)),
+    # ---- the environment API (po4ncpa_cli.make_env)
+    Case("env-step-before-reset", "step() before any reset()", ["env.step(np.zeros(5))"],
+         "ResetNeeded: call reset() before step()", kind="api", call=_env_call("env.step(np.zeros(5))"),
+         exit="ResetNeeded"),
+    Case("env-nan-ncpa", "NaN in the NCPA given to reset()", ["env.reset(options={'ncpa_coeffs': np.full(5, np.nan)})"],
+         "ValueError: ncpa_coeffs contains NaN or inf; expected finite metres", kind="api",
+         call=_env_call("env.reset(options={'ncpa_coeffs': np.full(5, np.nan)})"), exit="ValueError"),
+    Case("env-ncpa-shape", "NCPA of the wrong shape given to reset()", ["env.reset(options={'ncpa_coeffs': np.zeros(4)})"],
+         "ValueError: ncpa_coeffs has shape (4,); expected (5,) metres", kind="api",
+         call=_env_call("env.reset(options={'ncpa_coeffs': np.zeros(4)})"), check=_env_unchanged_after_bad_reset,
+         exit="ValueError"),
+    Case("env-action-shape", "an action of shape (5, 1) instead of (5,)", ["env.reset(); env.step(np.zeros((5, 1)))"],
+         "ValueError: action has shape (5, 1); expected (5,) metres, one command per mode", kind="api",
+         call=_env_call("env.reset(); env.step(np.zeros((5, 1)))"), exit="ValueError"),
 ]
 
 
@@ -700,6 +738,57 @@ def test_real_full_disk_is_one_line(tmp_path):
     assert len(lines) == 1 and "No space left on device" in lines[0], lines
     assert "Traceback" not in res.stdout + res.stderr
 
+
+
+def _on_a_small_tmpfs(tmp_path: Path, size: str, body: str) -> subprocess.CompletedProcess:
+    """Run the shell ``body`` with a tmpfs of ``size`` mounted at ``$MNT`` (a private mount namespace)."""
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    script = f"set -u; MNT={mnt}; PY={sys.executable}; mount -t tmpfs -o size={size} tmpfs $MNT || exit 99; {body}"
+    res = subprocess.run(["unshare", "-rm", "sh", "-c", script], capture_output=True, text=True, timeout=600,
+                         cwd=tmp_path)
+    if res.returncode == 99:
+        pytest.skip("tmpfs mounts are not allowed here")
+    return res
+
+
+def _one_line_full_disk(err: str) -> None:
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and "No space left on device" in lines[0] and "intact" in lines[0], lines
+    assert "Traceback" not in err and "Exception ignored" not in err
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("unshare") is None or os.geteuid() != 0, reason="needs unshare and root for a tmpfs")
+@pytest.mark.parametrize("command", ["train", "evaluate"])
+def test_disk_filling_during_an_hdf5_write_is_one_line_and_resumes(tmp_path, command):
+    """A real 64 KiB tmpfs that fills while the first episode file (HDF5, ~60-200 KiB) is written:
+    one line, exit 1, no temporary file, nothing else lost; after the disk grows (remount) the
+    same command completes (a training relaunched into its directory; an evaluation again)."""
+    if command == "train":
+        args = [*SMALL, "train.episodes=4", "train.num_envs=2", "hydra.run.dir=$MNT/run"]
+        run = "$PY -m po4ncpa_cli.cli train " + " ".join(a for a in args if not a.startswith("train.run_dir"))
+    else:
+        from tests.test_evaluate import QUICK, make_dummy_run
+
+        src = make_dummy_run(tmp_path / "src")
+        run = (f"mkdir -p $MNT/run/.hydra && cp {src}/.hydra/config.yaml $MNT/run/.hydra/ && "
+               f"$PY -m po4ncpa_cli.cli evaluate run=$MNT/run {' '.join(QUICK)} evaluate.report=false")
+    body = (f"( {run} ) > out1 2> err1; echo $? > rc1; find $MNT -name '*.tmp-*' > tmp1; "
+            f"mount -o remount,size=64m $MNT; ( {run} ) > out2 2> err2; echo $? > rc2; "
+            f"find $MNT -name '*.tmp-*' > tmp2; find $MNT -type f > files2")
+    res = _on_a_small_tmpfs(tmp_path, "64k", body)
+    assert res.returncode == 0, res.stderr
+    read = lambda name: (tmp_path / name).read_text()  # noqa: E731
+    assert read("rc1").strip() == "1", read("err1")
+    _one_line_full_disk(read("err1"))
+    assert read("tmp1") == "" and read("tmp2") == ""
+    assert read("rc2").strip() == "0", read("err2")[-2000:]
+    files = read("files2")
+    if command == "train":
+        assert "checkpoints/latest.pt" in files and files.count("episodes/train_") >= 2, files
+    else:
+        assert "summary.json" in files and "episodes_open_loop.h5" in files, files
 
 # --------------------------------------------------------------------------------------------
 # The table of docs/bad-inputs.md

@@ -19,13 +19,15 @@ Layout (schema version :data:`SCHEMA_VERSION`), readable with plain h5py::
         science image, means over the retained frames t >= protocol discard), final_psf /
         final_image_noiseless (frame T - 1)
 
-Files are written atomically: to ``<name>.tmp-<pid>`` in the same directory, flushed, fsynced,
-then renamed, so a file is either complete or absent. A write failure (e.g. a full disk) leaves
-any earlier file of the same name untouched.
+Files are written atomically: built in memory, written to ``<name>.tmp-<pid>`` in the same
+directory, flushed, fsynced, then renamed, so a file is either complete or absent. A write
+failure (e.g. a full disk) leaves any earlier file of the same name untouched and no temporary
+file behind.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import os
 from contextlib import contextmanager
@@ -108,23 +110,29 @@ def write_episodes(path: Path | str, episodes: Sequence[Mapping[str, Any]], attr
     creation time are added here.
     """
     path = Path(path)
+    # The file is built in memory and written with plain file I/O: HDF5 never touches the disk,
+    # so a full disk is one OSError (ENOSPC) that the atomic writer cleans up after. HDF5
+    # writing to a file that fills up prints pages of errors and can crash the process.
+    image = io.BytesIO()
+    with h5py.File(image, "w") as f:
+        f.attrs["schema"] = SCHEMA
+        f.attrs["schema_version"] = SCHEMA_VERSION
+        f.attrs["packages"] = json.dumps(package_versions())
+        f.attrs["created"] = datetime.now(timezone.utc).isoformat()
+        for key, value in attrs.items():
+            f.attrs[key] = value
+        group = f.create_group("episodes")
+        for ep in episodes:
+            g = group.create_group(f"{int(ep['episode']):06d}")
+            for key in ("episode", "controller", "seed"):
+                g.attrs[key] = ep[key]
+            for key, value in ep.items():
+                if key in ("episode", "controller", "seed"):
+                    continue
+                g.create_dataset(key, data=np.asarray(value))
     with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w") as f:
-            f.attrs["schema"] = SCHEMA
-            f.attrs["schema_version"] = SCHEMA_VERSION
-            f.attrs["packages"] = json.dumps(package_versions())
-            f.attrs["created"] = datetime.now(timezone.utc).isoformat()
-            for key, value in attrs.items():
-                f.attrs[key] = value
-            group = f.create_group("episodes")
-            for ep in episodes:
-                g = group.create_group(f"{int(ep['episode']):06d}")
-                for key in ("episode", "controller", "seed"):
-                    g.attrs[key] = ep[key]
-                for key, value in ep.items():
-                    if key in ("episode", "controller", "seed"):
-                        continue
-                    g.create_dataset(key, data=np.asarray(value))
+        with open(tmp, "wb") as fh:
+            fh.write(image.getbuffer())
     return path
 
 

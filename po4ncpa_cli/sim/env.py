@@ -69,7 +69,13 @@ class NcpaEnv(gym.Env):
         return obs[0], _unbatch(info)
 
     def step(self, action):
-        self.sim.step_dm(np.asarray(action)[None])
+        action = np.asarray(action)
+        if action.shape != self.action_space.shape:
+            raise ValueError(f"action has shape {action.shape}; expected {self.action_space.shape} metres, one command "
+                             "per mode")
+        if self.sim.noise_rngs[0] is None:
+            raise gym.error.ResetNeeded("call reset() before step()")
+        self.sim.step_dm(action[None])
         self._steps += 1
         obs, reward, info = self.sim.observe()
         truncated = self._steps >= self.episode_steps

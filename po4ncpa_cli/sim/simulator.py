@@ -82,16 +82,23 @@ class Simulator:
 
     # ---- episodes ------------------------------------------------------------------------
     def reset_one(self, b: int, seed: int, episode: int, ncpa_coeffs: Optional[np.ndarray] = None) -> None:
-        """Start episode ``episode`` of base seed ``seed`` in sub-environment ``b`` (DM flat)."""
+        """Start episode ``episode`` of base seed ``seed`` in sub-environment ``b`` (DM flat).
+
+        ``ncpa_coeffs`` ``(n_modes,)`` metres, finite, checked before anything changes: a refused
+        reset leaves the sub-environment as it was."""
+        coeffs = None
+        if ncpa_coeffs is not None:
+            coeffs = np.asarray(ncpa_coeffs, dtype=float)
+            if coeffs.shape != (self.optics.n_modes,):
+                raise ValueError(f"ncpa_coeffs has shape {coeffs.shape}; expected ({self.optics.n_modes},) metres")
+            if not np.all(np.isfinite(coeffs)):
+                raise ValueError("ncpa_coeffs contains NaN or inf; expected finite metres")
         self.episode[b] = episode
         if self.batched:
             self.ncpa.reset(b, episode_seed(seed, episode, STREAM_NCPA))
         else:
             self.screens[b].reset(episode_seed(seed, episode, STREAM_NCPA))
-        if ncpa_coeffs is not None:
-            coeffs = np.asarray(ncpa_coeffs, dtype=float)
-            if coeffs.shape != (self.optics.n_modes,):
-                raise ValueError(f"ncpa_coeffs has shape {coeffs.shape}; expected ({self.optics.n_modes},) metres")
+        if coeffs is not None:
             if self.batched:
                 self.ncpa.set_static(b, self.engine.opd_from_coeffs(coeffs[None])[0])
             else:
@@ -99,9 +106,20 @@ class Simulator:
         self.noise_rngs[b] = np.random.default_rng(episode_seed(seed, episode, STREAM_NOISE))
         self.dm[b] = 0.0
 
+    def _check_started(self, envs=None) -> None:
+        """``RuntimeError`` for a sub-environment that has never been reset (no episode to step)."""
+        idle = [int(b) for b in (range(self.num_envs) if envs is None else envs) if self.noise_rngs[b] is None]
+        if idle:
+            raise RuntimeError(f"sub-environment {idle[0]} has no episode yet: call reset() (or reset_one) before "
+                               "step() or observe()")
+
     def step_dm(self, actions: np.ndarray) -> None:
         """Apply DM commands ``(B, n_modes)`` metres (clipped to +-dm.max_command_m), advance the NCPA."""
-        actions = np.asarray(actions, dtype=float).reshape(self.num_envs, self.optics.n_modes)
+        actions = np.asarray(actions, dtype=float)
+        if actions.shape != (self.num_envs, self.optics.n_modes):
+            raise ValueError(f"DM commands have shape {actions.shape}; expected ({self.num_envs}, {self.optics.n_modes}) "
+                             "metres, one row per sub-environment")
+        self._check_started()
         if not np.all(np.isfinite(actions)):
             raise ValueError("DM command contains NaN or inf")
         self.dm[:] = np.clip(actions, -self.max_command_m, self.max_command_m)
@@ -131,6 +149,7 @@ class Simulator:
         has ``len(envs)`` entries, and only their noise streams advance.
         """
         envs = np.arange(self.num_envs) if envs is None else np.asarray(envs, dtype=np.int64).reshape(-1)
+        self._check_started(envs)
         if self.batched:
             return self._observe_batched(envs)
         screens = [self.screens[b] for b in envs]
