@@ -15,7 +15,7 @@ from typing import Callable, Optional, Sequence
 from .config.compose import CONF_MODULE, HYDRA_VERSION_BASE, compose, with_local_searchpath
 from .errors import (EXIT_FAILURE, EXIT_INTERRUPT, EXIT_USAGE, INTERRUPTED, ConfigError, UserError, exit_on_error,
                      fail, first_line, os_error_line)
-from .io.resume import check_existing_run, expand_resume
+from .io.resume import check_existing_run, claim_run_dir, expand_resume, release_claim
 
 # subcommand -> one-line description
 SUBCOMMANDS: dict[str, str] = {
@@ -85,14 +85,31 @@ def _expand_sweeps(overrides: list[str]) -> list[list[str]]:
     return out
 
 
-def check_overrides(config_name: str, overrides: list[str], multirun: bool) -> None:
-    """Compose and validate as the job will; raises :class:`ConfigError` with one line."""
+def check_overrides(config_name: str, overrides: list[str], multirun: bool):
+    """Compose and validate as the job will; raises :class:`ConfigError` with one line. Returns
+    the composed config of a single run (None for a multirun)."""
+    cfg = None
     for variant in (_expand_sweeps(overrides) if multirun else [overrides]):
         cfg = compose(config_name, variant, return_hydra_config=True)
         if multirun:
             _check_job_dir_name(cfg)
-        if config_name == "train":
-            check_existing_run(cfg, multirun)
+            if config_name == "train":
+                check_existing_run(cfg, multirun)
+    return None if multirun else cfg
+
+
+def _fixed_run_dir(cfg) -> Optional[str]:
+    """A single training's run directory, if it is known before Hydra starts (not named after the
+    time, which Hydra resolves again when the job starts)."""
+    from omegaconf import OmegaConf
+
+    raw = OmegaConf.to_container(cfg.hydra.run, resolve=False).get("dir")
+    if not isinstance(raw, str) or "${now" in raw.replace(" ", ""):
+        return None
+    try:
+        return str(OmegaConf.select(cfg, "hydra.run.dir", throw_on_resolution_failure=True))
+    except Exception:  # a directory that needs run-time values: the job locks it itself
+        return None
 
 
 #: Longest file name most file systems allow, in bytes.
@@ -172,6 +189,8 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
         _main(argv)
     except KeyboardInterrupt:
         fail(INTERRUPTED, EXIT_INTERRUPT)
+    finally:
+        release_claim()  # main() may run again in this process (tests, scripts)
 
 
 def _main(argv: Optional[Sequence[str]] = None) -> None:
@@ -194,9 +213,20 @@ def _main(argv: Optional[Sequence[str]] = None) -> None:
         overrides, multirun, runs_job = split_overrides(rest)
     if runs_job:
         try:
-            check_overrides(sub, overrides, multirun)
-        except ConfigError as exc:
+            cfg = check_overrides(sub, overrides, multirun)
+            if sub == "train" and cfg is not None:
+                # Lock the run directory first, then check the run in it: a second launch at a
+                # directory in use is refused before Hydra rewrites its .hydra/.
+                run_dir = _fixed_run_dir(cfg)
+                if run_dir is not None:
+                    claim_run_dir(run_dir)
+                check_existing_run(cfg, multirun)
+        except (ConfigError, UserError) as exc:
+            release_claim()
             fail(str(exc))
+        except OSError as exc:  # the run directory cannot be created (read-only, too long a name)
+            release_claim()
+            fail(os_error_line(exc), EXIT_FAILURE)
 
     import hydra
 

@@ -231,6 +231,7 @@ def test_real_full_disk_then_more_space_resumes(tmp_path, reference):
     assert_same_run(tmp_path / "final", reference)
 
 
+@pytest.mark.slow  # 36 s: a training interrupted, then relaunched to the end
 def test_ctrl_c_during_training_is_one_line_130_and_resumes(tmp_path, reference):
     """SIGINT (Ctrl-C) in the middle of a training: one line, exit 130, no traceback, no temporary
     file; the same command again resumes and ends as the uninterrupted run."""
@@ -251,3 +252,40 @@ def test_ctrl_c_during_training_is_one_line_130_and_resumes(tmp_path, reference)
     assert done.returncode == 0, done.stderr[-3000:]
     assert_complete(run_dir, 6)
     assert_same_run(run_dir, reference)
+
+
+@pytest.mark.slow
+def test_two_launches_at_one_directory_leave_the_first_run_intact(tmp_path):
+    """Two trainings with different configs started at one directory half a second apart: one
+    runs, the other is refused with one line before it writes anything there; the directory's
+    recorded config, checkpoint, resume and evaluation are all the running one's."""
+    import json
+
+    import yaml
+
+    run_dir = tmp_path / "run"
+    launches = {cor: cli(*SMALL, "train.episodes=4", "train.progress=none", f"coronagraph={cor}", f"seed={seed}",
+                         f"hydra.run.dir={run_dir}") for cor, seed in (("svc", 0), ("vvc", 1))}
+    procs = {}
+    for cor, args in launches.items():
+        procs[cor] = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        time.sleep(0.5)
+    results = {cor: (p.wait(timeout=600), p.stderr.read()) for cor, p in procs.items()}
+    winners = [cor for cor, (code, _) in results.items() if code == 0]
+    assert len(winners) == 1, results
+    winner = winners[0]
+    code, err = next(r for cor, r in results.items() if cor != winner)
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert code == 2 and len(lines) == 1, (code, lines)
+    assert "in use by another po4ncpa train" in lines[0] or "holds a run trained with" in lines[0], lines
+    saved = yaml.safe_load((run_dir / ".hydra" / "config.yaml").read_text())
+    assert saved["coronagraph"]["type"] == winner and saved["seed"] == (0 if winner == "svc" else 1)
+    assert yaml.safe_load(load_checkpoint(run_dir / "checkpoints" / "latest.pt")["config_yaml"])["coronagraph"]["type"] == winner
+    resumed = subprocess.run(cli(f"resume={run_dir}", "train.episodes=5"), capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    evaluated = subprocess.run([sys.executable, "-m", "po4ncpa_cli.cli", "evaluate", f"run={run_dir}",
+                                "eval.static.episodes=1", "eval.static.steps=4", "eval.static.discard=1",
+                                "evaluate.report=false", "evaluate.engine=hcipy"], capture_output=True, text=True, timeout=600)
+    assert evaluated.returncode == 0, evaluated.stderr[-2000:]
+    (summary,) = [json.loads(p.read_text()) for p in (run_dir / "eval").glob("*/summary.json")]
+    assert summary["coronagraph"] == winner

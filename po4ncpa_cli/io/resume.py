@@ -162,8 +162,43 @@ def expand_resume(rest: list[str], overrides: list[str], multirun: bool) -> list
 # ------------------------------------------------------------------------------------------------
 # The directory while a training runs in it
 # ------------------------------------------------------------------------------------------------
+class _Claimed:
+    """The lock the console script already holds for this run directory (closed by the CLI)."""
+
+    def close(self) -> None:
+        pass
+
+
+#: ``(run directory, lock file)`` the console script holds while its training job runs.
+_claim: Optional[tuple[Path, Any]] = None
+
+
+def claim_run_dir(run_dir: Path) -> None:
+    """The console script takes ``run_dir``'s lock before Hydra writes ``.hydra/`` into it, so a
+    second ``po4ncpa train`` aimed at a directory in use is refused before it changes anything
+    there. One-line :class:`UserError` if another process holds it."""
+    global _claim
+    run_dir = Path(run_dir).expanduser()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    _claim = (run_dir.resolve(), _flock(run_dir))
+
+
+def release_claim() -> None:
+    global _claim
+    if _claim is not None:
+        _claim[1].close()
+        _claim = None
+
+
 def lock_run_dir(run_dir: Path):
-    """Hold ``<run>/train.lock`` for the life of the process (released by the OS, even on SIGKILL)."""
+    """Hold ``<run>/train.lock`` for the life of the process (released by the OS, even on SIGKILL);
+    the lock the console script claimed for this directory (:func:`claim_run_dir`) if it did."""
+    if _claim is not None and _claim[0] == Path(run_dir).expanduser().resolve():
+        return _Claimed()
+    return _flock(Path(run_dir))
+
+
+def _flock(run_dir: Path):
     fh = open(run_dir / "train.lock", "a+")
     try:
         fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
