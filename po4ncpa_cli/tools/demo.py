@@ -1,8 +1,8 @@
 """``make demo``: the main job on the default (small, CPU-friendly) configuration.
 
 Trains PO4NCPA with ``po4ncpa train`` (default config with :data:`DEMO_TRAIN`: 300 episodes on
-the batched torch engine, 8 side by side, ~4 min on a 2-core CPU, enough for the agent to beat
-open loop; overrides given on the command line come after and win), evaluates it against the baselines with ``po4ncpa evaluate`` (which writes the report) and
+the batched torch engine, 8 side by side, about 10 min on a 2-core CPU (README), enough for the
+agent to beat open loop; overrides given on the command line come after and win), evaluates it against the baselines with ``po4ncpa evaluate`` (which writes the report) and
 prints where the report is. Each step is the real console script, run as a user would.
 """
 
