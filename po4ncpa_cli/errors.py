@@ -68,9 +68,6 @@ def exit_on_error(run: Callable) -> Callable:
     The console script wraps every subcommand's job in it; ``po4ncpa evaluate`` and ``report``
     have it on their ``run`` too, so a script calling them directly gets the same one line.
     """
-    if getattr(run, "_exits_on_error", False):
-        return run
-
     @functools.wraps(run)
     def task(cfg):
         try:
@@ -82,5 +79,4 @@ def exit_on_error(run: Callable) -> Callable:
         except OSError as exc:
             fail(os_error_line(exc), EXIT_FAILURE)
 
-    task._exits_on_error = True
     return task

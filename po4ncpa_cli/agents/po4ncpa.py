@@ -175,6 +175,7 @@ class Po4ncpaAgent(Agent):
         self.mask = focal_mask(tuple(spec.image_shape), None if cfg.obs_mask_radius is None else float(cfg.obs_mask_radius))
         self.transform = ObsTransform(spec, str(cfg.obs_transform), float(cfg.obs_scale), self.mask)
         net = cfg.network
+        conditioning = str(net.get("conditioning", "additive"))  # absent from runs recorded before FiLM
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.seed)
             self.dynamics = DynamicsEnsemble(int(cfg.ensemble_size), tuple(spec.image_shape), self.history * self.n_modes,
@@ -183,10 +184,10 @@ class Po4ncpaAgent(Agent):
                                              decoder=str(net.decoder), fields=int(net.fields),
                                              residual=bool(cfg.residual_dynamics),
                                              masked_output=bool(net.get("masked_output", False)),
-                                             conditioning=str(net.get("conditioning", "additive"))).to(self.device)
+                                             conditioning=conditioning).to(self.device)
             self.policy = Policy(tuple(spec.image_shape), self.n_modes, self.history * self.n_modes, list(net.channels),
                                  list(net.strides), int(net.hidden), int(net.hidden_layers),
-                                 float(cfg.max_increment), conditioning=str(net.get("conditioning", "additive"))).to(self.device)
+                                 float(cfg.max_increment), conditioning=conditioning).to(self.device)
         fused = self.device.type in ("cpu", "cuda")
         self.dyn_opt = torch.optim.Adam(self.dynamics.parameters(), lr=float(cfg.dynamics_lr),
                                         weight_decay=float(cfg.dynamics_weight_decay), fused=fused)

@@ -34,7 +34,7 @@ from typing import Any, Optional
 import torch
 
 from ..errors import UserError, first_line
-from .storage import atomic_path, package_versions
+from .storage import package_versions, write_bytes_atomic
 
 FORMAT = "po4ncpa-checkpoint"
 VERSION = 1
@@ -60,13 +60,9 @@ def save_checkpoint(path: Path | str, kind: str, config_yaml: str, agent_state: 
     payload = {"format": FORMAT, "version": VERSION, "kind": str(kind), "config_yaml": str(config_yaml),
                "packages": json.dumps(package_versions()), "agent": agent_state, "trainer": trainer_state or {},
                "rng": {"torch": torch.get_rng_state()}}
-    path = Path(path)
     buffer = io.BytesIO()  # serialise in memory: torch.save reports a full disk as a RuntimeError
     torch.save(payload, buffer)
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:  # plain file I/O: a full disk is an OSError (ENOSPC)
-            fh.write(buffer.getbuffer())
-    return path
+    return write_bytes_atomic(path, buffer.getbuffer())
 
 
 def load_checkpoint(path: Path | str) -> dict[str, Any]:

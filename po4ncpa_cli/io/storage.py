@@ -130,10 +130,7 @@ def write_episodes(path: Path | str, episodes: Sequence[Mapping[str, Any]], attr
                 if key in ("episode", "controller", "seed"):
                     continue
                 g.create_dataset(key, data=np.asarray(value))
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:
-            fh.write(image.getbuffer())
-    return path
+    return write_bytes_atomic(path, image.getbuffer())
 
 
 def read_episodes(path: Path | str) -> tuple[list[dict[str, Any]], dict[str, Any]]:
@@ -178,6 +175,16 @@ def read_episodes(path: Path | str) -> tuple[list[dict[str, Any]], dict[str, Any
     except (OSError, KeyError, ValueError, TypeError, AttributeError, RuntimeError) as exc:
         raise StorageError(f"{path}: unreadable or corrupt HDF5 file ({first_line(exc)})") from None
     return episodes, attrs
+
+
+def write_bytes_atomic(path: Path | str, data) -> Path:
+    """Write ``data`` (bytes or a buffer, built in memory) atomically with plain file I/O, so that
+    a full disk is one ``OSError`` (ENOSPC), whatever library serialised the data."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+    return path
 
 
 def write_json_atomic(path: Path | str, obj: Any) -> Path:

@@ -73,7 +73,7 @@ class NcpaEnv(gym.Env):
         if action.shape != self.action_space.shape:
             raise ValueError(f"action has shape {action.shape}; expected {self.action_space.shape} metres, one command "
                              "per mode")
-        if self.sim.noise_rngs[0] is None:
+        if not self.sim.has_episode(0):
             raise gym.error.ResetNeeded("call reset() before step()")
         self.sim.step_dm(action[None])
         self._steps += 1

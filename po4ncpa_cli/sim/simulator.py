@@ -106,9 +106,13 @@ class Simulator:
         self.noise_rngs[b] = np.random.default_rng(episode_seed(seed, episode, STREAM_NOISE))
         self.dm[b] = 0.0
 
+    def has_episode(self, b: int) -> bool:
+        """Sub-environment ``b`` has been reset at least once (it has an episode to step)."""
+        return self.noise_rngs[b] is not None
+
     def _check_started(self, envs=None) -> None:
         """``RuntimeError`` for a sub-environment that has never been reset (no episode to step)."""
-        idle = [int(b) for b in (range(self.num_envs) if envs is None else envs) if self.noise_rngs[b] is None]
+        idle = [int(b) for b in (range(self.num_envs) if envs is None else envs) if not self.has_episode(b)]
         if idle:
             raise RuntimeError(f"sub-environment {idle[0]} has no episode yet: call reset() (or reset_one) before "
                                "step() or observe()")

@@ -56,14 +56,14 @@ TIME_COLUMNS = (("episode_sim_s", "simulation"), ("episode_agent_s", "acting"), 
 def controller_row(summary_row: dict, episodes: list[dict], noll, max_command_m: Optional[np.ndarray] = None) -> dict:
     """Figures of one controller: its ``summary.json`` row and its episodes, over the kept frames."""
     d = FIRST_KEPT_FRAME
-    err = modal_errors(np.stack([e["ncpa_coeffs"] for e in episodes]), np.stack([e["dm_coeffs"] for e in episodes]))
+    dm = np.stack([e["dm_coeffs"] for e in episodes])
+    err = modal_errors(np.stack([e["ncpa_coeffs"] for e in episodes]), dm)
     rms = retained(np.stack([e["residual_rms"] for e in episodes]), d) * NM
     row = {"strehl": summary_row["strehl_percent"] / 100, "modal_rmse_nm_median": summary_row["median_rmse_nm"],
            "residual_rms_nm": float(rms.mean()), "residual_rms_nm_median": float(np.median(rms)),
            **{f"{c}_rms_nm": v * NM for c, v in mode_class_rms(err, noll, d).items()}}
     if max_command_m is not None:
-        dm = np.abs(retained(np.stack([e["dm_coeffs"] for e in episodes]), d))
-        row["clip_share"] = float(np.mean(dm >= max_command_m * (1 - 1e-6)))
+        row["clip_share"] = float(np.mean(np.abs(retained(dm, d)) >= max_command_m * (1 - 1e-6)))
     return row
 
 
