@@ -131,7 +131,7 @@ def raw_contrast(optics, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     (:func:`hcipy.radial_profile`).
     """
     return radial_contrast(image, optics.focal_grid, optics.offaxis_peak_photons, optics.lambda_over_d_rad,
-                           float(optics.cfg.camera.pixels_per_lambda_d))
+                           float(optics.camera.pixels_per_lambda_d))
 
 
 def radial_contrast(image: np.ndarray, focal_grid, peak_photons: float, lambda_over_d_rad: float,

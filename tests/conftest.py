@@ -7,6 +7,7 @@ import functools
 import pytest
 
 from po4ncpa_cli.config import compose
+from po4ncpa_cli.config.sections import NcpaSpec, section
 from po4ncpa_cli.optics.system import OpticalSystem
 
 
@@ -23,6 +24,11 @@ def tiny_training(noise: bool, *extra: str) -> list[str]:
 def cached_optics(*overrides: str) -> OpticalSystem:
     """An OpticalSystem for ``overrides`` of the system config (built once per test session)."""
     return OpticalSystem.from_config(compose("system", overrides))
+
+
+def ncpa_spec(*overrides: str) -> NcpaSpec:
+    """The NCPA record for ``overrides`` of the system config."""
+    return section(compose("system", overrides), "ncpa")
 
 
 @pytest.fixture

@@ -50,7 +50,7 @@ def test_marechal_for_small_aberration():
 def test_pupil_and_lyot_geometry():
     optics = cached_optics("coronagraph=svc")
     D = optics.diameter_m
-    n = int(optics.cfg.telescope.pupil_pixels)
+    n = int(optics.telescope.pupil_pixels)
     assert optics.pupil_grid.size == n * n
     # The grid spans exactly D.
     assert np.ptp(optics.pupil_grid.x) + optics.pupil_grid.delta[0] == pytest.approx(D)
@@ -79,7 +79,7 @@ def test_crane_arm_breaks_centro_symmetry():
 def test_photometry():
     optics = cached_optics("coronagraph=none")
     # The 33 x 33 field (+-5.5 lambda/D) holds ~95 % of the light of the ELT PSF.
-    frac = optics.reference_psf.sum() / optics.cfg.camera.star_photons
+    frac = optics.reference_psf.sum() / optics.camera.star_photons
     assert 0.9 < frac < 1.0
     # Peak of an unobstructed PSF sampled at its centre: star * A_pupil * (pixel / (lambda/D))^2 / ... ;
     # check the Strehl-1 peak against the analytic |sum E|^2 relation instead.
@@ -114,7 +114,7 @@ def test_vvc_matches_hcipy_jones_path():
     ours = optics.engine.science_images(opd[None])[0]
     wf = hcipy.Wavefront(hcipy.Field(optics.pupil_field(opd), optics.pupil_grid), WAVELENGTH)
     wf = hcipy.Wavefront(wf.electric_field, WAVELENGTH, input_stokes_vector=[1, 0, 0, 0])
-    vvc = hcipy.VectorVortexCoronagraph(2, q=int(optics.cfg.coronagraph.vortex_q))
+    vvc = hcipy.VectorVortexCoronagraph(2, q=int(optics.coronagraph.vortex_q))
     lyot = hcipy.Apodizer(optics.lyot_stop)
     prop = hcipy.FraunhoferPropagator(optics.pupil_grid, optics.focal_grid)
     out = prop(lyot(vvc(wf)))

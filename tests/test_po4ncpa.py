@@ -290,12 +290,12 @@ def test_configured_iteration_counts_are_honoured(small_cfg, small_sim, n_dyn, n
 
 # ---- action scaling and exploration -----------------------------------------------------------
 def test_per_mode_action_scale_from_ncpa_statistics(small_cfg, small_sim):
-    std = estimate_mode_std(small_sim.optics, small_cfg, 16, seed=0)
+    std = estimate_mode_std(small_sim.optics, small_sim.ncpa_spec, 16, seed=0)
     assert std.shape == (3,) and np.all(std > 0)
     # von Karman with L0 = 500 m on 39 m: tip and tilt carry several times defocus's amplitude.
     assert min(std[0], std[1]) > 2 * std[2]
     # Independent of the training screens: another seed gives other screens.
-    assert not np.allclose(std, estimate_mode_std(small_sim.optics, small_cfg, 16, seed=1))
+    assert not np.allclose(std, estimate_mode_std(small_sim.optics, small_sim.ncpa_spec, 16, seed=1))
     agent = make_small_agent(small_cfg, small_sim, action_scale="uniform")
     agent.set_action_scale(std)
     assert np.allclose(agent.action_scale, np.sqrt(np.mean(std ** 2)))

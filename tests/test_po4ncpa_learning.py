@@ -43,7 +43,7 @@ def _learning_run(tmp_path, overrides, episodes, eval_episodes=16):
     fresh = make_agent(cfg.agent, AgentSpec.from_simulator(sim), device="cpu", seed=int(cfg.seed))
     from po4ncpa_cli.ncpa.statistics import estimate_mode_std
 
-    fresh.set_action_scale(estimate_mode_std(sim.optics, cfg, 16, int(cfg.seed)))
+    fresh.set_action_scale(estimate_mode_std(sim.optics, sim.ncpa_spec, 16, int(cfg.seed)))
     untrained = summarize(run_episodes(sim, fresh, 1000, range(eval_episodes), keep_images=False))
     return result, untrained
 

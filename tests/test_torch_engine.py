@@ -23,14 +23,14 @@ from po4ncpa_cli.sim.simulator import Simulator
 from po4ncpa_cli.ncpa.torch_screens import TorchNcpa
 from po4ncpa_cli.optics.torch_engine import MultiScaleVortex, TorchEngine
 
-from .conftest import cached_optics
+from .conftest import cached_optics, ncpa_spec
 
 IMAGE_TOL = 1e-6   # of the unaberrated PSF peak (the issue's bar; see the module docstring)
 
 
 def random_opds(optics, n_screens=2, seed=0):
     """Aberrations: von Karman screens (HCIPy's own), a large modal one, and zero. ``(B, npix)`` m."""
-    screen = NcpaScreen(optics, optics.cfg.ncpa, 0.1)
+    screen = NcpaScreen(optics, ncpa_spec(), 0.1)
     out = []
     for k in range(n_screens):
         screen.reset(episode_seed(seed, k, STREAM_NCPA))
@@ -203,8 +203,8 @@ def test_simulator_matches_hcipy_reference_without_noise():
 def test_static_screens_are_hcipys_for_the_same_seed():
     optics = cached_optics("telescope=tiny")
     engine = TorchEngine(optics)
-    ncpa = TorchNcpa(engine, optics.cfg.ncpa, 0.1, 3, 5)
-    ref = NcpaScreen(optics, optics.cfg.ncpa, 0.1)
+    ncpa = TorchNcpa(engine, ncpa_spec(), 0.1, 3, 5)
+    ref = NcpaScreen(optics, ncpa_spec(), 0.1)
     for b in range(3):
         ncpa.reset(b, episode_seed(7, b, STREAM_NCPA))
     got = engine.full_opd(ncpa.opd).double().numpy()
@@ -219,7 +219,7 @@ def test_static_screens_are_hcipys_for_the_same_seed():
 def test_target_rms_rescales_each_screen():
     optics = cached_optics("telescope=tiny", "ncpa=dynamic", "ncpa.target_rms_nm=266")
     engine = TorchEngine(optics)
-    ncpa = TorchNcpa(engine, optics.cfg.ncpa, 0.1, 2, 5)
+    ncpa = TorchNcpa(engine, ncpa_spec("ncpa=dynamic", "ncpa.target_rms_nm=266"), 0.1, 2, 5)
     for b in range(2):
         ncpa.reset(b, episode_seed(0, b, STREAM_NCPA))
     np.testing.assert_allclose(engine.rms(ncpa.opd).numpy(), 266e-9, rtol=1e-5)
@@ -229,7 +229,8 @@ def frozen_flow(wind_m_s, direction_deg=0.0, n=4):
     optics = cached_optics("telescope=tiny", "ncpa=dynamic", f"ncpa.wind_speed_m_s={wind_m_s}",
                            f"ncpa.wind_direction_deg={direction_deg}")
     engine = TorchEngine(optics, method="transforms")
-    ncpa = TorchNcpa(engine, optics.cfg.ncpa, 0.1, n, 12)
+    ncpa = TorchNcpa(engine, ncpa_spec("ncpa=dynamic", f"ncpa.wind_speed_m_s={wind_m_s}",
+                                         f"ncpa.wind_direction_deg={direction_deg}"), 0.1, n, 12)
     for b in range(n):
         ncpa.reset(b, episode_seed(0, b, STREAM_NCPA))
     rngs = [copy.deepcopy(r) for _, r in sorted(ncpa._pending.items())]
@@ -275,9 +276,8 @@ def test_dynamic_screens_have_the_static_statistics():
     optics = cached_optics("telescope=tiny", "ncpa=dynamic")
     engine = TorchEngine(optics, method="transforms")
     n = 128
-    dyn = TorchNcpa(engine, optics.cfg.ncpa, 0.1, n, 30)
-    static_cfg = compose("system", ("telescope=tiny", "ncpa=static")).ncpa
-    sta = TorchNcpa(engine, static_cfg, 0.1, n, 30)
+    dyn = TorchNcpa(engine, ncpa_spec("ncpa=dynamic"), 0.1, n, 30)
+    sta = TorchNcpa(engine, ncpa_spec("ncpa=static"), 0.1, n, 30)
     for b in range(n):
         dyn.reset(b, episode_seed(1, b, STREAM_NCPA))
         sta.reset(b, episode_seed(2, b, STREAM_NCPA))

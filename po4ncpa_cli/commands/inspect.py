@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 from omegaconf import DictConfig
 
+from ..config.sections import section
 from ..metrics import raw_contrast
 from ..ncpa.statistics import screen_statistics
 from ..optics.system import OpticalSystem
@@ -25,9 +26,9 @@ def write_figures(optics: OpticalSystem, out_dir: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    n = int(optics.cfg.telescope.pupil_pixels)
+    n = int(optics.telescope.pupil_pixels)
     paths = []
-    ext = float(optics.cfg.camera.field_lambda_d)
+    ext = float(optics.camera.field_lambda_d)
     panels = [
         ("pupil.png", optics.aperture.reshape(n, n), "Telescope pupil (amplitude)", dict(cmap="gray", extent=[-.5, .5, -.5, .5]), "x / D"),
         ("lyot_stop.png", optics.lyot_stop.reshape(n, n), "Lyot stop (amplitude)", dict(cmap="gray", extent=[-.5, .5, -.5, .5]), "x / D"),
@@ -44,7 +45,7 @@ def write_figures(optics: OpticalSystem, out_dir: Path) -> list[Path]:
     peak = optics.offaxis_peak_photons
     fig, axes = plt.subplots(1, 2, figsize=(9, 4))
     for ax, img, title in zip(axes, [optics.reference_psf, optics.reference_image],
-                              ["Unaberrated PSF (no coronagraph)", f"Unaberrated image ({optics.cfg.coronagraph.type})"]):
+                              ["Unaberrated PSF (no coronagraph)", f"Unaberrated image ({optics.coronagraph.type})"]):
         im = ax.imshow(np.log10(np.maximum(img / peak, 1e-8)), origin="lower", extent=[-ext, ext, -ext, ext], cmap="inferno")
         ax.set_title(title)
         ax.set_xlabel("x [lambda/D]")
@@ -54,7 +55,7 @@ def write_figures(optics: OpticalSystem, out_dir: Path) -> list[Path]:
     plt.close(fig)
     paths.append(out_dir / "psf_images.png")
     fig, ax = plt.subplots(figsize=(6, 4))
-    for img, label in [(optics.reference_psf, "PSF (no coronagraph)"), (optics.reference_image, f"{optics.cfg.coronagraph.type}, no aberration")]:
+    for img, label in [(optics.reference_psf, "PSF (no coronagraph)"), (optics.reference_image, f"{optics.coronagraph.type}, no aberration")]:
         r, c = raw_contrast(optics, img)
         ax.semilogy(r, c, label=label)
     ax.set_xlabel("separation [lambda/D]")
@@ -75,7 +76,7 @@ def run(cfg: DictConfig) -> dict:
     optics = OpticalSystem.from_config(cfg)
     paths = write_figures(optics, out_dir)
     n = int(cfg.inspect.screens)
-    stats = screen_statistics(optics, cfg, n, int(cfg.seed))
+    stats = screen_statistics(optics, section(cfg, "ncpa"), n, int(cfg.seed))
     psf_peak = float(optics.reference_psf.max())
 
     def med(key, scale=1.0):

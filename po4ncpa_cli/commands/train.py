@@ -306,7 +306,7 @@ def _train(cfg: DictConfig, run_dir: Path, resume: Optional[dict[str, Any]]) -> 
         print(f"po4ncpa train: resuming {run_dir} at episode {state.episode} of {int(tc.episodes)}", flush=True)
     else:
         state = TrainState()
-        agent.set_action_scale(estimate_mode_std(sim.optics, cfg, int(cfg.agent.action_scale_screens), seed))
+        agent.set_action_scale(estimate_mode_std(sim.optics, sim.ncpa_spec, int(cfg.agent.action_scale_screens), seed))
     remove_stale_files(run_dir, state.files)
     agent.explore = True
     elapsed0 = state.elapsed_s  # wall time of earlier sessions; this session's setup counts in the budget too

@@ -1,4 +1,4 @@
-"""Config checks: types against small OmegaConf structured schemas, values against allowed ranges.
+"""Config checks: types against the section records of :mod:`.sections`, values against allowed ranges.
 
 One style for every check: a :data:`RANGE_CHECKS` row ``(key, test(value, cfg), what is allowed)``;
 a subcommand or an agent adds rows of its own (``validate(cfg, extra_checks)``), built with the same
@@ -9,93 +9,14 @@ line naming the key, the value and what is allowed.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any, Optional, Sequence
 
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from ..errors import ConfigError, first_line
+from .sections import SPECS
 
-
-# --------------------------------------------------------------------------------------------
-# Typed schemas (types only; defaults and documentation live in the YAML files).
-# --------------------------------------------------------------------------------------------
-@dataclass
-class TelescopeSchema:
-    name: str
-    diameter_m: float
-    pupil_pixels: int
-    segmented: bool
-    spider_width_m: float
-    crane_arm: bool
-    crane_width_m: float
-    crane_arm_index: int
-    supersampling: int
-    wavelength_m: float
-
-
-@dataclass
-class LyotSchema:
-    outer_diameter: float
-    inner_diameter: float
-    spider_oversize: float
-
-
-@dataclass
-class CoronagraphSchema:
-    type: str
-    charge: int
-    vortex_q: int
-    lyot: LyotSchema
-
-
-@dataclass
-class NcpaSchema:
-    mode: str
-    r0_m: float
-    r0_wavelength_m: float
-    L0_m: float
-    wind_speed_m_s: float
-    wind_direction_deg: float
-    oversampling: int
-    target_rms_nm: Optional[float]
-
-
-@dataclass
-class DmSchema:
-    n_modes: int
-    first_noll: int
-    max_command_m: float
-
-
-@dataclass
-class CameraSchema:
-    pixels_per_lambda_d: float
-    field_lambda_d: float
-    star_photons: float
-    background_photons: float
-    noise: bool
-    subtract_background: bool
-    frame_rate_hz: float
-
-
-@dataclass
-class SimSchema:
-    engine: str
-    episode_steps: int
-    torch_method: str
-    torch_rank_rtol: float
-
-
-SCHEMAS: dict[str, type] = {
-    "telescope": TelescopeSchema,
-    "coronagraph": CoronagraphSchema,
-    "ncpa": NcpaSchema,
-    "dm": DmSchema,
-    "camera": CameraSchema,
-    "sim": SimSchema,
-}
 
 # Largest Noll index HCIPy's Zernike generator is used for here (radial order 20).
 MAX_NOLL = 231
@@ -197,7 +118,7 @@ def validate(cfg: DictConfig, extra_checks: Sequence[tuple[str, Any, str]] = ())
     ``extra_checks`` lets a subcommand add ``(key, test(value, cfg), allowed)`` checks of its own
     (keys absent from ``cfg`` are skipped).
     """
-    for section, schema in SCHEMAS.items():
+    for section, schema in SPECS.items():
         if section not in cfg:
             continue
         try:

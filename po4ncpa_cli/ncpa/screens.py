@@ -17,6 +17,7 @@ from __future__ import annotations
 import hcipy
 import numpy as np
 
+from ..config.sections import NcpaSpec
 from ..optics.system import OpticalSystem
 
 # Independent random streams derived from the one user seed.
@@ -31,9 +32,9 @@ def episode_seed(seed: int, episode: int, stream: int) -> np.random.SeedSequence
     return np.random.SeedSequence([int(seed), int(stream), int(episode)])
 
 
-def cn_squared(ncpa_cfg) -> float:
+def cn_squared(ncpa: NcpaSpec) -> float:
     """Integrated Cn^2 (m^{1/3}) giving r0 = ``ncpa.r0_m`` at ``ncpa.r0_wavelength_m``."""
-    return float(hcipy.Cn_squared_from_fried_parameter(float(ncpa_cfg.r0_m), float(ncpa_cfg.r0_wavelength_m)))
+    return float(hcipy.Cn_squared_from_fried_parameter(float(ncpa.r0_m), float(ncpa.r0_wavelength_m)))
 
 
 class NcpaScreen:
@@ -44,10 +45,10 @@ class NcpaScreen:
     face); for a static screen both are the same.
     """
 
-    def __init__(self, optics: OpticalSystem, ncpa_cfg, frame_time_s: float):
+    def __init__(self, optics: OpticalSystem, ncpa: NcpaSpec, frame_time_s: float):
         self.optics = optics
-        self.cfg = ncpa_cfg
-        self.dynamic = ncpa_cfg.mode == "dynamic"
+        self.spec = ncpa
+        self.dynamic = ncpa.mode == "dynamic"
         self.frame_time_s = float(frame_time_s)
         self.frame = 0
         self._layer = None
@@ -62,22 +63,22 @@ class NcpaScreen:
     def reset(self, seed: np.random.SeedSequence) -> None:
         """New independent screen from ``seed`` (a SeedSequence or int), frame 0."""
         rng = np.random.default_rng(seed)
-        self.dynamic = self.cfg.mode == "dynamic"
+        self.dynamic = self.spec.mode == "dynamic"
         grid = self.optics.pupil_grid
-        cn2 = cn_squared(self.cfg)
-        L0 = float(self.cfg.L0_m)
+        cn2 = cn_squared(self.spec)
+        L0 = float(self.spec.L0_m)
         if self.dynamic:
-            angle = np.radians(float(self.cfg.wind_direction_deg))
-            velocity = float(self.cfg.wind_speed_m_s) * np.array([np.cos(angle), np.sin(angle)])
+            angle = np.radians(float(self.spec.wind_direction_deg))
+            velocity = float(self.spec.wind_speed_m_s) * np.array([np.cos(angle), np.sin(angle)])
             self._layer = hcipy.InfiniteAtmosphericLayer(grid, cn2, L0, velocity, seed=rng)
         else:
-            self._layer = hcipy.FiniteAtmosphericLayer(grid, cn2, L0, oversampling=int(self.cfg.oversampling), seed=rng)
+            self._layer = hcipy.FiniteAtmosphericLayer(grid, cn2, L0, oversampling=int(self.spec.oversampling), seed=rng)
         self.frame = 0
         opd = self._layer_opd()
         self._scale = 1.0
-        if self.cfg.target_rms_nm is not None:
+        if self.spec.target_rms_nm is not None:
             # One scale per episode, fixed at frame 0, so the dynamic screen keeps its statistics.
-            self._scale = float(self.cfg.target_rms_nm) * 1e-9 / float(self.optics.rms(opd))
+            self._scale = float(self.spec.target_rms_nm) * 1e-9 / float(self.optics.rms(opd))
         self.opd = self._scale * opd
         self.next_opd = self._evolve(1) if self.dynamic else self.opd
 

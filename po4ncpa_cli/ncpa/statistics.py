@@ -6,24 +6,24 @@ training or evaluation screens.
 
 from __future__ import annotations
 
-import numpy as np
-from omegaconf import DictConfig
+from dataclasses import replace
 
+import numpy as np
+
+from ..config.sections import NcpaSpec
 from ..optics.camera import frame_time_s
 from ..optics.system import OpticalSystem
 from .screens import STREAM_ACTION_SCALE, STREAM_NCPA, NcpaScreen, episode_seed
 
 
-def screen_statistics(optics: OpticalSystem, cfg: DictConfig, n_screens: int, seed: int) -> dict[str, np.ndarray]:
-    """Per-screen statistics of ``n_screens`` static screens (episodes 0..n-1 of ``seed``).
+def screen_statistics(optics: OpticalSystem, ncpa: NcpaSpec, n_screens: int, seed: int) -> dict[str, np.ndarray]:
+    """Per-screen statistics of ``n_screens`` static screens of ``ncpa`` (episodes 0..n-1 of ``seed``).
 
     Returns arrays of shape ``(n_screens,)``: ``rms_m`` (piston removed), ``tt_removed_rms_m``,
     ``open_loop_strehl``, ``fitting_strehl`` (after the weighted least-squares fit of the modes),
     and ``fitting_rms_m``.
     """
-    static = cfg.ncpa.copy()
-    static.mode = "static"
-    screen = NcpaScreen(optics, static, frame_time_s(cfg.camera))
+    screen = NcpaScreen(optics, replace(ncpa, mode="static"), frame_time_s(optics.camera))
     out: dict[str, list] = {k: [] for k in ("rms_m", "tt_removed_rms_m", "open_loop_strehl", "fitting_strehl", "fitting_rms_m")}
     for k in range(n_screens):
         screen.reset(episode_seed(seed, k, STREAM_NCPA))
@@ -31,7 +31,7 @@ def screen_statistics(optics: OpticalSystem, cfg: DictConfig, n_screens: int, se
         coeffs = optics.project(opd)
         fit_res = opd - optics.opd_from_coeffs(coeffs)
         tt = np.zeros_like(coeffs)
-        tt[: min(2, len(tt))] = coeffs[: min(2, len(tt))] if cfg.dm.first_noll == 2 else 0.0
+        tt[: min(2, len(tt))] = coeffs[: min(2, len(tt))] if optics.dm.first_noll == 2 else 0.0
         out["rms_m"].append(optics.rms(opd))
         out["tt_removed_rms_m"].append(optics.rms(opd - optics.opd_from_coeffs(tt)))
         out["open_loop_strehl"].append(optics.strehl(opd))
@@ -41,11 +41,11 @@ def screen_statistics(optics: OpticalSystem, cfg: DictConfig, n_screens: int, se
 
 
 
-def estimate_mode_std(optics, cfg, n_screens: int, seed: int) -> np.ndarray:
+def estimate_mode_std(optics: OpticalSystem, ncpa: NcpaSpec, n_screens: int, seed: int) -> np.ndarray:
     """Per-mode RMS (metres, ``(n_modes,)``) of the NCPA modal coefficients over ``n_screens``
-    screens of ``cfg.ncpa`` drawn from their own seed stream (independent of training and
+    screens of ``ncpa`` (at frame 0) drawn from their own seed stream (independent of training and
     evaluation screens). Zero-mean by symmetry, so the RMS about zero is the standard deviation."""
-    screen = NcpaScreen(optics, cfg.ncpa, frame_time_s(cfg.camera))
+    screen = NcpaScreen(optics, ncpa, frame_time_s(optics.camera))
     coeffs = []
     for k in range(int(n_screens)):
         screen.reset(np.random.SeedSequence([int(seed), STREAM_ACTION_SCALE, k]))

@@ -14,6 +14,7 @@ import hcipy
 import numpy as np
 import torch
 
+from ..config.sections import NcpaSpec
 from ..optics.torch_engine import SeparableMft, TorchEngine, as_tensor, separable_matmul
 from .screens import cn_squared
 
@@ -137,9 +138,9 @@ class TorchNcpa:
     ``episode_seed(seed, episode, STREAM_NCPA)``, as ``NcpaScreen``.
     """
 
-    def __init__(self, engine: TorchEngine, ncpa_cfg, frame_time_s: float, num_envs: int, plan_frames: int):
+    def __init__(self, engine: TorchEngine, ncpa: NcpaSpec, frame_time_s: float, num_envs: int, plan_frames: int):
         optics = engine.optics
-        self.engine, self.optics, self.cfg = engine, optics, ncpa_cfg
+        self.engine, self.optics, self.spec = engine, optics, ncpa
         self.B = int(num_envs)
         self.device, self.rdtype = engine.device, engine.rdtype
         self.frame_time_s = float(frame_time_s)
@@ -154,7 +155,7 @@ class TorchNcpa:
         #: Incremented whenever ``opd`` may have changed (lets callers cache what they derive from it).
         self.version = 0
         self._pending: dict[int, np.random.Generator] = {}
-        self._cn2, self._L0, self._os = cn_squared(ncpa_cfg), float(ncpa_cfg.L0_m), int(ncpa_cfg.oversampling)
+        self._cn2, self._L0, self._os = cn_squared(ncpa), float(ncpa.L0_m), int(ncpa.oversampling)
         self._static_box = None
         self._strip_box = None
         self._strips = None          # (B, My, Mx) strips of the dynamic sub-environments
@@ -162,9 +163,9 @@ class TorchNcpa:
         self._strip_rng: list = [None] * self.B
         self._warned = False
         # Frozen flow: pupil shift per frame in pixels (x, y) and the strip layout.
-        angle = math.radians(float(ncpa_cfg.wind_direction_deg))
+        angle = math.radians(float(ncpa.wind_direction_deg))
         dx = np.asarray(optics.pupil_grid.delta, dtype=float)
-        v = float(ncpa_cfg.wind_speed_m_s) * self.frame_time_s
+        v = float(ncpa.wind_speed_m_s) * self.frame_time_s
         self.shift_px = np.array([v * math.cos(angle), v * math.sin(angle)]) / dx
         self.shift_px[np.abs(self.shift_px) < 1e-12] = 0.0
         travel = self.shift_px * self.plan_frames
@@ -188,7 +189,7 @@ class TorchNcpa:
         """Queue a new independent screen for sub-environment ``b`` (frame 0)."""
         self._pending[b] = np.random.default_rng(seed)
         self.frame[b] = 0
-        self.dynamic[b] = self.cfg.mode == "dynamic"
+        self.dynamic[b] = self.spec.mode == "dynamic"
 
     def set_static(self, b: int, opd) -> None:
         """Fix sub-environment ``b``'s NCPA to ``opd`` (``(npix,)`` or ``(n_support,)`` metres)."""
@@ -245,8 +246,8 @@ class TorchNcpa:
 
     def _set_scaled(self, idx, opd, nxt) -> None:
         scale = np.ones(len(idx))
-        if self.cfg.target_rms_nm is not None:
-            scale = float(self.cfg.target_rms_nm) * 1e-9 / self._rms(opd).double().cpu().numpy()
+        if self.spec.target_rms_nm is not None:
+            scale = float(self.spec.target_rms_nm) * 1e-9 / self._rms(opd).double().cpu().numpy()
         self.scale[idx] = scale
         s = torch.as_tensor(scale, dtype=self.rdtype, device=self.device)[:, None]
         self._opd[self._ix(idx)] = opd * s

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..config.sections import CameraSpec
 
-def frame_time_s(camera_cfg) -> float:
+
+def frame_time_s(camera: CameraSpec) -> float:
     """Seconds between two frames (and between two DM commands): ``1 / camera.frame_rate_hz``."""
-    return 1.0 / float(camera_cfg.frame_rate_hz)
+    return 1.0 / float(camera.frame_rate_hz)
 
 
 class Camera:
@@ -20,10 +22,10 @@ class Camera:
     sigma = sqrt(background) photons, stays). Returns float32 photons.
     """
 
-    def __init__(self, camera_cfg):
-        self.background = float(camera_cfg.background_photons)
-        self.noise = bool(camera_cfg.noise)
-        self.subtract_background = bool(camera_cfg.subtract_background)
+    def __init__(self, camera: CameraSpec):
+        self.background = float(camera.background_photons)
+        self.noise = bool(camera.noise)
+        self.subtract_background = bool(camera.subtract_background)
 
     @property
     def offset(self) -> float:

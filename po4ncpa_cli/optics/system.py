@@ -23,6 +23,8 @@ import hcipy
 import numpy as np
 from omegaconf import DictConfig
 
+from ..config.sections import CameraSpec, CoronagraphSpec, DmSpec, TelescopeSpec, section
+
 # HCIPy's ELT segment pattern has an outer diameter of 39.14634 m; it is stretched to telescope.diameter_m.
 HCIPY_ELT_OUTER_DIAMETER_M = 39.14634
 
@@ -32,7 +34,7 @@ def spider_angles_deg() -> list[float]:
     return [60.0 * i + 30.0 for i in range(6)]
 
 
-def make_aperture_generator(tel: DictConfig, extra_spider_width_m: float = 0.0, outer_diameter_m=None, inner_diameter_m=None):
+def make_aperture_generator(tel: TelescopeSpec, extra_spider_width_m: float = 0.0, outer_diameter_m=None, inner_diameter_m=None):
     """Field generator of the telescope pupil (or, with the extra arguments, of a Lyot stop).
 
     ``tel.segmented``: ESO segment pattern with its central obscuration and six spiders, one of
@@ -94,11 +96,16 @@ def orthonormal_zernike_modes(grid, weights: np.ndarray, diameter_m: float, firs
 class OpticalSystem:
     """The telescope, modal DM, coronagraph and focal plane of one configuration.
 
-    Build it with :meth:`from_config`. Attributes are HCIPy objects or plain arrays; see the
-    module docstring for units and shapes.
+    Built from plain-number records (:mod:`po4ncpa_cli.config.sections`), or from a composed
+    config with :meth:`from_config`. ``camera`` gives the focal-plane sampling and the star's
+    photons per frame (its noise settings are the :class:`~po4ncpa_cli.optics.camera.Camera`'s).
+    Attributes are HCIPy objects or plain arrays; see the module docstring for units and shapes.
     """
 
-    cfg: DictConfig
+    telescope: TelescopeSpec
+    coronagraph: CoronagraphSpec
+    dm: DmSpec
+    camera: CameraSpec
 
     def __post_init__(self):
         # HCIPy reads ~/.hcipy/hcipy_config.yaml and ./hcipy_config.yaml, which could change FFT
@@ -107,27 +114,27 @@ class OpticalSystem:
 
     @classmethod
     def from_config(cls, cfg: DictConfig) -> "OpticalSystem":
-        return cls(cfg)
+        return cls(*(section(cfg, name) for name in ("telescope", "coronagraph", "dm", "camera")))
 
     # ---- geometry ------------------------------------------------------------------------
     @property
     def wavelength_m(self) -> float:
-        return float(self.cfg.telescope.wavelength_m)
+        return float(self.telescope.wavelength_m)
 
     @property
     def diameter_m(self) -> float:
-        return float(self.cfg.telescope.diameter_m)
+        return float(self.telescope.diameter_m)
 
     @cached_property
     def pupil_grid(self):
         """``N x N`` pupil grid spanning exactly D (HCIPy's vortex takes the grid extent as D)."""
-        return hcipy.make_pupil_grid(int(self.cfg.telescope.pupil_pixels), self.diameter_m)
+        return hcipy.make_pupil_grid(int(self.telescope.pupil_pixels), self.diameter_m)
 
     @cached_property
     def aperture(self) -> np.ndarray:
         """Pupil amplitude transmission in [0, 1], grey edges, shape ``(npix,)``."""
-        gen = make_aperture_generator(self.cfg.telescope)
-        return np.asarray(hcipy.evaluate_supersampled(gen, self.pupil_grid, int(self.cfg.telescope.supersampling)))
+        gen = make_aperture_generator(self.telescope)
+        return np.asarray(hcipy.evaluate_supersampled(gen, self.pupil_grid, int(self.telescope.supersampling)))
 
     @cached_property
     def pupil_weights(self) -> np.ndarray:
@@ -143,34 +150,34 @@ class OpticalSystem:
         ``lyot.spider_oversize`` D. For a circular telescope only the outer edge and, if
         non-zero, the inner obscuration apply.
         """
-        lyot = self.cfg.coronagraph.lyot
+        lyot = self.coronagraph.lyot
         D = self.diameter_m
         gen = make_aperture_generator(
-            self.cfg.telescope,
+            self.telescope,
             extra_spider_width_m=float(lyot.spider_oversize) * D,
             outer_diameter_m=float(lyot.outer_diameter) * D,
             inner_diameter_m=float(lyot.inner_diameter) * D,
         )
-        return np.asarray(hcipy.evaluate_supersampled(gen, self.pupil_grid, int(self.cfg.telescope.supersampling)))
+        return np.asarray(hcipy.evaluate_supersampled(gen, self.pupil_grid, int(self.telescope.supersampling)))
 
     @cached_property
     def modes(self) -> np.ndarray:
         """Orthonormal DM modes, shape ``(n_modes, npix)``; OPD = ``coeffs @ modes`` (metres)."""
-        dm = self.cfg.dm
+        dm = self.dm
         return orthonormal_zernike_modes(self.pupil_grid, self.aperture, self.diameter_m, int(dm.first_noll), int(dm.n_modes))
 
     @property
     def n_modes(self) -> int:
-        return int(self.cfg.dm.n_modes)
+        return int(self.dm.n_modes)
 
     @property
     def noll_indices(self) -> np.ndarray:
-        return np.arange(self.cfg.dm.first_noll, self.cfg.dm.first_noll + self.cfg.dm.n_modes)
+        return np.arange(self.dm.first_noll, self.dm.first_noll + self.dm.n_modes)
 
     @cached_property
     def focal_grid(self):
         """Detector grid in radians on sky: ``pixels_per_lambda_d`` px per lambda/D over +-field."""
-        cam = self.cfg.camera
+        cam = self.camera
         return hcipy.make_focal_grid(float(cam.pixels_per_lambda_d), float(cam.field_lambda_d),
                                      spatial_resolution=self.wavelength_m / self.diameter_m)
 
@@ -221,7 +228,7 @@ class OpticalSystem:
         """
         area = np.asarray(self.pupil_grid.weights)
         area = float(area if np.ndim(area) == 0 else area.mean())
-        return float(np.sqrt(self.cfg.camera.star_photons / (np.sum(self.aperture ** 2) * area)))
+        return float(np.sqrt(self.camera.star_photons / (np.sum(self.aperture ** 2) * area)))
 
     def pupil_field(self, residual_opd: np.ndarray) -> np.ndarray:
         """Complex pupil field ``(..., npix)`` for a residual OPD in metres (sqrt(photons)/m)."""
@@ -266,7 +273,7 @@ class HcipyEngine:
 
     def __init__(self, optics: OpticalSystem):
         self.optics = optics
-        cor = optics.cfg.coronagraph
+        cor = optics.coronagraph
         self.kind = str(cor.type)
         grid = optics.pupil_grid
         self.to_detector = hcipy.FraunhoferPropagator(grid, optics.focal_grid)

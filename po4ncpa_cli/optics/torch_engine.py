@@ -182,12 +182,9 @@ _OPERATOR_CACHE_SIZE = 4
 _CACHE_FORMAT = 2
 
 
-def _fingerprint(cfg) -> str:
-    """The config sections that determine the optics (telescope, coronagraph, camera, dm)."""
-    from omegaconf import OmegaConf
-
-    return "\n".join(OmegaConf.to_yaml(cfg[k], resolve=True) for k in ("telescope", "coronagraph", "camera", "dm")
-                     if k in cfg)
+def _fingerprint(optics) -> str:
+    """What determines the optics: the telescope, coronagraph, camera and DM records."""
+    return "\n".join(repr(getattr(optics, k)) for k in ("telescope", "coronagraph", "camera", "dm"))
 
 
 def _charges(cor) -> list[int]:
@@ -233,7 +230,7 @@ class TorchEngine:
         self.rdtype = _REAL_OF[dtype]
         self.method = method
         self.rank_rtol = float(rank_rtol)
-        cor = optics.cfg.coronagraph
+        cor = optics.coronagraph
         self.kind = str(cor.type)
         self.charges = _charges(cor)
         self.shape = tuple(int(s) for s in optics.pupil_grid.shape)
@@ -274,7 +271,7 @@ class TorchEngine:
         self.vortices = [self._vortex(c, dtype) for c in self.charges] if method == "transforms" else []
         self.rank = None
         if self.charges and method != "transforms":
-            key = (_fingerprint(optics.cfg), str(self.device), str(dtype), method, self.rank_rtol)
+            key = (_fingerprint(optics), str(self.device), str(dtype), method, self.rank_rtol)
             if key not in _OPERATORS:
                 while len(_OPERATORS) >= _OPERATOR_CACHE_SIZE:
                     _OPERATORS.pop(next(iter(_OPERATORS)))
@@ -282,7 +279,7 @@ class TorchEngine:
             self.rank, self.singular_values, self._right, self._left = _OPERATORS[key]
 
     def _vortex(self, charge: int, dtype) -> MultiScaleVortex:
-        q = int(self.optics.cfg.coronagraph.vortex_q)
+        q = int(self.optics.coronagraph.vortex_q)
         return MultiScaleVortex(hcipy.VortexCoronagraph(self.optics.pupil_grid, charge, q=q), self.optics.pupil_grid,
                                 self.device, dtype)
 
@@ -360,7 +357,7 @@ class TorchEngine:
         """Build the operators, or read them from ``$PO4NCPA_OPERATOR_CACHE`` if that is set.
 
         The disk cache is opt-in (``make bench`` points it at a temporary directory so that its
-        subprocesses build each system once); files are keyed by a hash of the optics config, the
+        subprocesses build each system once); files are keyed by a hash of the optics records, the
         method, dtype, rank cut-off and the HCIPy and torch versions.
         """
         folder = os.environ.get("PO4NCPA_OPERATOR_CACHE")

@@ -22,6 +22,7 @@ from typing import Optional
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
+from ..config.sections import section
 from ..optics.camera import Camera, frame_time_s
 from ..errors import ConfigError
 from ..ncpa.screens import STREAM_NCPA, STREAM_NOISE, NcpaScreen, episode_seed
@@ -46,6 +47,10 @@ def make_engine(cfg: DictConfig, optics: OpticalSystem):
 class Simulator:
     """B sub-environments sharing one optical system, each with its own NCPA and noise stream.
 
+    The one place where a composed config becomes physics: the optics, camera and NCPA screens
+    are built from the config's section records (:func:`po4ncpa_cli.config.sections.section`);
+    they never see the config itself.
+
     Arrays are batch-first: observations ``(B, ny, nx)`` float32 photons, commands and modal
     coefficients ``(B, n_modes)`` metres.
     """
@@ -57,18 +62,20 @@ class Simulator:
         self.num_envs = int(num_envs)
         self.optics = optics if optics is not None else OpticalSystem.from_config(cfg)
         self.engine = make_engine(cfg, self.optics)
-        self.camera = Camera(cfg.camera)
-        self.frame_time_s = frame_time_s(cfg.camera)
+        self.camera = Camera(self.optics.camera)
+        self.frame_time_s = frame_time_s(self.optics.camera)
+        #: The NCPA's record (:class:`~po4ncpa_cli.config.sections.NcpaSpec`).
+        self.ncpa_spec = section(cfg, "ncpa")
         self.max_command_m = float(cfg.dm.max_command_m)
         self.batched = cfg.sim.engine == "torch"
         if self.batched:
             from ..ncpa.torch_screens import TorchNcpa
 
-            self.ncpa = TorchNcpa(self.engine, cfg.ncpa, self.frame_time_s, self.num_envs, planned_frames(cfg))
+            self.ncpa = TorchNcpa(self.engine, self.ncpa_spec, self.frame_time_s, self.num_envs, planned_frames(cfg))
             self.screens = [_ScreenView(self.ncpa, b) for b in range(self.num_envs)]
             self._coeffs_cache = None
         else:
-            self.screens = [NcpaScreen(self.optics, cfg.ncpa, self.frame_time_s) for _ in range(self.num_envs)]
+            self.screens = [NcpaScreen(self.optics, self.ncpa_spec, self.frame_time_s) for _ in range(self.num_envs)]
         self.noise_rngs: list[Optional[np.random.Generator]] = [None] * self.num_envs
         self.dm = np.zeros((self.num_envs, self.optics.n_modes))
         self.episode = np.zeros(self.num_envs, dtype=np.int64)

@@ -155,6 +155,7 @@ def worker_method(job: dict[str, Any]) -> dict[str, Any]:
     import torch
 
     from ..config import compose
+    from ..config.sections import section
     from ..ncpa.screens import STREAM_NCPA, episode_seed
     from ..optics.system import OpticalSystem
     from ..ncpa.torch_screens import TorchNcpa
@@ -169,7 +170,7 @@ def worker_method(job: dict[str, Any]) -> dict[str, Any]:
     else:
         eng = TorchEngine(optics, device=job["device"], method=job["method"])
     build_s = time.perf_counter() - t0
-    ncpa = TorchNcpa(eng, cfg.ncpa, 0.1, B, 2)
+    ncpa = TorchNcpa(eng, section(cfg, "ncpa"), 0.1, B, 2)
     for b in range(B):
         ncpa.reset(b, episode_seed(0, b, STREAM_NCPA))
     opd = ncpa.opd
@@ -279,7 +280,7 @@ def main(argv=None) -> int:
     ranks = sorted({r["torch"].get("rank") for r in results["env"] if "rank" in r["torch"]})
     print(f"  (torch: low-rank operator, rank {', '.join(map(str, ranks))} per charge; frames over "
           f"{ep_t} x 21 steps of {args.batch} sub-environments after a warm-up episode. HCIPy: {ep_h} x 21 frames.)")
-    print(f"  Bar (issue 5): ratio >= 10 for SVC and VVC at batch 64.")
+    print("  Bar (issue 5): ratio >= 10 for SVC and VVC at batch 64.")
 
     if not args.no_protocol:
         scale = 10 if args.quick else 1
