@@ -15,7 +15,6 @@ from typing import Callable, Optional, Sequence
 from .config.compose import CONF_MODULE, HYDRA_VERSION_BASE, compose, with_local_searchpath
 from .errors import (EXIT_FAILURE, EXIT_INTERRUPT, EXIT_USAGE, INTERRUPTED, ConfigError, UserError, exit_on_error,
                      fail, first_line, os_error_line)
-from .io.resume import check_existing_run, claim_run_dir, expand_resume, release_claim
 
 # subcommand -> one-line description
 SUBCOMMANDS: dict[str, str] = {
@@ -38,8 +37,21 @@ def usage() -> str:
 _FLAGS_WITH_VALUE = {"--config-path", "-cp", "--config-name", "-cn", "--config-dir", "-cd",
                      "--cfg", "-c", "--package", "-p", "--info", "-i", "--shell-completion", "-sc",
                      "--experimental-rerun"}
+# Hydra flags that swap the config source or read a file (--experimental-rerun unpickles one): the
+# configs come from the package and the site directories only.
+_REFUSED_FLAGS = {"--config-path", "-cp", "--config-name", "-cn", "--config-dir", "-cd", "--experimental-rerun"}
 # Flags for which no job runs, so nothing needs validating.
 _NO_JOB_FLAGS = {"--help", "-h", "--hydra-help", "--version", "--shell-completion", "-sc", "--info", "-i"}
+
+
+def check_flags(args: Sequence[str]) -> None:
+    """:class:`UserError` for a Hydra flag of :data:`_REFUSED_FLAGS` (also as ``--flag=value``)."""
+    for arg in args:
+        name = arg.split("=", 1)[0]
+        if name in _REFUSED_FLAGS:
+            raise UserError(f"{name} is not accepted: po4ncpa reads its configs from the package and from site "
+                            "configs (local=<name> in conf/local/ or $PO4NCPA_CONF_DIR/local/); choose a subcommand's "
+                            "config with `po4ncpa <subcommand>`")
 
 
 def split_overrides(args: Sequence[str]) -> tuple[list[str], bool, bool]:
@@ -85,12 +97,50 @@ def _expand_sweeps(overrides: list[str]) -> list[list[str]]:
     return out
 
 
+def subcommand_checks(config_name: str) -> list:
+    """The range checks a subcommand's job adds to the common ones (``validate(cfg, extra)``)."""
+    if config_name == "train":
+        from .agents.po4ncpa import AGENT_CHECKS
+
+        return list(AGENT_CHECKS)
+    if config_name == "evaluate":
+        from .commands.evaluate import EXTRA_CHECKS
+
+        return list(EXTRA_CHECKS)
+    return []
+
+
+def _check_added_keys(config_name: str, overrides: list[str], cfg) -> None:
+    """``+key=value`` / ``++key=value`` must not bring in a key the config does not declare (nothing
+    would read it: a misspelling). Hydra's own keys and config groups (``+experiment=...``) may."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from omegaconf import OmegaConf
+
+    parsed = OverridesParser.create().parse_overrides(overrides)
+    choices = OmegaConf.to_container(cfg.hydra.runtime.choices) if "hydra" in cfg else {}
+    for i, ov in enumerate(parsed):
+        key = ov.key_or_group
+        if not (ov.is_add() or ov.is_force_add()) or key.startswith("hydra") or key in choices:
+            continue
+        base = compose(config_name, overrides[:i] + overrides[i + 1:])
+        if OmegaConf.select(base, key, default="__absent__") == "__absent__":
+            raise ConfigError(f"{ov.input_line.split('=')[0]}: {key} is not a config key, so nothing would read it "
+                              "(check its spelling; `po4ncpa <subcommand> --cfg job` lists them)")
+
+
 def check_overrides(config_name: str, overrides: list[str], multirun: bool):
-    """Compose and validate as the job will; raises :class:`ConfigError` with one line. Returns
+    """Compose and validate as the job will, the subcommand's own range checks included, every
+    job of a sweep before the first starts; raises :class:`ConfigError` with one line. Returns
     the composed config of a single run (None for a multirun)."""
+    from .config import validate
+    from .io.resume import check_existing_run
+
     cfg = None
+    extra = subcommand_checks(config_name)
     for variant in (_expand_sweeps(overrides) if multirun else [overrides]):
         cfg = compose(config_name, variant, return_hydra_config=True)
+        validate(cfg, extra)
+        _check_added_keys(config_name, variant, cfg)
         if multirun:
             _check_job_dir_name(cfg)
             if config_name == "train":
@@ -186,6 +236,13 @@ def subcommand_run(sub: str) -> Callable:
 def main(argv: Optional[Sequence[str]] = None) -> None:
     """The console script; Ctrl-C at any moment ends it with one line and status 130."""
     try:
+        os.getcwd()
+    except OSError:  # checked before torch is imported: its MKL aborts the process without a cwd
+        fail("the working directory no longer exists (deleted or unmounted): cd to an existing directory and rerun",
+             EXIT_FAILURE)
+    from .io.resume import release_claim
+
+    try:
         _main(argv)
     except KeyboardInterrupt:
         fail(INTERRUPTED, EXIT_INTERRUPT)
@@ -194,6 +251,8 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
 
 
 def _main(argv: Optional[Sequence[str]] = None) -> None:
+    from .io.resume import check_existing_run, claim_run_dir, expand_resume, release_claim
+
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] not in SUBCOMMANDS:
         if args and args[0] in ("-h", "--help"):
@@ -204,6 +263,10 @@ def _main(argv: Optional[Sequence[str]] = None) -> None:
         print(usage(), file=sys.stderr)
         sys.exit(EXIT_USAGE)
     sub, rest = args[0], args[1:]
+    try:
+        check_flags(rest)
+    except UserError as exc:
+        fail(str(exc))
     overrides, multirun, runs_job = split_overrides(rest)
     if sub == "train":
         try:

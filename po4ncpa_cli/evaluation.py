@@ -32,14 +32,12 @@ from .config import to_yaml
 from .devices import resolve_device
 from .errors import UserError
 from .io.checkpoint import checkpoint_dir, load_agent
+from .io import summary as summary_layout
 from .io.storage import package_versions, run_metadata, write_episodes, write_json_atomic, write_text_atomic
 from .metrics import radial_orders, raw_contrast, summarize_controller
 from .optics.system import OpticalSystem
 from .runner import run_controllers
 from .sim.simulator import Simulator
-
-SUMMARY_SCHEMA = "po4ncpa-eval-summary"
-SUMMARY_SCHEMA_VERSION = 1
 
 
 @dataclass(frozen=True)
@@ -75,13 +73,14 @@ def checkpoint_path(run_dir: Path, which: str) -> Path:
     return Path(which)
 
 
-def load_trained_agent(run_dir: Path, cfg: DictConfig, spec, device, which: str):
+def load_trained_agent(run_dir: Path, cfg: DictConfig, spec, device, which: str, run_cfg: DictConfig):
     """``(agent, checkpoint path or None)``: the run's trained agent (``agent.name`` of the run).
 
     PO4NCPA comes from ``evaluate.checkpoint`` (``best`` by default; ``latest`` with a note when
     the run has no best checkpoint yet) in evaluation mode (no exploration). A baseline trained
     "agent" (``agent=open_loop`` and the like) has no checkpoint and is built from its config.
-    :class:`UserError` when the checkpoint is missing.
+    :class:`UserError` when the checkpoint is missing or was trained on another system than the
+    run's own config ``run_cfg`` records (command-line overrides aside).
     """
     if cfg.agent.name in BASELINES:
         return make_agent(cfg.agent, spec, device=device, seed=int(cfg.seed)), None
@@ -95,7 +94,7 @@ def load_trained_agent(run_dir: Path, cfg: DictConfig, spec, device, which: str)
     if not path.is_file():
         hint = " (evaluate.checkpoint=latest picks latest.pt)" if which == "best" else ""
         raise UserError(f"run={run_dir}: no checkpoint {path}{hint}")
-    return load_agent(path, spec, device=device), path
+    return load_agent(path, spec, device=device, system=run_cfg), path
 
 
 def controller_labels(cfg: DictConfig) -> list[str]:
@@ -111,14 +110,16 @@ def controller_labels(cfg: DictConfig) -> list[str]:
     return labels
 
 
-def build_controllers(run_dir: Path, cfg: DictConfig, spec, device) -> tuple[dict[str, Any], Optional[Path]]:
+def build_controllers(run_dir: Path, cfg: DictConfig, spec, device,
+                      run_cfg: DictConfig) -> tuple[dict[str, Any], Optional[Path]]:
     """``({label: Agent}, checkpoint)`` for :func:`controller_labels`: the run's agent from its
-    checkpoint, each baseline with its own ``conf/agent/<name>.yaml``."""
+    checkpoint (which must match the system of ``run_cfg``, the run's own config), each baseline
+    with its own ``conf/agent/<name>.yaml``."""
     out: dict[str, Any] = {}
     checkpoint = None
     for label in controller_labels(cfg):
         if label == str(cfg.agent.name) and "agent" in cfg.evaluate.controllers:
-            out[label], checkpoint = load_trained_agent(run_dir, cfg, spec, device, str(cfg.evaluate.checkpoint))
+            out[label], checkpoint = load_trained_agent(run_dir, cfg, spec, device, str(cfg.evaluate.checkpoint), run_cfg)
         else:
             out[label] = make_baseline(label, spec)
     return out, checkpoint
@@ -226,8 +227,8 @@ def build_summary(cfg: DictConfig, run_dir: Path, eval_dir: Path, protocol: Prot
 
     noll = [int(j) for j in optics.noll_indices]
     return {
-        "schema": SUMMARY_SCHEMA,
-        "schema_version": SUMMARY_SCHEMA_VERSION,
+        "schema": summary_layout.SCHEMA,
+        "schema_version": summary_layout.SCHEMA_VERSION,
         "created": datetime.now(timezone.utc).isoformat(),
         "run": str(Path(run_dir).resolve()),
         "eval_dir": str(eval_dir),
@@ -269,18 +270,19 @@ def write_outputs(eval_dir: Path, cfg: DictConfig, protocol: Protocol, episodes:
     return paths
 
 
-def evaluate(cfg: DictConfig, run_dir: Path, eval_dir: Path, overrides: Sequence[str] = (),
+def evaluate(cfg: DictConfig, run_cfg: DictConfig, run_dir: Path, eval_dir: Path, overrides: Sequence[str] = (),
              log=print) -> tuple[dict[str, Any], dict[str, list[dict]]]:
-    """Evaluate with the merged config ``cfg`` (``eval``, ``evaluate`` sections included); write
-    ``eval_dir``; return ``(summary, {controller: episodes})``. ``overrides`` (the command
-    line's) are recorded in ``overrides.yaml``."""
+    """Evaluate with the merged config ``cfg`` (``eval``, ``evaluate`` sections included) the
+    run in ``run_dir`` whose own config is ``run_cfg``; write ``eval_dir``; return ``(summary,
+    {controller: episodes})``. ``overrides`` (the command line's) are recorded in
+    ``overrides.yaml``."""
     t0 = time.time()
     protocol = Protocol.from_config(cfg)
     optics = OpticalSystem.from_config(cfg)
     device = resolve_device(str(cfg.device))
     sim = Simulator(cfg, num_envs=len(controller_labels(cfg)) * batch_episodes(cfg, protocol), optics=optics)
     spec = AgentSpec.from_simulator(sim)
-    controllers, checkpoint = build_controllers(run_dir, cfg, spec, device)
+    controllers, checkpoint = build_controllers(run_dir, cfg, spec, device, run_cfg)
     log(f"po4ncpa evaluate: {cfg.coronagraph.type} {protocol.mode}, {protocol.episodes} episodes x {protocol.steps} "
         f"frames (first {protocol.discard} left out), controllers {', '.join(controllers)}, engine {cfg.sim.engine}")
     episodes, reference_psf = simulate(cfg, controllers, protocol, sim, log=log)

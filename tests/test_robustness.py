@@ -15,15 +15,18 @@ calls a library function (``kind="api"``). ``sees`` is the exact line the user s
 from __future__ import annotations
 
 import errno
+import functools
+import json
 import os
 import pickle
 import re
 import shutil
 import subprocess
 import sys
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Any, Callable, Optional
 
 import h5py
 import numpy as np
@@ -134,6 +137,10 @@ def canary(tmp: Path) -> Path:
     return tmp / "CODE_WAS_EXECUTED"
 
 
+def pickled_code_file(tmp: Path) -> None:
+    (tmp / "config.pickle").write_bytes(pickle.dumps(Canary(canary(tmp))))
+
+
 def pickled_code_h5(tmp: Path) -> None:
     """A po4ncpa episode file whose attribute and an opaque dataset hold a live pickle."""
     write_good_h5(tmp / "bad.h5")
@@ -234,6 +241,47 @@ def run_with(checkpoint_setup: Callable[[Path], None], name: str = "best.pt") ->
     return setup
 
 
+def checkpoint_of(*overrides: str) -> Callable[[Path], None]:
+    """A checkpoint (valid agent config, no networks) of a run trained with ``TINY + overrides``."""
+
+    def setup(tmp: Path) -> None:
+        from po4ncpa_cli.config import compose, to_yaml
+
+        cfg = compose("train", [*TINY, *overrides])
+        payload = checkpoint_payload(agent_config_yaml=to_yaml(cfg.agent))
+        payload["config_yaml"] = to_yaml(cfg)
+        write_checkpoint(tmp, payload)
+
+    return setup
+
+
+def edited_run_config(*overrides: str) -> Callable[[Path], None]:
+    """A run trained with ``TINY`` (checkpoint) whose ``.hydra/config.yaml`` now says ``TINY + overrides``."""
+
+    def setup(tmp: Path) -> None:
+        from po4ncpa_cli.config import compose, to_yaml
+
+        run_with(checkpoint_of())(tmp)
+        (tmp / "run" / ".hydra" / "config.yaml").write_text(to_yaml(compose("train", [*TINY, *overrides])))
+
+    return setup
+
+
+def run_config_with(edit: Callable[[dict], None]) -> Callable[[Path], None]:
+    """A run whose ``.hydra/config.yaml`` (of ``TINY``) is changed by ``edit(dict)``."""
+
+    def setup(tmp: Path) -> None:
+        import yaml
+
+        run_with(checkpoint_of())(tmp)
+        path = tmp / "run" / ".hydra" / "config.yaml"
+        cfg = yaml.safe_load(path.read_text())
+        edit(cfg)
+        path.write_text(yaml.safe_dump(cfg))
+
+    return setup
+
+
 def resumable_run(tmp: Path) -> None:
     """A run directory of a tiny config with a checkpoint (no networks: it is refused later)."""
     from po4ncpa_cli.config import compose, to_yaml
@@ -244,16 +292,35 @@ def resumable_run(tmp: Path) -> None:
     write_checkpoint(tmp, payload)
 
 
-def evaluated_run(tmp: Path) -> Path:
-    """A baseline run (agent = open loop) with one tiny evaluation; its eval directory."""
+def resumable_run_at(name: str) -> Callable[[Path], None]:
+    """:func:`resumable_run`, moved to ``tmp / name`` (a multirun job's name, non-ASCII letters)."""
+
+    def setup(tmp: Path) -> None:
+        resumable_run(tmp)
+        (tmp / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp / "run").rename(tmp / name)
+
+    return setup
+
+
+@functools.lru_cache(maxsize=None)
+def _evaluated_template() -> Path:
+    """One baseline run (agent = open loop) with one tiny evaluation, made once per test session."""
     from po4ncpa_cli.config import compose, to_yaml
     from po4ncpa_cli.commands.evaluate import evaluate_run
 
-    run = tmp / "run"
+    run = Path(tempfile.mkdtemp(prefix="po4ncpa-evaluated-")) / "run"
     (run / ".hydra").mkdir(parents=True)
     (run / ".hydra" / "config.yaml").write_text(to_yaml(compose("train", [*TINY, "agent=open_loop"])))
-    eval_dir, _ = evaluate_run(run, ["eval.static.episodes=1", "eval.static.steps=3", "eval.static.discard=1",
-                                     "evaluate.report=false"], log=lambda *a: None)
+    evaluate_run(run, ["eval.static.episodes=1", "eval.static.steps=3", "eval.static.discard=1",
+                       "evaluate.report=false"], log=lambda *a: None)
+    return run
+
+
+def evaluated_run(tmp: Path) -> Path:
+    """A copy of :func:`_evaluated_template` at ``tmp/run``; its eval directory."""
+    shutil.copytree(_evaluated_template(), tmp / "run")
+    (eval_dir,) = (tmp / "run" / "eval").iterdir()
     return eval_dir
 
 
@@ -267,6 +334,47 @@ def evaluation_with(make_bad: Callable[[Path], None]) -> Callable[[Path], None]:
             shutil.copyfile(tmp / "bad.h5", f)
 
     return setup
+
+
+def summary_edited(edit: Callable[[dict], Any]) -> Callable[[Path], None]:
+    """An evaluated run whose ``summary.json`` is changed by ``edit(summary)`` (in place)."""
+
+    def setup(tmp: Path) -> None:
+        path = evaluated_run(tmp) / "summary.json"
+        summary = json.loads(path.read_text())
+        edit(summary)
+        path.write_text(json.dumps(summary))
+
+    return setup
+
+
+def evaluation_file(path: str, data: bytes) -> Callable[[Path], None]:
+    """An evaluated run with ``data`` written to ``path`` (relative to the eval directory)."""
+
+    def setup(tmp: Path) -> None:
+        (evaluated_run(tmp) / path).write_bytes(data)
+
+    return setup
+
+
+def empty_image_in_episode_files(tmp: Path) -> None:
+    """An evaluated run whose episode files hold an empty ``mean_image_noiseless`` in every episode."""
+    eval_dir = evaluated_run(tmp)
+    for path in eval_dir.glob("episodes_*.h5"):
+        with h5py.File(path, "r+") as f:
+            for group in f["episodes"].values():
+                del group["mean_image_noiseless"]
+                group["mean_image_noiseless"] = np.zeros((0,))
+
+
+def deleted_cwd(tmp: Path) -> None:
+    (tmp / "gone").mkdir()
+    os.chdir(tmp / "gone")
+    (tmp / "gone").rmdir()
+
+
+def no_sweep_dir(tmp: Path) -> None:
+    assert not (tmp / "sweep").exists(), "a refused sweep started a job"
 
 
 def run_record_intact(tmp: Path) -> None:
@@ -431,6 +539,15 @@ CASES: list[Case] = [
     # ---- configuration: unknown options
     Case("unknown-subcommand", "unknown subcommand", ["frobnicate"],
          "po4ncpa: error: unknown subcommand 'frobnicate'; choose one of: train, evaluate, report, inspect"),
+    Case("hydra-rerun-flag", "Hydra's `--experimental-rerun` with a pickle carrying code (would create a file)",
+         ["train", "--experimental-rerun", "{tmp}/config.pickle"],
+         "po4ncpa: error: --experimental-rerun is not accepted: po4ncpa reads its configs from the package and from "
+         "site configs (local=<name> in conf/local/ or $PO4NCPA_CONF_DIR/local/); choose a subcommand's config with "
+         "`po4ncpa <subcommand>`", setup=pickled_code_file, check=no_canary),
+    Case("hydra-config-dir-flag", "Hydra's `--config-dir` (another config source)", ["inspect", "--config-dir={tmp}"],
+         "po4ncpa: error: --config-dir is not accepted: po4ncpa reads its configs from the package and from site "
+         "configs (local=<name> in conf/local/ or $PO4NCPA_CONF_DIR/local/); choose a subcommand's config with "
+         "`po4ncpa <subcommand>`"),
     Case("unknown-key", "misspelt key", ["inspect", "telescope.pupil_pixel=64"],
          f"po4ncpa: error: telescope.pupil_pixel {NOT_KEY}"),
     Case("unknown-top-key", "unknown top-level key", ["train", "episodes=3"], f"po4ncpa: error: episodes {NOT_KEY}"),
@@ -454,18 +571,54 @@ CASES: list[Case] = [
     Case("range-negative", "negative pupil sampling", ["inspect", "telescope.pupil_pixels=-3"],
          "po4ncpa: error: telescope.pupil_pixels=-3 is not allowed: must be an integer in [16, 2048]"),
     Case("range-zero", "zero Fried parameter", ["inspect", "ncpa.r0_m=0"],
-         "po4ncpa: error: ncpa.r0_m=0 is not allowed: must be > 0 metres"),
+         "po4ncpa: error: ncpa.r0_m=0 is not allowed: must be > 0 metres (at least 1e-06 m: a smaller r0 overflows Cn^2)"),
     Case("range-modes", "more modes than the basis has", ["inspect", "dm.n_modes=300"],
          "po4ncpa: error: dm.n_modes=300 is not allowed: must be an integer in [1, 231 - dm.first_noll + 1] "
          "(the basis has Noll indices up to 231)"),
     Case("range-seed", "negative seed", ["train", "seed=-1"],
-         "po4ncpa: error: seed=-1 is not allowed: must be a non-negative integer"),
+         "po4ncpa: error: seed=-1 is not allowed: must be a non-negative integer below 2**63"),
     Case("range-device", "unknown device", ["train", "device=tpu"],
          "po4ncpa: error: device='tpu' is not allowed: must be one of auto, cpu, cuda"),
     Case("range-nan", "NaN in the config", ["inspect", "ncpa.r0_m=nan"],
          "po4ncpa: error: ncpa.r0_m=nan is not allowed: must be a finite number"),
     Case("range-inf", "infinite photon flux", ["inspect", "camera.star_photons=inf"],
          "po4ncpa: error: camera.star_photons=inf is not allowed: must be a finite number"),
+    Case("range-seed-too-wide", "a seed wider than 64 bits", ["train", "seed=18446744073709551616"],
+         "po4ncpa: error: seed=18446744073709551616 is not allowed: must be a non-negative integer below 2**63"),
+    Case("range-r0-overflow", "a Fried parameter so small that Cn^2 overflows", ["inspect", "ncpa.r0_m=1e-300"],
+         "po4ncpa: error: ncpa.r0_m=1e-300 is not allowed: must be > 0 metres (at least 1e-06 m: a smaller r0 "
+         "overflows Cn^2)"),
+    Case("range-photons-poisson", "more photons than the Poisson sampler takes", ["inspect", "camera.star_photons=1e20"],
+         "po4ncpa: error: camera.star_photons=1e+20 is not allowed: must be > 0 and < 1e+18 photons per frame (what the "
+         "Poisson sampler takes)"),
+    Case("range-steps-terabytes", "episodes whose frames would need terabytes", ["inspect", "sim.episode_steps=1000000000"],
+         "po4ncpa: error: sim.episode_steps=1000000000 is not allowed: must be an integer in [1, 100000]"),
+    Case("range-eval-steps-terabytes", "evaluation episodes whose frames would need terabytes",
+         ["evaluate", "run={tmp}/nowhere", "eval.dynamic.steps=1000000000"],
+         "po4ncpa: error: eval.dynamic.steps=1000000000 is not allowed: must be an integer in [2, 100000]"),
+    Case("range-no-pixel", "a focal plane without a pixel", ["inspect", "camera.field_lambda_d=0.1"],
+         "po4ncpa: error: camera.field_lambda_d=0.1 is not allowed: must be in (0, 64] and >= 1 / "
+         "camera.pixels_per_lambda_d (at least one pixel each side of the axis)"),
+    Case("range-wind-endless", "a wind so fast that the frozen-flow screen could never be drawn",
+         ["inspect", "ncpa.wind_speed_m_s=1e9"],
+         "po4ncpa: error: ncpa.wind_speed_m_s=1000000000.0 is not allowed: must be in [0, telescope.diameter_m x "
+         "camera.frame_rate_hz] m/s (the screen moves at most one pupil diameter a frame)"),
+    Case("bool-for-int", "a boolean where an integer is expected", ["train", "agent.action_history=true"],
+         "po4ncpa: error: agent.action_history=True is not allowed: must be 1 or 2"),
+    Case("bool-for-seed", "a boolean for the seed", ["train", "seed=true"],
+         "po4ncpa: error: seed=True is not allowed: must be a non-negative integer below 2**63"),
+    Case("agent-range-in-sweep", "an agent value out of range in the second job of a sweep",
+         ["train", "-m", "agent.h_min=2,0", "hydra.sweep.dir={tmp}/sweep"],
+         "po4ncpa: error: agent.h_min=0 is not allowed: must be an integer >= 1", check=no_sweep_dir),
+    Case("eval-range-in-sweep", "an evaluation protocol value out of range in a sweep",
+         ["evaluate", "-m", "run={tmp}/nowhere", "eval.static.episodes=1,0", "hydra.sweep.dir={tmp}/sweep"],
+         "po4ncpa: error: eval.static.episodes=0 is not allowed: must be an integer >= 1", check=no_sweep_dir),
+    Case("plus-misspelt-key", "a misspelt key added with `+`", ["train", "+agent.hmin=3"],
+         "po4ncpa: error: +agent.hmin: agent.hmin is not a config key, so nothing would read it (check its spelling; "
+         "`po4ncpa <subcommand> --cfg job` lists them)"),
+    Case("force-add-misspelt-key", "a misspelt key forced in with `++`", ["train", "++agent.hmin=3"],
+         "po4ncpa: error: ++agent.hmin: agent.hmin is not a config key, so nothing would read it (check its spelling; "
+         "`po4ncpa <subcommand> --cfg job` lists them)"),
     Case("range-episodes", "zero training episodes", ["train", "train.episodes=0"],
          "po4ncpa: error: train.episodes=0 is not allowed: must be an integer >= 1"),
     Case("range-budget", "negative time budget", ["train", "train.max_minutes=-5"],
@@ -480,6 +633,13 @@ CASES: list[Case] = [
          "system allows 255): move fixed settings into a config file (experiment=..., local=...) or name the jobs by "
          "number: 'hydra.sweep.subdir=${hydra.job.num}'", shown="po4ncpa inspect -m seed=0,1 telescope.name=<250 x>"),
     # ---- files and directories
+    Case("name-too-long", "output directory name longer than the file system allows",
+         ["inspect", *TINY, "inspect.screens=1", "hydra.run.dir={tmp}/" + "x" * 300],
+         "po4ncpa: error: {tmp}/" + "x" * 300 + ": File name too long", exit=1,
+         shown="po4ncpa inspect telescope=tiny ... hydra.run.dir=<300 x>"),
+    Case("cwd-deleted", "working directory deleted before the command", ["inspect", *TINY, "inspect.screens=1"],
+         "po4ncpa: error: the working directory no longer exists (deleted or unmounted): cd to an existing directory "
+         "and rerun", exit=1, setup=deleted_cwd),
     Case("unwritable-output", "output directory that cannot be created",
          ["inspect", *TINY, "inspect.screens=1", "hydra.run.dir=/proc/po4ncpa/x"],
          "po4ncpa: error: /proc/po4ncpa: No such file or directory", exit=1),
@@ -506,6 +666,24 @@ CASES: list[Case] = [
     Case("run-ckpt-hollow", "po4ncpa checkpoint missing its networks", ["evaluate", "run={tmp}/run"],
          "po4ncpa: error: {tmp}/run/checkpoints/best.pt: incomplete or malformed po4ncpa checkpoint ('agent_config_yaml')",
          setup=run_with(lambda t: write_checkpoint(t, checkpoint_payload()))),
+    Case("run-ckpt-other-system", "checkpoint of a run with another coronagraph (`evaluate.checkpoint=` or copied in)",
+         ["evaluate", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/checkpoints/best.pt: trained on another system than this run's config: "
+         "coronagraph.type='vvc' (here 'svc')", setup=run_with(checkpoint_of("coronagraph=vvc"))),
+    Case("run-config-edited", "run config edited after training (another Fried parameter)", ["evaluate", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/checkpoints/best.pt: trained on another system than this run's config: "
+         "ncpa.r0_m=95.0 (here 50.0)", setup=edited_run_config("ncpa.r0_m=50.0")),
+    Case("run-config-no-section", "run config without its telescope section", ["evaluate", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/.hydra/config.yaml: section 'telescope' is missing or malformed (Missing key "
+         "telescope)", setup=run_config_with(lambda c: c.pop("telescope"))),
+    Case("run-config-scalar-section", "run config with a number where the DM section belongs",
+         ["evaluate", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/.hydra/config.yaml: section 'dm' is missing or malformed (dm is 3, not a section)",
+         setup=run_config_with(lambda c: c.update(dm=3))),
+    Case("run-config-broken-interpolation", "run config with an interpolation to nowhere",
+         ["evaluate", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/.hydra/config.yaml: section 'ncpa' is missing or malformed (Interpolation key "
+         "'nowhere' not found)", setup=run_config_with(lambda c: c["ncpa"].update(r0_m="${nowhere}"))),
     # ---- po4ncpa train: resuming and training failures
     Case("resume-missing", "`resume=` pointing nowhere", ["train", "resume={tmp}/nowhere"],
          "po4ncpa: error: resume={tmp}/nowhere: no such directory"),
@@ -523,6 +701,16 @@ CASES: list[Case] = [
          "po4ncpa: error: {tmp}/run holds a run trained with coronagraph.type='svc', not 'vvc': resume it with its own "
          "config (po4ncpa train resume={tmp}/run) or train in another directory", setup=resumable_run,
          check=run_record_intact),
+    Case("resume-multirun-job-dir", "resuming a multirun job directory (its name holds `=` and `,`), with another system",
+         ["train", "resume={tmp}/sweep/seed=0,dm.n_modes=5", "coronagraph=vvc"],
+         "po4ncpa: error: {tmp}/sweep/seed=0,dm.n_modes=5 holds a run trained with coronagraph.type='svc', not 'vvc': "
+         "resume it with its own config (po4ncpa train resume={tmp}/sweep/seed=0,dm.n_modes=5) or train in another "
+         "directory", setup=resumable_run_at("sweep/seed=0,dm.n_modes=5")),
+    Case("resume-non-ascii-dir", "resuming a run directory with non-ASCII letters and a space, with another system",
+         ["train", "resume={tmp}/résumé run", "coronagraph=vvc"],
+         "po4ncpa: error: {tmp}/résumé run holds a run trained with coronagraph.type='svc', not 'vvc': resume it with "
+         "its own config (po4ncpa train resume='{tmp}/résumé run') or train in another directory",
+         setup=resumable_run_at("résumé run")),
     Case("relaunch-other-config", "relaunching into a run directory with another system",
          ["train", *TINY, "ncpa=dynamic", "hydra.run.dir={tmp}/run"],
          "po4ncpa: error: {tmp}/run holds a run trained with ncpa.mode='static', not 'dynamic': resume it "
@@ -566,6 +754,32 @@ CASES: list[Case] = [
     Case("report-foreign-h5", "evaluation whose episode files have a foreign layout", ["report", "run={tmp}/run"],
          "po4ncpa: error: {tmp}/run/eval/.../episodes_open_loop.h5: unreadable episode file ('Dataset' object has no "
          "attribute 'keys')", setup=evaluation_with(episodes_not_a_group_h5)),
+    Case("report-h5-empty-image", "evaluation whose episode files hold an empty image dataset",
+         ["report", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/eval/.../episodes_open_loop.h5: dataset mean_image_noiseless is not one image of "
+         "the same shape per episode (shape (0,))", setup=empty_image_in_episode_files),
+    # ---- summary.json and train_log.csv given to po4ncpa report
+    Case("report-summary-wrong-type", "summary.json with text where a Strehl belongs", ["report", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/eval/.../summary.json: not a valid po4ncpa evaluation summary "
+         "(controllers.open_loop.strehl_percent is 'high', expected a number)",
+         setup=summary_edited(lambda s: s["controllers"]["open_loop"].update(strehl_percent="high"))),
+    Case("report-summary-missing-key", "summary.json without its protocol", ["report", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/eval/.../summary.json: not a valid po4ncpa evaluation summary (protocol is missing)",
+         setup=summary_edited(lambda s: s.pop("protocol"))),
+    Case("report-summary-short-list", "summary.json with a per-mode list shorter than the modes",
+         ["report", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/eval/.../summary.json: not a valid po4ncpa evaluation summary "
+         "(controllers.fitting.modal_rms_nm has 2 entries, noll_indices 5)",
+         setup=summary_edited(lambda s: s["controllers"]["fitting"].update(modal_rms_nm=[0.0, 1.0]))),
+    Case("report-summary-not-utf8", "summary.json that is not UTF-8", ["report", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/eval/.../summary.json: unreadable summary ('utf-8' codec can't decode byte 0xff in "
+         "position 0: invalid start byte)", setup=evaluation_file("summary.json", b"\xff\xfe{}")),
+    Case("report-log-not-utf8", "train_log.csv that is not UTF-8", ["report", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/train_log.csv: unreadable training log ('utf-8' codec can't decode byte 0xff in "
+         "position ...)", setup=evaluation_file("../../train_log.csv", b"episode,frames\n\xff\xfe,1\n")),
+    Case("report-log-extra-cells", "train_log.csv with a row longer than its header", ["report", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/train_log.csv: row 2 has more cells than the header",
+         setup=evaluation_file("../../train_log.csv", b"episode,frames\n0,20\n1,40,7\n")),
     # ---- episode files (HDF5), read by po4ncpa_cli.io.storage.read_episodes
     Case("h5-missing", "episode file that does not exist", ["read_episodes('bad.h5')  # no such file"],
          "StorageError: {tmp}/bad.h5: no such episode file", kind="api", call=read_bad_h5, exit="StorageError"),
@@ -709,6 +923,23 @@ def test_bad_input(case: Case, tmp_path, monkeypatch, capfd):
         case.check(tmp_path)
 
 
+def test_report_of_an_evaluation_without_the_agent(tmp_path):
+    """``evaluate.controllers`` without the run's agent is a valid evaluation: its report (and
+    every later one on the run) is written, about the controllers it has."""
+    from po4ncpa_cli.commands.evaluate import evaluate_run
+    from po4ncpa_cli.config import compose, to_yaml
+    from po4ncpa_cli.report.markdown import report_path
+
+    run = tmp_path / "run"
+    (run / ".hydra").mkdir(parents=True)
+    (run / ".hydra" / "config.yaml").write_text(to_yaml(compose("train", [*TINY, "agent=open_loop"])))
+    eval_dir, summary = evaluate_run(run, ["eval.static.episodes=1", "eval.static.steps=3", "eval.static.discard=1",
+                                           "evaluate.controllers=[fitting]"], log=lambda *a: None)
+    assert list(summary["controllers"]) == ["fitting"] and (eval_dir / "report.md").is_file()
+    assert report_path(run) == [eval_dir / "report.md"]
+    assert "| fitting | " in (eval_dir / "report.md").read_text()
+
+
 def test_pickled_code_cases_are_live(tmp_path):
     """The crafted pickles do run code when loaded unsafely, so the cases above can fail."""
     import torch
@@ -723,6 +954,7 @@ def test_pickled_code_cases_are_live(tmp_path):
     assert canary(tmp_path).exists()
 
 
+@pytest.mark.slow  # 13 s; the fast suite keeps the injected full-disk cases (train-full-disk and others)
 @pytest.mark.skipif(shutil.which("unshare") is None or os.geteuid() != 0, reason="needs unshare and root for a tmpfs")
 def test_real_full_disk_is_one_line(tmp_path):
     """A real full disk (a 16 KiB tmpfs in a private mount namespace): one line, exit 1."""

@@ -326,6 +326,36 @@ def test_operator_disk_cache_round_trip(tmp_path, monkeypatch):
     np.testing.assert_array_equal(TorchEngine(optics).science_images(opd), built)
 
 
+def test_a_bad_operator_cache_file_is_rebuilt(tmp_path, monkeypatch, capfd):
+    """A truncated, corrupt or foreign cache file is reported in one line and rebuilt: the images
+    are those of the first build and the file is valid again (the rebuild is the first build's
+    result handed back, to keep the test short; that it is called is what is checked)."""
+    import po4ncpa_cli.optics.torch_engine as te
+
+    optics = cached_optics("telescope=tiny", "coronagraph=svc")
+    opd = random_opds(optics, n_screens=1)
+    monkeypatch.setenv("PO4NCPA_OPERATOR_CACHE", str(tmp_path))
+    monkeypatch.setattr(te, "_OPERATORS", {})
+    first = TorchEngine(optics)
+    built = first.science_images(opd)
+    (cached,) = tmp_path.glob("operator-*.pt")
+    operators = (first.rank, first.singular_values, first._right, first._left)
+    rebuilds = []
+    monkeypatch.setattr(TorchEngine, "_build_operators", lambda self: rebuilds.append(1) or operators)
+    for bad in (b"", b"garbage" * 100, "foreign"):
+        if bad == "foreign":
+            torch.save({"weights": torch.zeros(3)}, cached)
+        else:
+            cached.write_bytes(bad)
+        monkeypatch.setattr(te, "_OPERATORS", {})
+        capfd.readouterr()
+        np.testing.assert_array_equal(TorchEngine(optics).science_images(opd), built)
+        lines = [line for line in capfd.readouterr().err.splitlines() if line.strip()]
+        assert len(lines) == 1 and "is unreadable" in lines[0] and "rebuilding it" in lines[0], (bad, lines)
+        assert len(torch.load(cached, weights_only=True)) == 4
+    assert len(rebuilds) == 3
+
+
 def test_engine_options_come_from_the_config():
     from po4ncpa_cli.sim.simulator import make_engine
 

@@ -77,7 +77,7 @@ AGENT_CHECKS = [(f"agent.{key}", _po4(test), allowed) for key, test, allowed in 
     ("max_increment", lambda v, c: v > 0, "> 0 (action-scale units)"),
     ("max_command", lambda v, c: v > 0, "> 0 (action-scale units)"),
     ("leak", lambda v, c: 0 < v <= 1, "in (0, 1]"),
-    ("action_history", lambda v, c: v in (1, 2), "1 or 2"),
+    ("action_history", lambda v, c: is_int(v) and v in (1, 2), "1 or 2"),
     ("command_inputs", lambda v, c: v in ("relative", "absolute"), "one of relative, absolute"),
     ("network.decoder", lambda v, c: v in ("quadratic", "mlp"), "one of quadratic, mlp"),
     ("network.fields", _pos_int, "an integer >= 1"),

@@ -31,13 +31,15 @@ from pathlib import Path
 from typing import Any, Iterator, Optional, Sequence
 
 from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 from ..agents import BASELINES
 from ..config import compose, validate
-from ..config.checks import is_int
+from ..config.checks import MAX_SEED, MAX_STEPS, is_int
+from ..config.sections import section
 from ..errors import ConfigError, UserError, exit_on_error, first_line
 from ..evaluation import evaluate
-from ..io.checkpoint import load_checkpoint
+from ..io.checkpoint import SYSTEM_SECTIONS, load_checkpoint
 from ..report.markdown import write_report
 
 #: Top-level keys of the evaluate config that are the evaluation's own, never the run's.
@@ -63,14 +65,14 @@ def new_eval_dir(run_dir: Path) -> Path:
 EXTRA_CHECKS = [
     ("eval.static.episodes", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
     ("eval.dynamic.episodes", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
-    ("eval.static.steps", lambda v, c: is_int(v) and v >= 2, "an integer >= 2"),
-    ("eval.dynamic.steps", lambda v, c: is_int(v) and v >= 2, "an integer >= 2"),
+    ("eval.static.steps", lambda v, c: is_int(v) and 2 <= v <= MAX_STEPS, f"an integer in [2, {MAX_STEPS}]"),
+    ("eval.dynamic.steps", lambda v, c: is_int(v) and 2 <= v <= MAX_STEPS, f"an integer in [2, {MAX_STEPS}]"),
     ("eval.static.discard", lambda v, c: is_int(v) and 0 <= v < c.eval.static.steps,
      "an integer in [0, eval.static.steps)"),
     ("eval.dynamic.discard", lambda v, c: is_int(v) and 0 <= v < c.eval.dynamic.steps,
      "an integer in [0, eval.dynamic.steps)"),
-    ("eval.seed", lambda v, c: v is None or (is_int(v) and v >= 0), "null or a non-negative integer"),
-    ("eval.first_episode", lambda v, c: is_int(v) and v >= 0, "a non-negative integer"),
+    ("eval.seed", lambda v, c: v is None or (is_int(v) and 0 <= v < MAX_SEED), "null or a non-negative integer below 2**63"),
+    ("eval.first_episode", lambda v, c: is_int(v) and 0 <= v < MAX_SEED, "a non-negative integer below 2**63"),
     ("evaluate.batch_episodes", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
     ("evaluate.engine", lambda v, c: v in (None, "hcipy", "torch"), "null, hcipy or torch"),
     ("evaluate.controllers", lambda v, c: len(v) >= 1 and len(set(v)) == len(v)
@@ -84,6 +86,8 @@ def load_run_config(run_dir) -> DictConfig:
 
     ``<run>/.hydra/config.yaml`` (Hydra's record of the job), or, for a run written elsewhere
     (``train.run_dir``), the config recorded in its checkpoint (``best.pt``, else ``latest.pt``).
+    Each section of the system (:data:`~po4ncpa_cli.io.checkpoint.SYSTEM_SECTIONS`) must be there,
+    complete, resolvable and of the right types.
     """
     if run_dir is None or str(run_dir) in ("", "???", "None"):
         raise UserError("run= is required: the train run directory to evaluate, "
@@ -105,6 +109,11 @@ def load_run_config(run_dir) -> DictConfig:
         cfg = OmegaConf.create(load_checkpoint(cfg_path)["config_yaml"])
     if not isinstance(cfg, DictConfig) or "coronagraph" not in cfg or "ncpa" not in cfg:
         raise UserError(f"{cfg_path}: not a po4ncpa train config (no coronagraph / ncpa sections)")
+    for name in SYSTEM_SECTIONS:
+        try:
+            section(cfg, name)
+        except (OmegaConfBaseException, KeyError, TypeError, ValueError) as exc:
+            raise UserError(f"{cfg_path}: section '{name}' is missing or malformed ({first_line(exc)[:200]})") from None
     return cfg
 
 
@@ -180,7 +189,7 @@ def evaluate_run(run_dir, overrides: Sequence[str] = (), composed: Optional[Dict
     eval_dir = new_eval_dir(run_dir)
     try:
         with terminate_as_interrupt():
-            summary, _ = evaluate(cfg, run_dir, eval_dir, overrides=overrides, log=log)
+            summary, _ = evaluate(cfg, run_cfg, run_dir, eval_dir, overrides=overrides, log=log)
     except BaseException:
         for d in (eval_dir, eval_dir.parent):  # <run>/eval/<time>, then <run>/eval, if left empty
             if d.is_dir() and not any(d.iterdir()):

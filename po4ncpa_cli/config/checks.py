@@ -20,10 +20,18 @@ from .sections import SPECS
 
 # Largest Noll index HCIPy's Zernike generator is used for here (radial order 20).
 MAX_NOLL = 231
+#: Seeds are stored as int64 (HDF5 attributes, checkpoints).
+MAX_SEED = 2 ** 63
+#: Smallest Fried parameter (metres) whose Cn^2 is a finite float.
+MIN_R0_M = 1e-6
+#: Photons per pixel NumPy's Poisson sampler takes (it refuses lam > ~9.2e18).
+MAX_PHOTONS = 1e18
+#: Frames per episode: 1e5 frames of a 33 x 33 image are 0.4 GB per episode on disk.
+MAX_STEPS = 100_000
 
 # (key, test, what is allowed). Tests take the value and the whole config.
 RANGE_CHECKS: list[tuple[str, Any, str]] = [
-    ("seed", lambda v, c: isinstance(v, int) and v >= 0, "a non-negative integer"),
+    ("seed", lambda v, c: is_int(v) and 0 <= v < MAX_SEED, "a non-negative integer below 2**63"),
     ("device", lambda v, c: v in ("auto", "cpu", "cuda"), "one of auto, cpu, cuda"),
     ("telescope.diameter_m", lambda v, c: v > 0, "> 0 metres"),
     ("telescope.pupil_pixels", lambda v, c: 16 <= v <= 2048, "an integer in [16, 2048]"),
@@ -40,10 +48,11 @@ RANGE_CHECKS: list[tuple[str, Any, str]] = [
      ">= 0 and < coronagraph.lyot.outer_diameter"),
     ("coronagraph.lyot.spider_oversize", lambda v, c: 0 <= v < 0.25, "in [0, 0.25) (units of D)"),
     ("ncpa.mode", lambda v, c: v in ("static", "dynamic"), "one of static, dynamic"),
-    ("ncpa.r0_m", lambda v, c: v > 0, "> 0 metres"),
+    ("ncpa.r0_m", lambda v, c: v >= MIN_R0_M, f"> 0 metres (at least {MIN_R0_M:g} m: a smaller r0 overflows Cn^2)"),
     ("ncpa.r0_wavelength_m", lambda v, c: v > 0, "> 0 metres"),
     ("ncpa.L0_m", lambda v, c: v > 0, "> 0 metres"),
-    ("ncpa.wind_speed_m_s", lambda v, c: v >= 0, ">= 0 m/s"),
+    ("ncpa.wind_speed_m_s", lambda v, c: 0 <= v <= c.telescope.diameter_m * c.camera.frame_rate_hz,
+     "in [0, telescope.diameter_m x camera.frame_rate_hz] m/s (the screen moves at most one pupil diameter a frame)"),
     ("ncpa.oversampling", lambda v, c: 1 <= v <= 64, "an integer in [1, 64]"),
     ("ncpa.target_rms_nm", lambda v, c: v is None or v > 0, "null or > 0 nm"),
     ("dm.first_noll", lambda v, c: v >= 2, "an integer >= 2 (piston, Noll 1, is never controlled)"),
@@ -51,12 +60,13 @@ RANGE_CHECKS: list[tuple[str, Any, str]] = [
      f"an integer in [1, {MAX_NOLL} - dm.first_noll + 1] (the basis has Noll indices up to {MAX_NOLL})"),
     ("dm.max_command_m", lambda v, c: v > 0, "> 0 metres"),
     ("camera.pixels_per_lambda_d", lambda v, c: 0.5 <= v <= 64, "in [0.5, 64]"),
-    ("camera.field_lambda_d", lambda v, c: 0 < v <= 64, "in (0, 64]"),
-    ("camera.star_photons", lambda v, c: v > 0, "> 0 photons per frame"),
-    ("camera.background_photons", lambda v, c: v >= 0, ">= 0 photons per pixel per frame"),
+    ("camera.field_lambda_d", lambda v, c: 0 < v <= 64 and v * c.camera.pixels_per_lambda_d >= 1,
+     "in (0, 64] and >= 1 / camera.pixels_per_lambda_d (at least one pixel each side of the axis)"),
+    ("camera.star_photons", lambda v, c: 0 < v < MAX_PHOTONS, f"> 0 and < {MAX_PHOTONS:g} photons per frame (what the Poisson sampler takes)"),
+    ("camera.background_photons", lambda v, c: 0 <= v < MAX_PHOTONS, f">= 0 and < {MAX_PHOTONS:g} photons per pixel per frame"),
     ("camera.frame_rate_hz", lambda v, c: v > 0, "> 0 Hz"),
     ("sim.engine", lambda v, c: v in ("hcipy", "torch"), "one of hcipy, torch"),
-    ("sim.episode_steps", lambda v, c: v >= 1, "an integer >= 1"),
+    ("sim.episode_steps", lambda v, c: 1 <= v <= MAX_STEPS, f"an integer in [1, {MAX_STEPS}]"),
     ("sim.torch_method", lambda v, c: v in ("lowrank", "dense", "transforms"), "one of lowrank, dense, transforms"),
     ("sim.torch_rank_rtol", lambda v, c: 0 < v < 1, "in (0, 1)"),
     # Subcommand sections (absent keys are skipped, so each applies where its section exists).

@@ -16,7 +16,7 @@ Units are in the field names (``_m`` metres, ``_nm`` nanometres, ``_hz``, ``_deg
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import Any, Optional
 
 from omegaconf import DictConfig, OmegaConf
 
@@ -106,6 +106,16 @@ SPECS: dict[str, type] = {
     "camera": CameraSpec,
     "sim": SimSpec,
 }
+
+
+def flatten(node: Any, prefix: str = "") -> dict[str, Any]:
+    """``{"coronagraph.lyot.outer_diameter": 0.91, ...}``: the leaves of nested dicts by dotted key."""
+    if isinstance(node, dict):
+        out: dict[str, Any] = {}
+        for k, v in node.items():
+            out.update(flatten(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: node}
 
 
 def section(cfg: DictConfig, name: str):

@@ -28,11 +28,15 @@ import io
 import json
 import pickle
 import zipfile
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Optional
 
 import torch
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
+from ..config.sections import flatten, section
 from ..errors import UserError, first_line
 from .storage import package_versions, write_bytes_atomic
 
@@ -42,6 +46,8 @@ LATEST = "latest.pt"
 BEST = "best.pt"
 #: Top-level fields every checkpoint holds, with their types.
 REQUIRED_FIELDS = {"kind": str, "config_yaml": str, "agent": dict, "trainer": dict, "rng": dict}
+#: Config sections that make the system an agent was trained on (its checkpoint must match them).
+SYSTEM_SECTIONS = ("telescope", "coronagraph", "dm", "camera", "ncpa")
 #: What a malformed but safely unpickled checkpoint raises when it is taken apart.
 MALFORMED = (KeyError, IndexError, TypeError, ValueError, AttributeError, RuntimeError)
 
@@ -92,12 +98,25 @@ def load_checkpoint(path: Path | str) -> dict[str, Any]:
     return payload
 
 
-def load_agent(path: Path | str, spec, device=None):
+def system_difference(recorded: DictConfig, expected: DictConfig) -> Optional[str]:
+    """The first key of :data:`SYSTEM_SECTIONS` on which two configs differ, as
+    ``"key=<recorded> (here <expected>)"``; ``None`` if they describe the same system."""
+    for name in SYSTEM_SECTIONS:
+        a, b = (flatten(asdict(section(c, name)), f"{name}.") for c in (recorded, expected))
+        for key in a:
+            if a[key] != b.get(key):
+                return f"{key}={a[key]!r} (here {b.get(key)!r})"
+    return None
+
+
+def load_agent(path: Path | str, spec, device=None, system: Optional[DictConfig] = None):
     """Rebuild a trained :class:`~po4ncpa_cli.agents.po4ncpa.Po4ncpaAgent` from a checkpoint file
     (or a run directory: its latest checkpoint) for the system described by ``spec``. The agent
-    comes back in evaluation mode (no exploration)."""
-    from omegaconf import OmegaConf
+    comes back in evaluation mode (no exploration).
 
+    ``system``: a config (a run's own) whose :data:`SYSTEM_SECTIONS` the checkpoint's recorded
+    config must match; a :class:`CheckpointError` names the first key that differs.
+    """
     from ..agents.po4ncpa import Po4ncpaAgent
 
     payload = load_checkpoint(path)
@@ -108,6 +127,12 @@ def load_agent(path: Path | str, spec, device=None):
         agent = Po4ncpaAgent(spec, agent_cfg, device=device, seed=int(cfg.seed))
     except Exception as exc:  # YAML, OmegaConf and construction errors of a malformed file
         raise CheckpointError(f"{path}: incomplete or malformed po4ncpa checkpoint ({first_line(exc)[:200]})") from None
+    try:
+        difference = None if system is None else system_difference(cfg, system)
+    except (OmegaConfBaseException, KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: malformed config in the checkpoint ({first_line(exc)[:200]})") from None
+    if difference:
+        raise CheckpointError(f"{path}: trained on another system than this run's config: {difference}")
     try:
         agent.load_state_dict({k: v for k, v in state.items() if k != "replay"})
     except MALFORMED as exc:

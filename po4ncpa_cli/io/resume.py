@@ -15,11 +15,13 @@ from __future__ import annotations
 import fcntl
 import os
 import re
+import shlex
 from pathlib import Path
 from typing import Any, Optional
 
 from omegaconf import DictConfig, OmegaConf
 
+from ..config.sections import flatten
 from ..errors import ConfigError, UserError, first_line
 from .checkpoint import LATEST, CheckpointError, checkpoint_dir
 
@@ -50,22 +52,13 @@ def check_resume_dir(run: Path, shown: str) -> Path:
 # ------------------------------------------------------------------------------------------------
 # Is it the same run?
 # ------------------------------------------------------------------------------------------------
-def _flatten(node: Any, prefix: str = "") -> dict[str, Any]:
-    if isinstance(node, dict):
-        out: dict[str, Any] = {}
-        for k, v in node.items():
-            out.update(_flatten(v, f"{prefix}{k}."))
-        return out
-    return {prefix[:-1]: node}
-
-
 def config_differences(saved: DictConfig, cfg: DictConfig) -> list[tuple[str, Any, Any]]:
     """``(key, saved value, new value)`` for every key outside :data:`RESUME_MAY_CHANGE` that differs."""
     absent = "<absent>"
 
     def flat(c: DictConfig) -> dict[str, Any]:
         c = OmegaConf.masked_copy(c, [k for k in c.keys() if k not in RESUME_MAY_CHANGE])
-        return _flatten(OmegaConf.to_container(c, resolve=True))
+        return flatten(OmegaConf.to_container(c, resolve=True))
 
     a, b = flat(saved), flat(cfg)
     return [(k, a.get(k, absent), b.get(k, absent)) for k in sorted(set(a) | set(b)) if a.get(k, absent) != b.get(k, absent)]
@@ -77,7 +70,7 @@ def _refuse_other_run(run_dir: Path | str, saved: DictConfig, cfg: DictConfig) -
         key, was, now = diff[0]
         more = f" (and {len(diff) - 1} more)" if len(diff) > 1 else ""
         raise ConfigError(f"{run_dir} holds a run trained with {key}={was!r}, not {now!r}{more}: resume it with its "
-                          f"own config (po4ncpa train resume={run_dir}) or train in another directory")
+                          f"own config (po4ncpa train resume={shlex.quote(str(run_dir))}) or train in another directory")
 
 
 def check_same_run(payload: dict[str, Any], cfg: DictConfig, run_dir: Path) -> None:
@@ -124,19 +117,34 @@ def override_key(override: str) -> str:
 
 
 def _hydra_value(path: str) -> str:
-    return path if re.fullmatch(r"[\w./-]+", path) else "'" + path.replace("\\", "\\\\").replace("'", "\\'") + "'"
+    return path if re.fullmatch(r"[\w./-]+", path, re.ASCII) else "'" + path.replace("\\", "\\\\").replace("'", "\\'") + "'"
+
+
+def _resume_target(override: str) -> str:
+    """The directory of a ``resume=<dir>`` override: Hydra-quoted (``resume='<dir>'``) or as typed,
+    whatever it holds (a multirun job's ``=`` and ``,``, spaces, non-ASCII letters)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    raw = override.split("=", 1)[1]
+    try:
+        value = OverridesParser.create().parse_override(override).value()
+    except Exception:  # not Hydra syntax (a '=' or a non-ASCII letter unquoted): the path as typed
+        return raw
+    return value if isinstance(value, str) else raw
 
 
 def expand_resume(rest: list[str], overrides: list[str], multirun: bool) -> list[str]:
     """``po4ncpa train resume=<dir> [overrides]``: the run's own overrides (``<dir>/.hydra/
     overrides.yaml``) first, then the given ones (which win), then ``hydra.run.dir=<dir>``, so the
-    resumed job composes the run's config and writes into the run. Unchanged without ``resume=``.
-    Raises :class:`UserError` (one line) for a directory that is absent or holds no checkpoint."""
-    target = next((o.split("=", 1)[1] for o in overrides
-                   if override_key(o) in RESUME_KEYS and "=" in o
-                   and o.split("=", 1)[1].strip() not in ("", "null", "None")), None)
-    if target is None:
+    resumed job composes the run's config and writes into the run. ``<dir>`` is taken as typed
+    (or Hydra-quoted) and handed on quoted. Unchanged without ``resume=``. Raises
+    :class:`UserError` (one line) for a directory that is absent or holds no checkpoint."""
+    given_resume = [o for o in overrides if override_key(o) in RESUME_KEYS and "=" in o
+                    and o.split("=", 1)[1].strip() not in ("", "null", "None")]
+    if not given_resume:
         return rest
+    target = _resume_target(given_resume[0])
+    rest = [f"{override_key(a)}={_hydra_value(_resume_target(a))}" if a in given_resume else a for a in rest]
     if multirun:
         raise UserError(f"resume={target}: resume one run at a time (without -m)")
     run = Path(target).expanduser()

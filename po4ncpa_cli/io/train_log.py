@@ -18,6 +18,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from ..errors import UserError, first_line
 from .storage import write_text_atomic
 
 LOG_COLUMNS = ("episode", "frames", "phase", "mean_strehl", "mean_reward", "mean_residual_rms_nm", "dynamics_loss",
@@ -43,9 +44,19 @@ def _value(text: str) -> Any:
 
 
 def read_log_rows(path: Path) -> list[dict[str, Any]]:
-    """Rows of a CSV log with a header row: numbers as floats, other cells as text ('' if empty)."""
-    with open(path, newline="") as fh:
-        return [{k: _value(v) for k, v in row.items()} for row in csv.DictReader(fh)]
+    """Rows of a CSV log with a header row: numbers as floats, other cells as text ('' if empty).
+
+    A file that is not UTF-8 CSV, or a row with more cells than the header, is a one-line
+    :class:`~po4ncpa_cli.errors.UserError` naming it."""
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            rows = list(csv.DictReader(fh))
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise UserError(f"{path}: unreadable training log ({first_line(exc)})") from None
+    for i, row in enumerate(rows):
+        if None in row:
+            raise UserError(f"{path}: row {i + 1} has more cells than the header")
+    return [{k: _value(v) for k, v in row.items()} for row in rows]
 
 
 def read_csv_columns(path: Path) -> dict[str, np.ndarray]:

@@ -49,12 +49,15 @@ from __future__ import annotations
 import hashlib
 import math
 import os
+import sys
 from contextlib import contextmanager
 from typing import Optional
 
 import hcipy
 import numpy as np
 import torch
+
+from ..errors import first_line
 
 #: Complex dtype of the per-frame arithmetic (operator construction is done in complex128).
 DEFAULT_DTYPE = torch.complex64
@@ -358,7 +361,9 @@ class TorchEngine:
 
         The disk cache is opt-in (``make bench`` points it at a temporary directory so that its
         subprocesses build each system once); files are keyed by a hash of the optics records, the
-        method, dtype, rank cut-off and the HCIPy and torch versions.
+        method, dtype, rank cut-off and the HCIPy and torch versions. A cache file that cannot be
+        read back as four tensors (truncated, corrupt, foreign) is rebuilt and replaced, with a
+        line on stderr; it is read with ``weights_only=True``, so no code in it ever runs.
         """
         folder = os.environ.get("PO4NCPA_OPERATOR_CACHE")
         if not folder:
@@ -367,8 +372,14 @@ class TorchEngine:
                                 .encode()).hexdigest()[:24]
         path = os.path.join(folder, f"operator-{digest}.pt")
         if os.path.exists(path):
-            r, sv, right, left = torch.load(path, map_location=self.device, weights_only=True)  # tensors only
-            return r, sv.numpy(), right, left
+            try:
+                r, sv, right, left = torch.load(path, map_location=self.device, weights_only=True)  # tensors only
+                if not all(isinstance(t, torch.Tensor) for t in (sv, right, left)) or not isinstance(r, int):
+                    raise ValueError("not the four entries of an operator")
+                return r, sv.numpy(), right, left
+            except Exception as exc:  # anything in a bad cache file: it is only a cache
+                print(f"po4ncpa: operator cache {path} is unreadable ({first_line(exc)[:120]}); rebuilding it",
+                      file=sys.stderr)
         out = self._build_operators()
         os.makedirs(folder, exist_ok=True)
         tmp = f"{path}.{os.getpid()}.tmp"

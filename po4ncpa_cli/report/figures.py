@@ -40,7 +40,10 @@ def controller_order(summary: dict) -> list[str]:
 
 
 def read_episode_images(path: Path, names: tuple[str, ...] = ("mean_image_noiseless", "final_image_noiseless")):
-    """``{name: (X, ny, nx)}`` per-episode images of an episode file, without loading the frames."""
+    """``{name: (X, ny, nx)}`` per-episode images of an episode file, without loading the frames.
+
+    :class:`StorageError` (one line) unless every episode holds every ``names`` as one finite
+    ``(ny, nx)`` image of the same shape, in at least one episode."""
     import h5py
 
     try:
@@ -48,9 +51,18 @@ def read_episode_images(path: Path, names: tuple[str, ...] = ("mean_image_noisel
             if f.attrs.get("schema") != SCHEMA:
                 raise StorageError(f"{path}: not a po4ncpa episode file")
             groups = [f["episodes"][k] for k in sorted(f["episodes"].keys())]
-            return {n: np.stack([g[n][()] for g in groups]) for n in names if groups and n in groups[0]}
+            if not groups:
+                raise StorageError(f"{path}: no episodes in the file")
+            images = {n: [np.asarray(g[n][()], dtype=float) for g in groups] for n in names}
     except (OSError, KeyError, ValueError, TypeError, AttributeError) as exc:
         raise StorageError(f"{path}: unreadable episode file ({first_line(exc)})") from None
+    for n, arrays in images.items():
+        shape = arrays[0].shape
+        if len(shape) != 2 or 0 in shape or any(a.shape != shape for a in arrays):
+            raise StorageError(f"{path}: dataset {n} is not one image of the same shape per episode (shape {shape})")
+        if not all(np.isfinite(a).all() for a in arrays):
+            raise StorageError(f"{path}: dataset {n} holds NaN or inf")
+    return {n: np.stack(arrays) for n, arrays in images.items()}
 
 
 def _plt():
@@ -111,8 +123,9 @@ def figure_modal_mean(summary: dict, controller: str, path: Path) -> Path:
                        "mean modal error +- standard deviation")
 
 
-def figure_psf_contrast(summary: dict, eval_dir: Path, path: Path) -> Path:
-    """Coronagraphic images (top) and raw contrast curves (bottom) of every controller."""
+def figure_psf_contrast(summary: dict, primary: str, eval_dir: Path, path: Path) -> Path:
+    """Coronagraphic images (top) and raw contrast curves (bottom) of every controller; the
+    contrast of ``primary``'s observed frames dashed."""
     plt = _plt()
     cfg = summary["config"]
     names = controller_order(summary)
@@ -141,7 +154,6 @@ def figure_psf_contrast(summary: dict, eval_dir: Path, path: Path) -> Path:
         ax.semilogy(c["separation_lambda_d"], c["raw_contrast"], color=COLORS.get(name), label=label(name), lw=1.6)
     ref = summary["reference"]["contrast_no_aberration"]
     ax.semilogy(ref["separation_lambda_d"], ref["raw_contrast"], "k:", lw=1, label="no aberration")
-    primary = summary["agent"]
     noisy = summary["controllers"][primary]["contrast_noisy"]
     ax.semilogy(noisy["separation_lambda_d"], np.abs(noisy["raw_contrast"]), color=COLORS.get(primary, "k"), ls="--",
                 lw=0.8, alpha=0.7, label=f"{label(primary)}, |mean of observed frames|")

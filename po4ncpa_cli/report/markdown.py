@@ -10,12 +10,14 @@ Figures: :mod:`.figures`; the paper's numbers: :mod:`.paper` (a dash where the p
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any, Optional
 
-from ..errors import UserError, first_line
+import numpy as np
+
+from ..errors import UserError
 from ..io.storage import write_text_atomic
+from ..io.summary import read_summary
 from ..io.train_log import read_csv_columns, read_log_rows
 from .figures import (controller_order, figure_modal_mean, figure_modal_rms, figure_psf_contrast,
                       figure_training_curve, label)
@@ -39,11 +41,8 @@ def latest_eval_dir(run_dir: Path) -> Optional[Path]:
 
 
 def load_summary(eval_dir: Path) -> dict[str, Any]:
-    path = Path(eval_dir) / "summary.json"
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise UserError(f"{path}: unreadable summary ({first_line(exc)})") from None
+    """The evaluation's ``summary.json``, checked (:func:`po4ncpa_cli.io.summary.read_summary`)."""
+    return read_summary(Path(eval_dir) / "summary.json")
 
 
 def train_run_of(eval_dir: Path, summary: dict) -> Optional[Path]:
@@ -71,8 +70,12 @@ def training_budget(log_path: Optional[Path]) -> Optional[str]:
     cols = read_csv_columns(log_path) if log_path is not None else {}
     if not all(k in cols for k in ("episode", "frames", "wall_time_s")):
         return None
-    return (f"{int(cols['episode'][-1]) + 1} episodes ({int(cols['frames'][-1])} frames) in "
-            f"{cols['wall_time_s'][-1] / 60:.1f} min")
+    rows = np.flatnonzero(np.isfinite(cols["episode"]) & np.isfinite(cols["frames"]) & np.isfinite(cols["wall_time_s"]))
+    if not rows.size:
+        return None
+    last = rows[-1]
+    return (f"{int(cols['episode'][last]) + 1} episodes ({int(cols['frames'][last])} frames) in "
+            f"{cols['wall_time_s'][last] / 60:.1f} min")
 
 
 def _fmt(value: Optional[float], digits: int) -> str:
@@ -171,7 +174,7 @@ def write_report(eval_dir: Path) -> Path:
     primary = summary["agent"] if summary["agent"] in summary["controllers"] else next(iter(summary["controllers"]))
     figures = [figure_modal_rms(summary, primary, eval_dir / "modal_rms.png").name,
                figure_modal_mean(summary, primary, eval_dir / "modal_mean.png").name,
-               figure_psf_contrast(summary, eval_dir, eval_dir / "psf_contrast.png").name]
+               figure_psf_contrast(summary, primary, eval_dir, eval_dir / "psf_contrast.png").name]
     log_path = find_training_log(train_run_of(eval_dir, summary))
     if log_path is not None:
         made = figure_training_curve(read_log_rows(log_path), eval_dir / "training_curve.png",

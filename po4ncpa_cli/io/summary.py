@@ -1,0 +1,102 @@
+"""``summary.json`` of an evaluation: its schema name and version, and the layout a reader relies on.
+
+:func:`po4ncpa_cli.evaluation.build_summary` writes it (the README documents every key);
+:func:`read_summary` reads it back for the report and refuses, in one line naming the first
+problem, a file that is not JSON, not UTF-8, or lacks a key of :data:`LAYOUT` or has a value of
+the wrong type or length there.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Optional
+
+from ..errors import UserError, first_line
+
+SCHEMA = "po4ncpa-eval-summary"
+SCHEMA_VERSION = 1
+
+#: A number (int or float, not a bool); a list of numbers; ``"*"``: every entry of a mapping.
+NUMBER = "number"
+NUMBERS = [NUMBER]
+CONTRAST = {"separation_lambda_d": NUMBERS, "raw_contrast": NUMBERS}
+CONTROLLER = {"strehl_percent": NUMBER, "strehl_median_percent": NUMBER, "median_rmse_nm": NUMBER,
+              "modal_rms_nm": NUMBERS, "modal_mean_nm": NUMBERS, "modal_std_nm": NUMBERS,
+              "contrast": CONTRAST, "contrast_noisy": CONTRAST}
+#: What the report reads: key -> type, nested mappings, ``[type]`` for lists.
+LAYOUT: dict[str, Any] = {
+    "schema": str, "schema_version": int, "run": str, "agent": str, "coronagraph": str, "ncpa_mode": str,
+    "wall_time_s": NUMBER,
+    "protocol": {"episodes": int, "steps": int, "discard": int, "seed": int, "first_episode": int},
+    "noll_indices": [int], "radial_orders": [int],
+    "reference": {"offaxis_peak_photons": NUMBER, "contrast_no_aberration": CONTRAST},
+    "files": {"*": str},
+    "controllers": {"*": CONTROLLER},
+    "config": {"sim": {"engine": str}, "telescope": {"name": str, "pupil_pixels": int}, "dm": {"n_modes": int},
+               "camera": {"noise": bool, "field_lambda_d": NUMBER}, "ncpa": {"r0_m": NUMBER, "L0_m": NUMBER}},
+}
+
+
+def _type_problem(value: Any, kind: Any, where: str) -> Optional[str]:
+    if isinstance(kind, dict):
+        if not isinstance(value, dict):
+            return f"{where} is not a mapping"
+        if "*" in kind:
+            if not value:
+                return f"{where} is empty"
+            items = [(k, kind["*"]) for k in value]
+        else:
+            items = list(kind.items())
+        for key, sub in items:
+            if key not in value:
+                return f"{where}.{key} is missing"
+            problem = _type_problem(value[key], sub, f"{where}.{key}")
+            if problem:
+                return problem
+        return None
+    if isinstance(kind, list):
+        if not isinstance(value, list):
+            return f"{where} is not a list"
+        return next((p for i, v in enumerate(value) if (p := _type_problem(v, kind[0], f"{where}[{i}]"))), None)
+    if kind == NUMBER:
+        ok, name = isinstance(value, (int, float)) and not isinstance(value, bool), "a number"
+    else:
+        ok, name = isinstance(value, kind) and (kind is bool or not isinstance(value, bool)), kind.__name__
+    return None if ok else f"{where} is {value!r:.40}, expected {name}"
+
+
+def summary_problem(summary: Any) -> Optional[str]:
+    """The first way ``summary`` departs from :data:`LAYOUT` (or is inconsistent: lengths of the
+    per-mode lists, a file and a noisy contrast for every controller), ``None`` if it does not."""
+    problem = _type_problem(summary, LAYOUT, "summary")
+    if problem:
+        return problem.removeprefix("summary.")
+    if summary["schema"] != SCHEMA or summary["schema_version"] != SCHEMA_VERSION:
+        return f"schema {summary['schema']!r} version {summary['schema_version']!r}, expected {SCHEMA!r} {SCHEMA_VERSION}"
+    n_modes = len(summary["noll_indices"])
+    if len(summary["radial_orders"]) != n_modes:
+        return f"radial_orders has {len(summary['radial_orders'])} entries, noll_indices {n_modes}"
+    for name, c in summary["controllers"].items():
+        if name not in summary["files"]:
+            return f"files.{name} is missing"
+        for key in ("modal_rms_nm", "modal_mean_nm", "modal_std_nm"):
+            if len(c[key]) != n_modes:
+                return f"controllers.{name}.{key} has {len(c[key])} entries, noll_indices {n_modes}"
+        for key in ("contrast", "contrast_noisy"):
+            if len(c[key]["separation_lambda_d"]) != len(c[key]["raw_contrast"]):
+                return f"controllers.{name}.{key}: separation_lambda_d and raw_contrast differ in length"
+    return None
+
+
+def read_summary(path: Path) -> dict[str, Any]:
+    """``summary.json`` at ``path``, checked against :data:`LAYOUT`; one-line :class:`UserError` otherwise."""
+    path = Path(path)
+    try:
+        summary = json.loads(path.read_bytes().decode("utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise UserError(f"{path}: unreadable summary ({first_line(exc)})") from None
+    problem = summary_problem(summary)
+    if problem:
+        raise UserError(f"{path}: not a valid po4ncpa evaluation summary ({problem})")
+    return summary
