@@ -749,11 +749,11 @@ CASES: list[Case] = [
          marks=[pytest.mark.slow]),  # 27 s: submitit starts a process per job; the joblib case above stays fast
     # ---- episode files given to po4ncpa report (through an evaluation directory)
     Case("report-truncated-h5", "evaluation whose episode files are truncated", ["report", "run={tmp}/run"],
-         "po4ncpa: error: {tmp}/run/eval/.../episodes_open_loop.h5: unreadable episode file (...)",
+         "po4ncpa: error: {tmp}/run/eval/.../episodes_open_loop.h5: unreadable or corrupt HDF5 file (...)",
          setup=evaluation_with(truncated_h5)),
     Case("report-foreign-h5", "evaluation whose episode files have a foreign layout", ["report", "run={tmp}/run"],
-         "po4ncpa: error: {tmp}/run/eval/.../episodes_open_loop.h5: unreadable episode file ('Dataset' object has no "
-         "attribute 'keys')", setup=evaluation_with(episodes_not_a_group_h5)),
+         "po4ncpa: error: {tmp}/run/eval/.../episodes_open_loop.h5: not a po4ncpa episode file (no /episodes group)",
+         setup=evaluation_with(episodes_not_a_group_h5)),
     Case("report-h5-empty-image", "evaluation whose episode files hold an empty image dataset",
          ["report", "run={tmp}/run"],
          "po4ncpa: error: {tmp}/run/eval/.../episodes_open_loop.h5: dataset mean_image_noiseless is not one image of "

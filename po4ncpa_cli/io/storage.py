@@ -33,7 +33,7 @@ import os
 from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Iterator, Mapping, Sequence
+from typing import Any, Iterator, Mapping, Optional, Sequence
 
 import h5py
 import numpy as np
@@ -133,10 +133,13 @@ def write_episodes(path: Path | str, episodes: Sequence[Mapping[str, Any]], attr
     return write_bytes_atomic(path, image.getbuffer())
 
 
-def read_episodes(path: Path | str) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+def read_episodes(path: Path | str,
+                  datasets: Optional[Sequence[str]] = None) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Read a file written by :func:`write_episodes`: ``(episodes, root attrs)``.
 
-    Raises :class:`StorageError` (one line) for a missing, corrupt, truncated or foreign file,
+    ``datasets``: read only these datasets of each episode (which must all hold them), e.g. the
+    per-episode images without the frames; ``None``: every dataset. The layout is checked either
+    way. Raises :class:`StorageError` (one line) for a missing, corrupt, truncated or foreign file,
     including one whose groups, datasets or time axes do not follow the layout. Only arrays and
     attributes are read: nothing in the file is ever executed or unpickled.
     """
@@ -160,14 +163,16 @@ def read_episodes(path: Path | str) -> tuple[list[dict[str, Any]], dict[str, Any
                 g = group[name]
                 if not isinstance(g, h5py.Group):
                     raise StorageError(f"{path}: /episodes/{name} is not an episode group")
-                missing = [k for k in REQUIRED_DATASETS if not isinstance(g.get(k), h5py.Dataset)]
+                wanted = list(REQUIRED_DATASETS) + [k for k in (datasets or ()) if k not in REQUIRED_DATASETS]
+                missing = [k for k in wanted if not isinstance(g.get(k), h5py.Dataset)]
                 if missing:
                     raise StorageError(f"{path}: episode {name} lacks datasets {', '.join(missing)}")
-                ep = {k: g[k][()] for k in g.keys() if isinstance(g.get(k), h5py.Dataset)}
-                lengths = {k: (np.shape(ep[k])[0] if np.ndim(ep[k]) else None) for k in REQUIRED_DATASETS}
+                lengths = {k: (g[k].shape[0] if g[k].ndim else None) for k in REQUIRED_DATASETS}
                 if len(set(lengths.values())) != 1 or None in lengths.values():
                     raise StorageError(f"{path}: episode {name} has inconsistent time axes "
                                        f"({', '.join(f'{k}: {n}' for k, n in lengths.items())})")
+                ep = {k: g[k][()] for k in g.keys() if isinstance(g.get(k), h5py.Dataset)
+                      and (datasets is None or k in datasets)}
                 ep.update({k: (v.item() if hasattr(v, "item") else v) for k, v in g.attrs.items()})
                 episodes.append(ep)
     except StorageError:

@@ -18,8 +18,7 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from ..errors import first_line
-from ..io.storage import SCHEMA, StorageError, atomic_path
+from ..io.storage import StorageError, atomic_path, read_episodes
 
 LABELS = {"po4ncpa": "PO4NCPA", "open_loop": "open loop", "fitting": "fitting", "fitting_delay": "fitting + delay"}
 COLORS = {"po4ncpa": "tab:red", "open_loop": "tab:gray", "fitting": "tab:green", "fitting_delay": "tab:purple"}
@@ -42,20 +41,13 @@ def controller_order(summary: dict) -> list[str]:
 def read_episode_images(path: Path, names: tuple[str, ...] = ("mean_image_noiseless", "final_image_noiseless")):
     """``{name: (X, ny, nx)}`` per-episode images of an episode file, without loading the frames.
 
-    :class:`StorageError` (one line) unless every episode holds every ``names`` as one finite
-    ``(ny, nx)`` image of the same shape, in at least one episode."""
-    import h5py
-
-    try:
-        with h5py.File(path, "r") as f:
-            if f.attrs.get("schema") != SCHEMA:
-                raise StorageError(f"{path}: not a po4ncpa episode file")
-            groups = [f["episodes"][k] for k in sorted(f["episodes"].keys())]
-            if not groups:
-                raise StorageError(f"{path}: no episodes in the file")
-            images = {n: [np.asarray(g[n][()], dtype=float) for g in groups] for n in names}
-    except (OSError, KeyError, ValueError, TypeError, AttributeError) as exc:
-        raise StorageError(f"{path}: unreadable episode file ({first_line(exc)})") from None
+    :class:`StorageError` (one line) unless the file follows the layout
+    (:func:`~po4ncpa_cli.io.storage.read_episodes`) and every episode holds every ``names`` as one
+    finite ``(ny, nx)`` image of the same shape, in at least one episode."""
+    episodes, _ = read_episodes(path, datasets=names)
+    if not episodes:
+        raise StorageError(f"{path}: no episodes in the file")
+    images = {n: [np.asarray(ep[n], dtype=float) for ep in episodes] for n in names}
     for n, arrays in images.items():
         shape = arrays[0].shape
         if len(shape) != 2 or 0 in shape or any(a.shape != shape for a in arrays):
