@@ -340,6 +340,35 @@ def test_history_two_feeds_the_command_of_the_previous_frame(small_cfg, small_si
     assert np.isfinite(agent.update(1)["policy_loss"])
 
 
+@pytest.mark.parametrize("dither", [0.0, 0.5])
+def test_dither_is_a_known_probe_that_is_never_integrated(small_cfg, small_sim, dither):
+    """A policy that holds the DM (all weights zero: increment 0): without dither every command is
+    0; with ``dither_std = 0.5`` each command is the flat DM plus an independent N(0, 0.25) draw
+    per mode, not a random walk (its spread does not grow, successive draws are uncorrelated).
+    200 frames x 3 modes (600 draws, fixed seed): the sample std within 10 % of 0.5 (3.5 sigma),
+    the mean within 0.1 of 0 (4.9 sigma), the two halves' std within 25 % (4.3 sigma), the lag-1
+    correlation within 0.15 of 0 (3.7 sigma)."""
+    agent = make_small_agent(small_cfg, small_sim, dither_std=dither)
+    with torch.no_grad():
+        for p in agent.policy.parameters():
+            p.zero_()
+    obs = np.zeros((1,) + tuple(agent.spec.image_shape))
+    dm = np.zeros((1, agent.n_modes))
+    agent.begin_episode(obs, {"dm_coeffs": dm})
+    commands = []
+    for _ in range(200):
+        dm = agent.act(obs, {"dm_coeffs": dm})
+        commands.append(dm[0] / agent.action_scale)
+    c = np.array(commands)
+    if dither == 0:
+        assert not c.any()
+        return
+    assert abs(c.std() - dither) < 0.1 * dither and abs(c.mean()) < 0.1
+    assert abs(c[100:].std() - c[:100].std()) < 0.25 * dither
+    lag1 = np.corrcoef(c[1:].ravel(), c[:-1].ravel())[0, 1]
+    assert abs(lag1) < 0.15
+
+
 # ---- checkpoints ------------------------------------------------------------------------------
 def test_checkpoint_round_trip_continues_bit_for_bit(small_cfg, small_sim, tmp_path):
     agent = filled_agent(small_cfg, small_sim)

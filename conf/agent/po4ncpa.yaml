@@ -54,6 +54,12 @@ warmup_std: 1.0
 # explore_std to 0 over explore_decay_episodes episodes.
 explore_std: 0.1
 explore_decay_episodes: 200
+# A persistent known probe, in training and evaluation alike (after the warm-up): every command
+# gets an independent N(0, dither_std^2) offset per mode (action-scale units) that is not carried
+# into the next command. The networks read the dithered commands, so two images always come with
+# a known command change: the sign information of the VVC's even modes. Its cost: dither_std
+# times the NCPA's RMS added in quadrature to the residual. 0: off.
+dither_std: 0.0
 
 # ---- Learning -------------------------------------------------------------------------------------
 # Dynamics loss: mse (PO4AO) or relative (||pred - y||^2 / (||y||^2 + relative_loss_eps), per sample).

@@ -98,6 +98,7 @@ AGENT_CHECKS = [(f"agent.{key}", _po4(test), allowed) for key, test, allowed in 
     ("command_penalty", lambda v, c: v >= 0, ">= 0"),
     ("disagreement_penalty", lambda v, c: v >= 0, ">= 0"),
     ("clip_gradient", lambda v, c: v in ("zero", "straight_through"), "one of zero, straight_through"),
+    ("dither_std", lambda v, c: v >= 0, ">= 0 (action-scale units)"),
     ("replay_capacity", _pos_int, "an integer >= 1"),
     ("network.channels", lambda v, c: len(v) >= 1 and all(_pos_int(x, c) for x in v), "a non-empty list of integers >= 1"),
     ("network.strides", lambda v, c: len(v) == len(c.agent.network.channels) and all(x in (1, 2, 3) for x in v),
@@ -172,6 +173,7 @@ class Po4ncpaAgent(Agent):
         self.command_penalty = float(cfg.get("command_penalty", 0.0))
         self.disagreement_penalty = float(cfg.get("disagreement_penalty", 0.0))
         self.straight_through = cfg.get("clip_gradient", "zero") == "straight_through"
+        self.dither_std = float(cfg.get("dither_std", 0.0))
         self.mask = focal_mask(tuple(spec.image_shape), None if cfg.obs_mask_radius is None else float(cfg.obs_mask_radius))
         self.transform = ObsTransform(spec, str(cfg.obs_transform), float(cfg.obs_scale), self.mask)
         net = cfg.network
@@ -203,6 +205,9 @@ class Po4ncpaAgent(Agent):
         self.last_update_s = {"dynamics_s": 0.0, "policy_s": 0.0}  # wall time of the last update()
         self._prev_obs: Optional[np.ndarray] = None
         self._prev_dm: Optional[np.ndarray] = None
+        # With a dither: the command without it (B, n_modes), action-scale units; the increments
+        # build on it, so the dither is never integrated.
+        self._undithered: Optional[np.ndarray] = None
 
     # ---- scaling -------------------------------------------------------------------------------
     def set_action_scale(self, mode_std_m: np.ndarray) -> None:
@@ -239,6 +244,7 @@ class Po4ncpaAgent(Agent):
     def begin_episode(self, obs: np.ndarray, info: dict) -> None:
         self._prev_obs = self.transform(obs)
         self._prev_dm = np.array(info["dm_coeffs"], dtype=float)
+        self._undithered = self._to_norm(self._prev_dm).astype(np.float64)
 
     def act(self, obs: np.ndarray, info: dict) -> np.ndarray:
         o_t = self.transform(obs)
@@ -256,8 +262,16 @@ class Po4ncpaAgent(Agent):
             sigma = self.exploration_std()
             if sigma > 0:
                 delta = delta + self.rng.normal(0.0, sigma, delta.shape)
-            a_norm = self.leak * a_tm1 + delta
+            previous = a_tm1 if self.dither_std == 0 else self._undithered
+            a_norm = self.leak * previous + delta
         a_norm = np.clip(a_norm, -float(self.cfg.max_command), float(self.cfg.max_command))
+        if self.dither_std > 0:
+            # A known probe on top of the command, not carried into the next one: the networks
+            # read the dithered command, so two images always differ by a known command change.
+            self._undithered = a_norm
+            if not self.in_warmup:
+                a_norm = np.clip(a_norm + self.rng.normal(0.0, self.dither_std, a_norm.shape),
+                                 -float(self.cfg.max_command), float(self.cfg.max_command))
         self._prev_obs, self._prev_dm = o_t, dm
         return np.clip(a_norm * self.action_scale, -self.spec.max_command_m, self.spec.max_command_m)
 
