@@ -26,7 +26,8 @@ SUBCOMMANDS: dict[str, str] = {
 
 
 def usage() -> str:
-    lines = ["usage: po4ncpa <subcommand> [overrides ...] [--help] [--cfg job] [-m]", "", "subcommands:"]
+    lines = ["usage: po4ncpa <subcommand> [overrides ...] [--help] [--cfg job] [-m]", "       po4ncpa --version",
+             "", "subcommands:"]
     lines += [f"  {name:<9} {desc}" for name, desc in SUBCOMMANDS.items()]
     lines += ["", "Examples:", "  po4ncpa train coronagraph=svc ncpa=dynamic", "  po4ncpa evaluate run=outputs/train/svc_static/<time>",
               "  po4ncpa train --help"]
@@ -257,6 +258,11 @@ def _main(argv: Optional[Sequence[str]] = None) -> None:
     if not args or args[0] not in SUBCOMMANDS:
         if args and args[0] in ("-h", "--help"):
             print(usage())
+            sys.exit(0)
+        if args and args[0] == "--version":
+            from importlib.metadata import version
+
+            print(f"po4ncpa {version('po4ncpa')}")
             sys.exit(0)
         if args:
             print(f"po4ncpa: error: unknown subcommand {args[0]!r}; choose one of: {', '.join(SUBCOMMANDS)}", file=sys.stderr)

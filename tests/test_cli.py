@@ -72,6 +72,17 @@ def test_help_per_subcommand():
     assert "coronagraph: none, svc, vvc" in res.stdout
 
 
+def test_version_is_the_installed_distributions(capsys):
+    from importlib.metadata import version
+
+    from po4ncpa_cli.cli import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["--version"])
+    assert exit_.value.code == 0
+    assert capsys.readouterr().out.strip() == f"po4ncpa {version('po4ncpa')}"
+
+
 def test_split_overrides():
     assert split_overrides(["-m", "seed=0,1", "--cfg", "job", "a=b"]) == (["seed=0,1", "a=b"], True, True)
     assert split_overrides(["--help"])[2] is False

@@ -52,7 +52,7 @@ def make_aperture_generator(tel: TelescopeSpec, extra_spider_width_m: float = 0.
             scale = HCIPY_ELT_OUTER_DIAMETER_M / D
             parts.append(lambda grid: segments(grid.scaled(scale)))
         if inner_diameter_m is not None:
-            parts.append(hcipy.make_obstruction(hcipy.make_circular_aperture(inner_diameter_m)))
+            parts.append(hcipy.make_inverted_aperture(hcipy.make_circular_aperture(inner_diameter_m)))
         for i, angle in enumerate(spider_angles_deg()):
             width = tel.crane_width_m if (tel.crane_arm and i == tel.crane_arm_index) else tel.spider_width_m
             parts.append(hcipy.make_spider_infinite([0, 0], angle, width + extra_spider_width_m))
@@ -60,7 +60,7 @@ def make_aperture_generator(tel: TelescopeSpec, extra_spider_width_m: float = 0.
         if outer_diameter_m is None:
             parts.append(hcipy.make_circular_aperture(D))
         if inner_diameter_m:
-            parts.append(hcipy.make_obstruction(hcipy.make_circular_aperture(inner_diameter_m)))
+            parts.append(hcipy.make_inverted_aperture(hcipy.make_circular_aperture(inner_diameter_m)))
 
     def aperture(grid):
         out = grid.ones()
