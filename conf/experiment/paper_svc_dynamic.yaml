@@ -7,6 +7,8 @@
 # it is slower or shared); SCALE=paper replaces it with a fixed episode count (Makefile).
 defaults:
   - override /coronagraph: svc
+  # The relative dynamics loss (conf/agent/po4ncpa_svc.yaml); agent=... on the command line wins.
+  - override /agent: po4ncpa_svc
   - override /ncpa: dynamic
 
 train:
