@@ -218,6 +218,7 @@ def test_user_errors_are_one_line_exit_2_and_create_nothing(tmp_outputs, capsys,
     assert sorted(tmp_outputs.rglob("*")) == before
 
 
+@pytest.mark.slow  # 12-14 s (a subprocess); the fast suite keeps the in-process case run-missing (test_robustness)
 def test_cli_run_pointing_nowhere_is_one_line_and_creates_nothing(tmp_path):
     res = po4ncpa("evaluate", "run=no/such/run", cwd=tmp_path)
     assert res.returncode == 2 and "Traceback" not in res.stderr
@@ -253,6 +254,7 @@ def test_failure_while_writing_leaves_no_partial_file(tmp_path, monkeypatch):
     assert len(episodes) == 1
 
 
+@pytest.mark.slow  # 12-17 s; the fast suite keeps test_failure_while_writing_leaves_no_partial_file (an interrupt)
 def test_sigterm_during_evaluation_leaves_no_file(tmp_path):
     run = make_dummy_run(tmp_path)
     proc = subprocess.Popen([sys.executable, "-m", "po4ncpa_cli.cli", "evaluate", f"run={run}", *QUICK,

@@ -55,6 +55,7 @@ def site(tmp_path):
     return tmp_path
 
 
+@pytest.mark.slow  # 15-22 s; the fast suite keeps a joblib sweep (case sweep-job-fails-joblib) and the site-config tests
 def test_joblib_sweep_through_site_config(site):
     """``local=workstation`` (examples/local/workstation.yaml) runs the jobs with joblib, in
     parallel processes; ``local`` itself is not part of the directory names."""
@@ -90,7 +91,7 @@ def test_slurm_site_config_composes(site):
     assert launcher["max_num_timeout"] >= 1
 
 
-@pytest.mark.slow  # 18 s; test_joblib_sweep_through_site_config covers a site config in a sweep
+@pytest.mark.slow  # 18 s; test_compose_finds_site_configs and test_slurm_site_config_composes stay fast
 def test_site_default_applies_to_every_run(tmp_path):
     """``conf/local/default.yaml`` is picked up from the working directory and from
     ``$PO4NCPA_CONF_DIR``, without any override."""
