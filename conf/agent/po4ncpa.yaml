@@ -58,7 +58,8 @@ explore_decay_episodes: 200
 # gets an independent N(0, dither_std^2) offset per mode (action-scale units) that is not carried
 # into the next command. The networks read the dithered commands, so two images always come with
 # a known command change: the sign information of the VVC's even modes. Its cost: dither_std
-# times the NCPA's RMS added in quadrature to the residual. 0: off.
+# times the NCPA's RMS added in quadrature to the residual. 0: off. Measured (docs/learning.md,
+# "More ablations"): 0.1 behind the VVC, 400 episodes: 90.22 % against 94.56 % without.
 dither_std: 0.0
 
 # ---- Learning -------------------------------------------------------------------------------------
