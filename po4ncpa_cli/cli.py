@@ -133,14 +133,12 @@ def check_overrides(config_name: str, overrides: list[str], multirun: bool):
     """Compose and validate as the job will, the subcommand's own range checks included, every
     job of a sweep before the first starts; raises :class:`ConfigError` with one line. Returns
     the composed config of a single run (None for a multirun)."""
-    from .config import validate
     from .io.resume import check_existing_run
 
     cfg = None
     extra = subcommand_checks(config_name)
     for variant in (_expand_sweeps(overrides) if multirun else [overrides]):
-        cfg = compose(config_name, variant, return_hydra_config=True)
-        validate(cfg, extra)
+        cfg = compose(config_name, variant, return_hydra_config=True, extra_checks=extra)
         _check_added_keys(config_name, variant, cfg)
         if multirun:
             _check_job_dir_name(cfg)

@@ -31,7 +31,6 @@ from pathlib import Path
 from typing import Any, Iterator, Optional, Sequence
 
 from omegaconf import DictConfig, OmegaConf
-from omegaconf.errors import OmegaConfBaseException
 
 from ..agents import BASELINES
 from ..config import compose, validate
@@ -112,8 +111,8 @@ def load_run_config(run_dir) -> DictConfig:
     for name in SYSTEM_SECTIONS:
         try:
             section(cfg, name)
-        except (OmegaConfBaseException, KeyError, TypeError, ValueError) as exc:
-            raise UserError(f"{cfg_path}: section '{name}' is missing or malformed ({first_line(exc)[:200]})") from None
+        except ConfigError as exc:
+            raise UserError(f"{cfg_path}: section '{name}' is missing or malformed ({str(exc)[:200]})") from None
     return cfg
 
 

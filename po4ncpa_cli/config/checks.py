@@ -22,7 +22,7 @@ from .sections import SPECS
 MAX_NOLL = 231
 #: Seeds are stored as int64 (HDF5 attributes, checkpoints).
 MAX_SEED = 2 ** 63
-#: Smallest Fried parameter (metres) whose Cn^2 is a finite float.
+#: Floor of the Fried parameter (metres): far above where Cn^2 ~ r0^(-5/3) overflows a float.
 MIN_R0_M = 1e-6
 #: Photons per pixel NumPy's Poisson sampler takes (it refuses lam > ~9.2e18).
 MAX_PHOTONS = 1e18

@@ -123,8 +123,10 @@ def _check_local_choice(overrides: Sequence[str]) -> None:
                                   "see examples/local/README.md")
 
 
-def compose(config_name: str = "system", overrides: Sequence[str] = (), return_hydra_config: bool = False) -> DictConfig:
-    """Compose ``conf/<config_name>.yaml`` with Hydra overrides, validated.
+def compose(config_name: str = "system", overrides: Sequence[str] = (), return_hydra_config: bool = False,
+            extra_checks: Sequence = ()) -> DictConfig:
+    """Compose ``conf/<config_name>.yaml`` with Hydra overrides, validated (with ``extra_checks``,
+    a subcommand's own rows, beside the common ones: :func:`~.checks.validate`).
 
     Same composition as the CLI (``po4ncpa <subcommand> overrides...``), site-local configs
     (``conf/local/``, :func:`local_config_dirs`) included. Raises :class:`ConfigError` with a
@@ -145,7 +147,7 @@ def compose(config_name: str = "system", overrides: Sequence[str] = (), return_h
         raise _translate_hydra_error(exc) from None
     finally:
         GlobalHydra.instance().clear()
-    validate(cfg)
+    validate(cfg, extra_checks)
     return cfg
 
 

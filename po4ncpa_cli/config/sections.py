@@ -19,6 +19,9 @@ from dataclasses import dataclass
 from typing import Any, Optional
 
 from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from ..errors import ConfigError, first_line
 
 
 @dataclass
@@ -121,9 +124,13 @@ def flatten(node: Any, prefix: str = "") -> dict[str, Any]:
 def section(cfg: DictConfig, name: str):
     """The record of config section ``name`` (a key of :data:`SPECS`): plain Python values,
     converted to the field types (an int given for a float becomes a float), interpolations
-    resolved against the whole config."""
-    node = cfg[name]
-    if not isinstance(node, DictConfig):
-        raise TypeError(f"{name} is {node!r}, not a section")
-    values = OmegaConf.to_container(node, resolve=True)
-    return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(SPECS[name]), values))
+    resolved against the whole config. A section that is missing, not a mapping, incomplete,
+    unresolvable or of the wrong types raises :class:`ConfigError` with one line."""
+    try:
+        node = cfg[name]
+        if not isinstance(node, DictConfig):
+            raise ConfigError(f"{name} is {node!r}, not a section")
+        values = OmegaConf.to_container(node, resolve=True)
+        return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(SPECS[name]), values))
+    except (OmegaConfBaseException, KeyError, TypeError, ValueError) as exc:
+        raise ConfigError(first_line(exc)) from None

@@ -34,10 +34,9 @@ from typing import Any, Optional
 
 import torch
 from omegaconf import DictConfig, OmegaConf
-from omegaconf.errors import OmegaConfBaseException
 
 from ..config.sections import flatten, section
-from ..errors import UserError, first_line
+from ..errors import ConfigError, UserError, first_line
 from .storage import package_versions, write_bytes_atomic
 
 FORMAT = "po4ncpa-checkpoint"
@@ -129,8 +128,8 @@ def load_agent(path: Path | str, spec, device=None, system: Optional[DictConfig]
         raise CheckpointError(f"{path}: incomplete or malformed po4ncpa checkpoint ({first_line(exc)[:200]})") from None
     try:
         difference = None if system is None else system_difference(cfg, system)
-    except (OmegaConfBaseException, KeyError, TypeError, ValueError) as exc:
-        raise CheckpointError(f"{path}: malformed config in the checkpoint ({first_line(exc)[:200]})") from None
+    except ConfigError as exc:
+        raise CheckpointError(f"{path}: malformed config in the checkpoint ({str(exc)[:200]})") from None
     if difference:
         raise CheckpointError(f"{path}: trained on another system than this run's config: {difference}")
     try:

@@ -167,6 +167,13 @@ class OpticalSystem:
         return orthonormal_zernike_modes(self.pupil_grid, self.aperture, self.diameter_m, int(dm.first_noll), int(dm.n_modes))
 
     @property
+    def vortex_charges(self) -> list[int]:
+        """Topological charges of the focal mask: SVC ``[l]``; VVC ``[l, -l]`` (its two circular
+        polarisations, averaged for unpolarised light); ``[]`` without coronagraph."""
+        l = int(self.coronagraph.charge)
+        return {"svc": [l], "vvc": [l, -l], "none": []}[str(self.coronagraph.type)]
+
+    @property
     def n_modes(self) -> int:
         return int(self.dm.n_modes)
 
@@ -278,8 +285,7 @@ class HcipyEngine:
         grid = optics.pupil_grid
         self.to_detector = hcipy.FraunhoferPropagator(grid, optics.focal_grid)
         self.lyot = hcipy.Apodizer(optics.lyot_stop)
-        charges = {"svc": [int(cor.charge)], "vvc": [int(cor.charge), -int(cor.charge)], "none": []}[self.kind]
-        self.vortices = [hcipy.VortexCoronagraph(grid, c, q=int(cor.vortex_q)) for c in charges]
+        self.vortices = [hcipy.VortexCoronagraph(grid, c, q=int(cor.vortex_q)) for c in optics.vortex_charges]
 
     def _wavefront(self, opd_row: np.ndarray):
         return hcipy.Wavefront(hcipy.Field(self.optics.pupil_field(opd_row), self.optics.pupil_grid), self.optics.wavelength_m)

@@ -190,10 +190,6 @@ def _fingerprint(optics) -> str:
     return "\n".join(repr(getattr(optics, k)) for k in ("telescope", "coronagraph", "camera", "dm"))
 
 
-def _charges(cor) -> list[int]:
-    return {"svc": [int(cor.charge)], "vvc": [int(cor.charge), -int(cor.charge)], "none": []}[str(cor.type)]
-
-
 class TorchEngine:
     """Batched propagation engine; see the module docstring.
 
@@ -233,9 +229,8 @@ class TorchEngine:
         self.rdtype = _REAL_OF[dtype]
         self.method = method
         self.rank_rtol = float(rank_rtol)
-        cor = optics.coronagraph
-        self.kind = str(cor.type)
-        self.charges = _charges(cor)
+        self.kind = str(optics.coronagraph.type)
+        self.charges = optics.vortex_charges
         self.shape = tuple(int(s) for s in optics.pupil_grid.shape)
         self.npix = int(optics.pupil_grid.size)
         self.image_shape = optics.image_shape
