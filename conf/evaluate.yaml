@@ -1,5 +1,9 @@
-# `po4ncpa evaluate run=<train run directory>`: the trained agent and the three baselines
-# (open loop, fitting, fitting + delay) on the same screens and noise seeds (paper Sec. 3).
+# `po4ncpa evaluate run=<train run directory>`: the trained agent, the phase-diversity controller
+# (a model of the optics, no training) and the three baselines (open loop, fitting, fitting +
+# delay) on the same screens and noise seeds (paper Sec. 3).
+# `po4ncpa evaluate run=none coronagraph=vvc ...`: no trained run; the controllers that need no
+# training on the composed system (the agent too if it is one, e.g. agent=phase_diversity),
+# written to outputs/evaluate/<coronagraph>_<mode>/<time>/.
 #
 # The system (telescope, coronagraph, NCPA, DM, camera, agent, seed) is the run's own, read back
 # from <run>/.hydra/config.yaml. Overrides given here replace the run's values key by key
@@ -17,12 +21,15 @@ defaults:
 
 # The train run directory to evaluate (required): holds .hydra/config.yaml and the checkpoints.
 # `run=latest`: the train run under ./outputs whose checkpoints/latest.pt was written last.
+# `run=none`: no run; the system is composed from this command line.
 run: ???
 
 evaluate:
   # Controllers, in this order: `agent` is the run's trained agent (agent.name of the run);
-  # the others are the baselines of conf/agent/.
-  controllers: [agent, open_loop, fitting, fitting_delay]
+  # the others need no training and are built from conf/agent/<name>.yaml: phase_diversity (a
+  # model of the optics fitted to the last frames; its model is the simulated system) and the
+  # baselines.
+  controllers: [agent, phase_diversity, open_loop, fitting, fitting_delay]
   # Which checkpoint of the run loads the agent: best | latest, or a path. `best` falls back to
   # latest.pt (with a note) when the run was too short to have a best window.
   checkpoint: best

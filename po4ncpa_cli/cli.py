@@ -112,6 +112,9 @@ def subcommand_checks(config_name: str) -> list:
     return []
 
 
+MODEL_SYSTEM = "agent.model_system."
+
+
 def _check_added_keys(config_name: str, overrides: list[str], cfg) -> None:
     """``+key=value`` / ``++key=value`` must not bring in a key the config does not declare (nothing
     would read it: a misspelling). Hydra's own keys and config groups (``+experiment=...``) may."""
@@ -125,7 +128,9 @@ def _check_added_keys(config_name: str, overrides: list[str], cfg) -> None:
         if not (ov.is_add() or ov.is_force_add()) or key.startswith("hydra") or key in choices:
             continue
         base = compose(config_name, overrides[:i] + overrides[i + 1:])
-        if OmegaConf.select(base, key, default="__absent__") == "__absent__":
+        # agent.model_system.<key>: the model system of agent=phase_diversity, whose keys are the system's own
+        model = key.removeprefix(MODEL_SYSTEM) if key.startswith(MODEL_SYSTEM) and "model_system" in base.agent else None
+        if OmegaConf.select(base, model or key, default="__absent__") == "__absent__":
             raise ConfigError(f"{ov.input_line.split('=')[0]}: {key} is not a config key, so nothing would read it "
                               "(check its spelling; `po4ncpa <subcommand> --cfg job` lists them)")
 

@@ -39,7 +39,7 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from .agents import BASELINES, AgentSpec, make_agent, make_baseline
+from .agents import UNTRAINED, AgentSpec, make_agent, make_baseline
 from .config import to_yaml
 from .devices import resolve_device
 from .errors import UserError, first_line
@@ -96,7 +96,7 @@ def load_trained_agent(run_dir: Path, cfg: DictConfig, spec, device, which: str,
     :class:`UserError` when the checkpoint is missing or was trained on another system than the
     run's own config ``run_cfg`` records (command-line overrides aside).
     """
-    if cfg.agent.name in BASELINES:
+    if cfg.agent.name in UNTRAINED:
         return make_agent(cfg.agent, spec, device=device, seed=int(cfg.seed)), None
     path = checkpoint_path(run_dir, which)
     latest = checkpoint_path(run_dir, "latest")
@@ -114,10 +114,13 @@ def load_trained_agent(run_dir: Path, cfg: DictConfig, spec, device, which: str,
 def controller_labels(cfg: DictConfig) -> list[str]:
     """Names of the evaluated controllers, in order: ``agent`` becomes the run's ``agent.name``.
 
-    A run whose agent is itself a baseline is evaluated once under that name.
+    A run whose agent is itself a baseline is evaluated once under that name. Without a trained
+    run (``run=none``, ``cfg.run`` None) ``agent`` is left out unless it needs no training.
     """
     labels: list[str] = []
     for name in cfg.evaluate.controllers:
+        if name == "agent" and cfg.get("run") is None and str(cfg.agent.name) not in UNTRAINED:
+            continue
         label = str(cfg.agent.name) if name == "agent" else str(name)
         if label not in labels:
             labels.append(label)
@@ -135,7 +138,7 @@ def build_controllers(run_dir: Path, cfg: DictConfig, spec, device,
         if label == str(cfg.agent.name) and "agent" in cfg.evaluate.controllers:
             out[label], checkpoint = load_trained_agent(run_dir, cfg, spec, device, str(cfg.evaluate.checkpoint), run_cfg)
         else:
-            out[label] = make_baseline(label, spec)
+            out[label] = make_baseline(label, spec, device=device, seed=int(cfg.seed))
     return out, checkpoint
 
 
@@ -287,7 +290,7 @@ def build_summary(cfg: DictConfig, run_dir: Path, eval_dir: Path, protocol: Prot
         "schema": summary_layout.SCHEMA,
         "schema_version": summary_layout.SCHEMA_VERSION,
         "created": datetime.now(timezone.utc).isoformat(),
-        "run": str(Path(run_dir).resolve()),
+        "run": None if cfg.get("run") is None else str(Path(run_dir).resolve()),
         "eval_dir": str(eval_dir),
         "agent": str(cfg.agent.name),
         "checkpoint": checkpoint,

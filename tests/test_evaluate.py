@@ -56,7 +56,7 @@ def static_eval(tmp_path_factory):
 def test_evaluation_writes_episode_files_summary_and_report(static_eval):
     run, eval_dir, summary = static_eval
     assert eval_dir.parent == run / "eval"
-    names = ["open_loop", "fitting", "fitting_delay"]  # the run's agent is open loop: evaluated once
+    names = ["open_loop", "phase_diversity", "fitting", "fitting_delay"]  # the run's agent is open loop: evaluated once
     assert summary["controller_order"] == names
     for f in [f"episodes_{n}.h5" for n in names] + ["summary.json", "config.yaml", "overrides.yaml", "report.md"]:
         assert (eval_dir / f).is_file(), f
@@ -129,6 +129,11 @@ def test_torch_engine_gives_the_reference_figures(static_eval):
     assert fast["config"]["sim"]["engine"] == "torch"
     for name, ref in summary["controllers"].items():
         got = fast["controllers"][name]
+        if name == "phase_diversity":
+            # It acts on the images: its fit follows their float32 rounding (1e-7 against HCIPy's
+            # float64), so its commands, not only its figures, differ a little.
+            assert got["strehl_percent"] == pytest.approx(ref["strehl_percent"], abs=0.05)
+            continue
         assert got["strehl_percent"] == pytest.approx(ref["strehl_percent"], abs=1e-3)
         assert got["median_rmse_nm"] == pytest.approx(ref["median_rmse_nm"], rel=1e-5, abs=1e-3)
         np.testing.assert_allclose(got["modal_rms_nm"], ref["modal_rms_nm"], rtol=1e-5, atol=1e-3)

@@ -59,7 +59,8 @@ def test_bench_learning_reports_what_po4ncpa_evaluate_reports(tmp_path):
                                            f"eval.static.discard={FIRST_KEPT_FRAME}", "eval.seed=7", "eval.first_episode=0",
                                            "evaluate.checkpoint=latest", "evaluate.batch_episodes=2", "evaluate.report=false"],
                                  log=lambda *a: None)
-    assert list(bench["controllers"]) == summary["controller_order"] == ["po4ncpa", "open_loop", "fitting", "fitting_delay"]
+    assert list(bench["controllers"]) == summary["controller_order"] == ["po4ncpa", "phase_diversity", "open_loop", "fitting",
+                                                                                   "fitting_delay"]
     for name, row in bench["controllers"].items():
         s = summary["controllers"][name]
         assert row["strehl"] == s["strehl_percent"] / 100 and row["modal_rmse_nm_median"] == s["median_rmse_nm"], name

@@ -15,7 +15,7 @@ learning agents must use only ``obs`` and their own past commands (``info["dm_co
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import Any, Optional
 
 import numpy as np
 
@@ -29,6 +29,8 @@ class AgentSpec:
     (normalisation of images). ``max_command_m``: DM stroke per mode (metres).
     ``frame_time_s``: seconds per step. ``reward_mask``: the dark-hole reward's region ``(ny, nx)``
     bool, or None for the paper's sharpening reward (:meth:`po4ncpa_cli.sim.simulator.Simulator.reward`).
+    ``system``: the simulated system's composed config (for a controller that builds a model of
+    it, :mod:`po4ncpa_cli.agents.phase_diversity`), or None.
     """
 
     n_modes: int
@@ -38,12 +40,13 @@ class AgentSpec:
     max_command_m: float
     frame_time_s: float
     reward_mask: Optional[np.ndarray] = None
+    system: Optional[Any] = None
 
     @classmethod
     def from_simulator(cls, sim) -> "AgentSpec":
         return cls(n_modes=sim.optics.n_modes, image_shape=sim.optics.image_shape, reference_obs=sim.reference_obs,
                    offaxis_peak_photons=sim.optics.offaxis_peak_photons, max_command_m=sim.max_command_m,
-                   frame_time_s=sim.frame_time_s, reward_mask=sim.reward_mask)
+                   frame_time_s=sim.frame_time_s, reward_mask=sim.reward_mask, system=sim.cfg)
 
 
 class Agent:

@@ -37,7 +37,7 @@ from typing import Any, Iterator, Optional, Sequence
 
 from omegaconf import DictConfig, OmegaConf
 
-from ..agents import BASELINES
+from ..agents import UNTRAINED
 from ..config import compose, validate
 from ..config.checks import MAX_SEED, MAX_STEPS, is_int
 from ..config.sections import section
@@ -51,9 +51,20 @@ from ..report.markdown import find_training_log, worse_than_open_loop, write_rep
 EVAL_KEYS = ("run", "eval", "evaluate")
 
 
-def new_eval_dir(run_dir: Path) -> Path:
-    """A fresh ``<run>/eval/<time>`` (``_1``, ``_2``, ... appended if that second is taken)."""
-    base = Path(run_dir) / "eval" / datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
+#: ``run=none``: no trained run; the untrained controllers on the composed system, written under
+#: ``outputs/evaluate/<coronagraph>_<mode>/<time>/``.
+NO_RUN = "none"
+
+
+def is_no_run(value) -> bool:
+    """``run=none``: an evaluation of the composed system without a trained run."""
+    return value is not None and str(value).strip().lower() == NO_RUN
+
+
+def new_eval_dir(parent: Path) -> Path:
+    """A fresh ``<parent>/<time>`` (``_1``, ``_2``, ... appended if that second is taken), e.g.
+    ``<run>/eval/<time>``."""
+    base = Path(parent) / datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
     path, k = base, 0
     while True:
         try:
@@ -83,8 +94,8 @@ EXTRA_CHECKS = [
                                                     and str(v).strip() != ""), "null or a directory path"),
     ("evaluate.engine", lambda v, c: v in (None, "hcipy", "torch"), "null, hcipy or torch"),
     ("evaluate.controllers", lambda v, c: len(v) >= 1 and len(set(v)) == len(v)
-     and all(x in ("agent", *BASELINES) for x in v),
-     f"a non-empty list of distinct names from: agent, {', '.join(BASELINES)}"),
+     and all(x in ("agent", *UNTRAINED) for x in v),
+     f"a non-empty list of distinct names from: agent, {', '.join(UNTRAINED)}"),
 ]
 
 
@@ -188,14 +199,28 @@ def evaluate_run(run_dir, overrides: Sequence[str] = (), composed: Optional[Dict
     ``evaluate.report=false``. An interrupt (Ctrl-C, SIGTERM) keeps the finished batches for a
     resume; an eval directory still empty is removed.
     """
-    run_cfg = load_run_config(run_dir)
+    no_run = is_no_run(run_dir)
     if composed is None:
-        composed = compose("evaluate", [o for o in overrides if not o.startswith("run=")] + [f"run={run_dir}"])
-    cfg = evaluation_config(run_cfg, composed, overrides)
-    run_dir = Path(str(run_dir))
-    cfg.run = str(run_dir.resolve())  # the run itself, not `latest` (which may later name another run)
+        composed = compose("evaluate", [o for o in overrides if not o.startswith("run=")]
+                           + [f"run={NO_RUN if no_run else run_dir}"])
+    if no_run:
+        # No trained run: the system is the composed one, and the agent is evaluated only if it
+        # needs no training (agent=phase_diversity, a baseline).
+        run_cfg = OmegaConf.create({k: v for k, v in OmegaConf.to_container(composed, resolve=True).items()
+                                    if k not in EVAL_KEYS})
+        cfg = evaluation_config(run_cfg, composed, ())
+        cfg.run = None
+        run_dir = Path("outputs") / "evaluate" / f"{cfg.coronagraph.type}_{cfg.ncpa.mode}"
+    else:
+        run_cfg = load_run_config(run_dir)
+        cfg = evaluation_config(run_cfg, composed, overrides)
+        run_dir = Path(str(run_dir))
+        cfg.run = str(run_dir.resolve())  # the run itself, not `latest` (which may later name another run)
     out_dir = cfg.evaluate.get("out_dir")
-    eval_dir = new_eval_dir(run_dir) if out_dir is None else Path(str(out_dir)).expanduser()
+    if out_dir is not None:
+        eval_dir = Path(str(out_dir)).expanduser()
+    else:
+        eval_dir = new_eval_dir(run_dir if no_run else run_dir / "eval")
     try:
         eval_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -210,7 +235,7 @@ def evaluate_run(run_dir, overrides: Sequence[str] = (), composed: Optional[Dict
             lock.close()
     except BaseException as exc:
         # <run>/eval/<time>, then <run>/eval, if left empty (never a folder of the user's own)
-        for d in (eval_dir,) if out_dir is not None else (eval_dir, eval_dir.parent):
+        for d in (eval_dir,) if out_dir is not None or no_run else (eval_dir, eval_dir.parent):
             if d.is_dir() and not any(d.iterdir()):
                 d.rmdir()
         if isinstance(exc, KeyboardInterrupt) and eval_dir.is_dir():
@@ -240,7 +265,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
 
     run_value = resolve_latest(OmegaConf.select(cfg, "run", throw_on_missing=False), "checkpoints/latest.pt",
                                "train run")
-    load_run_config(run_value)  # one-line errors before anything else
+    if not is_no_run(run_value):
+        load_run_config(run_value)  # one-line errors before anything else
     overrides = list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else []
     try:
         eval_dir, summary = evaluate_run(run_value, overrides, composed=cfg)
@@ -251,14 +277,14 @@ def run(cfg: DictConfig) -> dict[str, Any]:
             sys.exit(130)
         again = " ".join(shlex.quote(o) for o in overrides if not o.startswith(("evaluate.out_dir=", "run=")))
         print(f"po4ncpa evaluate: interrupted; finished batches are kept in {exc.eval_dir} (no half-written file). "
-              f"Resume: po4ncpa evaluate run={shlex.quote(str(Path(str(run_value)).resolve()))} {again} "
+              f"Resume: po4ncpa evaluate run={NO_RUN if is_no_run(run_value) else shlex.quote(str(Path(str(run_value)).resolve()))} {again} "
               f"evaluate.out_dir={shlex.quote(str(exc.eval_dir))}", file=sys.stderr)
         sys.exit(130)
     except KeyboardInterrupt:
         print("po4ncpa evaluate: interrupted before anything was written", file=sys.stderr)
         sys.exit(130)
     print_summary(summary)
-    warning = worse_than_open_loop(summary, find_training_log(Path(str(run_value))))
+    warning = None if is_no_run(run_value) else worse_than_open_loop(summary, find_training_log(Path(str(run_value))))
     if warning:
         print(f"po4ncpa evaluate: {warning}")
     print(f"po4ncpa evaluate: summary {eval_dir / 'summary.json'}")

@@ -20,13 +20,15 @@ SCHEMA_VERSION = 1
 #: A number (int or float, not a bool); a list of numbers; ``"*"``: every entry of a mapping.
 NUMBER = "number"
 NUMBERS = [NUMBER]
+#: A string or null (``run`` of an evaluation without a trained run, ``run=none``).
+OPTIONAL_STR = "optional str"
 CONTRAST = {"separation_lambda_d": NUMBERS, "raw_contrast": NUMBERS}
 CONTROLLER = {"strehl_percent": NUMBER, "strehl_median_percent": NUMBER, "median_rmse_nm": NUMBER,
               "modal_rms_nm": NUMBERS, "modal_mean_nm": NUMBERS, "modal_std_nm": NUMBERS,
               "contrast": CONTRAST, "contrast_noisy": CONTRAST}
 #: What the report reads: key -> type, nested mappings, ``[type]`` for lists.
 LAYOUT: dict[str, Any] = {
-    "schema": str, "schema_version": int, "run": str, "agent": str, "coronagraph": str, "ncpa_mode": str,
+    "schema": str, "schema_version": int, "run": OPTIONAL_STR, "agent": str, "coronagraph": str, "ncpa_mode": str,
     "wall_time_s": NUMBER,
     "protocol": {"episodes": int, "steps": int, "discard": int, "seed": int, "first_episode": int},
     "noll_indices": [int], "radial_orders": [int],
@@ -61,6 +63,8 @@ def _type_problem(value: Any, kind: Any, where: str) -> Optional[str]:
         return next((p for i, v in enumerate(value) if (p := _type_problem(v, kind[0], f"{where}[{i}]"))), None)
     if kind == NUMBER:
         ok, name = isinstance(value, (int, float)) and not isinstance(value, bool), "a number"
+    elif kind == OPTIONAL_STR:
+        ok, name = value is None or isinstance(value, str), "a string or null"
     else:
         ok, name = isinstance(value, kind) and (kind is bool or not isinstance(value, bool)), kind.__name__
     return None if ok else f"{where} is {value!r:.40}, expected {name}"

@@ -29,6 +29,8 @@ STREAM_AMPLITUDE = 4
 STREAM_AO = 5
 #: Screens of the per-mode NCPA statistics that scale the agent's commands (estimate_mode_std).
 STREAM_ACTION_SCALE = 101
+#: Screens of the per-mode NCPA statistics of the phase-diversity controller's prior.
+STREAM_PRIOR = 102
 
 
 def episode_seed(seed: int, episode: int, stream: int) -> np.random.SeedSequence:

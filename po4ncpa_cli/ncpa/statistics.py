@@ -7,6 +7,7 @@ training or evaluation screens.
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import Optional
 
 import numpy as np
 
@@ -41,13 +42,17 @@ def screen_statistics(optics: OpticalSystem, ncpa: NcpaSpec, n_screens: int, see
 
 
 
-def estimate_mode_std(optics: OpticalSystem, ncpa: NcpaSpec, n_screens: int, seed: int) -> np.ndarray:
+def estimate_mode_std(optics: OpticalSystem, ncpa: NcpaSpec, n_screens: int, seed: int,
+                      modes: Optional[np.ndarray] = None, stream: int = STREAM_ACTION_SCALE) -> np.ndarray:
     """Per-mode RMS (metres, ``(n_modes,)``) of the NCPA modal coefficients over ``n_screens``
-    screens of ``ncpa`` (at frame 0) drawn from their own seed stream (independent of training and
-    evaluation screens). Zero-mean by symmetry, so the RMS about zero is the standard deviation."""
+    screens of ``ncpa`` (at frame 0) drawn from their own seed stream ``stream`` (independent of
+    training and evaluation screens). Zero-mean by symmetry, so the RMS about zero is the standard
+    deviation. ``modes`` ``(k, npix)``: another basis, orthonormal under the aperture weights (e.g.
+    the DM's modes and nuisance modes after them), instead of the DM's; the result is then ``(k,)``."""
     screen = NcpaScreen(optics, ncpa, frame_time_s(optics.camera))
+    basis = optics.modes if modes is None else np.asarray(modes)
     coeffs = []
     for k in range(int(n_screens)):
-        screen.reset(np.random.SeedSequence([int(seed), STREAM_ACTION_SCALE, k]))
-        coeffs.append(optics.project(screen.opd))
+        screen.reset(np.random.SeedSequence([int(seed), int(stream), k]))
+        coeffs.append((screen.opd * optics.pupil_weights) @ basis.T)
     return np.sqrt(np.mean(np.square(coeffs), axis=0))

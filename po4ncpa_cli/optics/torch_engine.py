@@ -422,17 +422,31 @@ class TorchEngine:
         left = U.T.to(self.dtype).contiguous()                                              # (r, n_det)
         return r, sigma.cpu().numpy(), right, left
 
+    def detector_fields(self, phasor_s: torch.Tensor) -> torch.Tensor:
+        """Science-detector fields ``(B, n_c, n_det)`` complex, sqrt(photons) per pixel, of relative
+        pupil fields ``phasor_s`` ``(B, n_support)`` complex (``exp(i phi)`` times the relative
+        amplitude; 1 is the unaberrated pupil): one field per vortex charge (``n_c = 1`` without
+        coronagraph). The map is linear in ``phasor_s``; the science image is the mean over charges
+        of ``|field|^2``. This is the one place the coronagraph's operators are applied: the
+        engine's images and :class:`po4ncpa_cli.optics.model.OpticalModel` both call it.
+        """
+        B, nc = phasor_s.shape[0], max(len(self.charges), 1)
+        if not self.charges or self.method == "transforms":
+            u = phasor_s * self.amp_t
+            E = torch.zeros((B, self.npix), dtype=self.dtype, device=self.device)
+            E = E.index_copy_(1, self.support_t, u.to(self.dtype)).reshape((-1,) + self.shape)
+            if not self.charges:
+                return self._det.forward(E, self._det_scale).reshape(B, 1, -1)
+            return torch.stack([self._det.forward(v.forward(E) * self.lyot_t, self._det_scale).reshape(B, -1)
+                                for v in self.vortices], dim=1)
+        y = phasor_s.to(self.dtype) @ self._right                              # (B, n_c r)
+        return (y.reshape(B * nc, self.rank) @ self._left).reshape(B, nc, -1)   # (B, n_c, n_det)
+
     def _coronagraph_images(self, opd_s: torch.Tensor, amp_s: Optional[torch.Tensor] = None) -> torch.Tensor:
-        B, nc = opd_s.shape[0], len(self.charges)
-        if self.method == "transforms":
-            E = self.pupil_field(opd_s, amp_s)
-            img = sum(self._detect(v.forward(E) * self.lyot_t) for v in self.vortices)
-        else:
-            u = self.unit_phasor(opd_s)
-            y = (u if amp_s is None else u * amp_s) @ self._right               # (B, n_c r)
-            f = y.reshape(B * nc, self.rank) @ self._left                     # (B n_c, n_det)
-            img = (f.real ** 2 + f.imag ** 2).reshape(B, nc, -1).sum(dim=1)
-        return (img / nc).reshape((B,) + self.image_shape)
+        u = self.unit_phasor(opd_s)
+        f = self.detector_fields(u if amp_s is None else u * amp_s)
+        img = (f.real ** 2 + f.imag ** 2).sum(dim=1)
+        return (img / f.shape[1]).reshape((opd_s.shape[0],) + self.image_shape)
 
     # ---- public interface ----------------------------------------------------------------
     def _run(self, fn, residual_opd, amplitude):

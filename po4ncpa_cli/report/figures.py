@@ -31,12 +31,14 @@ import numpy as np
 from ..io.storage import MAS_PER_RAD, StorageError, atomic_path, read_episodes
 from ..metrics import azimuthal_orders, contrast_curves, modal_errors, rmse_per_frame
 
-LABELS = {"po4ncpa": "PO4NCPA", "open_loop": "open loop", "fitting": "fitting", "fitting_delay": "fitting + delay"}
-COLORS = {"po4ncpa": "tab:red", "open_loop": "tab:gray", "fitting": "tab:green", "fitting_delay": "tab:purple"}
+LABELS = {"po4ncpa": "PO4NCPA", "phase_diversity": "phase diversity", "open_loop": "open loop", "fitting": "fitting",
+          "fitting_delay": "fitting + delay"}
+COLORS = {"po4ncpa": "tab:red", "phase_diversity": "tab:blue", "open_loop": "tab:gray", "fitting": "tab:green",
+          "fitting_delay": "tab:purple"}
 #: Line style, marker, width and drawing order of each controller's curves: fitting and fitting +
 #: delay coincide on a static NCPA, so fitting is dashed with markers and drawn over the thicker
 #: fitting + delay line.
-STYLES = {"po4ncpa": ("-", "o", 1.8, 5), "open_loop": ("-", None, 1.4, 2), "fitting": ("--", "s", 1.6, 4),
+STYLES = {"po4ncpa": ("-", "o", 1.8, 5), "phase_diversity": ("-.", "D", 1.6, 4), "open_loop": ("-", None, 1.4, 2), "fitting": ("--", "s", 1.6, 4),
           "fitting_delay": ("-", "^", 3.0, 3)}
 
 EVEN_COLOR, ODD_COLOR = "tab:orange", "tab:blue"

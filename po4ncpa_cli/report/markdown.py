@@ -57,11 +57,13 @@ def load_summary(eval_dir: Path) -> dict[str, Any]:
 
 def train_run_of(eval_dir: Path, summary: dict) -> Optional[Path]:
     """The train run an evaluation belongs to: ``<run>/eval/<time>`` -> ``<run>``, else the recorded path."""
+    if not summary.get("run"):  # run=none: no train run
+        return None
     parent = Path(eval_dir).resolve().parent.parent
     if is_run_dir(parent):
         return parent
-    recorded = Path(summary.get("run", ""))
-    return recorded if summary.get("run") and is_run_dir(recorded) else None
+    recorded = Path(summary["run"])
+    return recorded if is_run_dir(recorded) else None
 
 
 def find_training_log(run_dir: Optional[Path]) -> Optional[Path]:
@@ -152,6 +154,13 @@ def paper_values(summary: dict) -> dict[str, dict[str, float]]:
     return PAPER.get((summary["coronagraph"], summary["ncpa_mode"]), {})
 
 
+#: What the report says of the phase-diversity controller, wherever it is evaluated.
+MODEL_BASED_NOTE = ("Phase diversity uses a model of the optics, as fitting and fitting + delay use the truth: at each "
+                    "frame it fits the NCPA's modes to the last frames through an optical model of the system, the "
+                    "DM's known command changes being the diversity (no training; `conf/agent/phase_diversity.yaml`). "
+                    "Its model is the simulated system unless `agent.model_system` says otherwise.")
+
+
 def comparison_rows(summary: dict) -> list[list[str]]:
     """Rows ``controller | Strehl | paper | median inst. Strehl | RMSE | paper | min/max | paper``."""
     paper = paper_values(summary)
@@ -197,9 +206,11 @@ def render_report(summary: dict, figures: list[str], training_log: Optional[Path
     header = ["controller", "Strehl [%]", "paper", "median inst. Strehl [%]", "median RMSE ± std [nm]", "paper",
               "RMSE min / max [nm]", "paper"]
     lines = [
-        f"# {summary['coronagraph'].upper()}, {mode} NCPA: {label(summary['agent'])} and the baselines",
+        f"# {summary['coronagraph'].upper()}, {mode} NCPA: "
+        + (f"{label(summary['agent'])} and the baselines" if summary.get("run") else "the controllers that need no training"),
         "",
-        f"* run: `{summary['run']}`",
+        f"* run: `{summary['run']}`" if summary.get("run") else "* run: none (`run=none`: the system of the command line, "
+                                                                  "no trained agent)",
         f"* evaluation: {prot['episodes']} episodes x {prot['steps']} frames, the first {prot['discard']} of each left out "
         f"(paper: {pe} x {ps}, first {pd} left out); seed {prot['seed']}, episodes {prot['first_episode']}.."
         f"{prot['first_episode'] + prot['episodes'] - 1}; engine `{cfg['sim']['engine']}`; "
@@ -208,8 +219,9 @@ def render_report(summary: dict, figures: list[str], training_log: Optional[Path
         f"noise {'on' if cfg['camera']['noise'] else 'off'}; r0 = {cfg['ncpa']['r0_m']} m, L0 = {cfg['ncpa']['L0_m']} m"
         + (f", screens rescaled to {cfg['ncpa']['target_rms_nm']} nm RMS" if cfg["ncpa"].get("target_rms_nm") else "")
         + system_extras(cfg),
-        f"* checkpoint: `{summary['checkpoint']}`" if summary.get("checkpoint") else "* checkpoint: none (baseline agent)",
-        f"* training: {training_budget(training_log) or 'not recorded (no train_log.csv with episode, frames, wall_time_s)'}",
+        *([f"* checkpoint: `{summary['checkpoint']}`" if summary.get("checkpoint") else "* checkpoint: none (baseline agent)",
+           f"* training: {training_budget(training_log) or 'not recorded (no train_log.csv with episode, frames, wall_time_s)'}"]
+          if summary.get("run") else []),
         "",
         *([f"**{warning}**", ""] if (warning := worse_than_open_loop(summary, training_log)) else []),
         "## This run next to the paper",
@@ -220,6 +232,7 @@ def render_report(summary: dict, figures: list[str], training_log: Optional[Path
         "on axis (HCIPy's get_strehl_from_focal). RMSE: RMS over the controlled modes of NCPA - DM per frame (the fitting error outside them "
         "is not included), median ± standard deviation over the retained frames. Paper values from its Sec. 3 text; "
         "— where it gives none.",
+        *(["", MODEL_BASED_NOTE] if "phase_diversity" in summary["controllers"] else []),
     ]
     hole = {n: c["dark_hole_contrast"] for n, c in summary["controllers"].items() if "dark_hole_contrast" in c}
     if hole:
@@ -305,7 +318,8 @@ def write_index(root: Path, eval_dirs: list[Path], formats: Sequence[str] = ("pn
             rows.append([f"[{name}]({rel.as_posix()}/report.md)"] + row)
         p = s["protocol"]
         links.append(f"* [{name}]({rel.as_posix()}/report.md): {p['episodes']} x {p['steps']} frames, first {p['discard']} "
-                     f"left out, {s['wall_time_s']:.0f} s; agent trained in `{Path(s['run']).name}`"
+                     f"left out, {s['wall_time_s']:.0f} s; "
+                     + (f"agent trained in `{Path(s['run']).name}`" if s.get("run") else "no trained run")
                      + (f": {budget}" if (budget := training_budget(find_training_log(train_run_of(d, s)))) else ""))
     pairs = []
     for mode in ("static", "dynamic"):
@@ -323,6 +337,7 @@ def write_index(root: Path, eval_dirs: list[Path], formats: Sequence[str] = ("pn
         "error bars, images, raw contrast curves and training curve:",
         "",
         *links,
+        *(["", MODEL_BASED_NOTE] if any("phase_diversity" in s["controllers"] for *_, s in entries) else []),
         "",
         *pairs,
     ])

@@ -14,6 +14,11 @@ Prints, in one run, at ``telescope.pupil_pixels`` = 128 (default):
    real ``Po4ncpaAgent`` (its configured networks, untrained weights: the cost of a forward
    pass does not depend on the weights).
 
+3. (``--methods``) the engine's three methods and HCIPy, engine only.
+4. The phase-diversity controller (:mod:`po4ncpa_cli.agents.phase_diversity`, its configured
+   defaults): milliseconds per frame per episode in its ``act``, next to the engine's (the
+   simulator's) on the same frames, for SVC and VVC static episodes.
+
 Threads: both engines get ``--threads`` threads (torch's and the BLAS / OpenMP / numexpr pools of
 NumPy, SciPy and HCIPy). The default is 1: on this shared 2-core machine two threads per process
 make both engines slower (measured: HCIPy's VVC 4 frames/s with two threads against 19 with
@@ -129,7 +134,9 @@ def worker_protocol(job: dict[str, Any]) -> dict[str, Any]:
                          "sim.engine=torch", f"device={job['device']}", f"telescope.pupil_pixels={job['pixels']}",
                          f"eval.{mode}.episodes={episodes}", f"eval.{mode}.steps={steps}",
                          f"eval.{mode}.discard={min(int(job['discard']), steps - 1)}",
-                         f"evaluate.batch_episodes={nb}", "evaluate.progress_every_s=0"]
+                         f"evaluate.batch_episodes={nb}", "evaluate.progress_every_s=0",
+                         # the paper's four controllers (phase diversity has its own section, 4.)
+                         "evaluate.controllers=[agent,open_loop,fitting,fitting_delay]"]
     cfg = compose("evaluate", over)
     t0 = time.perf_counter()
     protocol = Protocol.from_config(cfg)
@@ -139,7 +146,7 @@ def worker_protocol(job: dict[str, Any]) -> dict[str, Any]:
     device = resolve_device(str(cfg.device))
     # The run's agent untrained (acting costs the same) and the baselines, as po4ncpa evaluate builds them.
     controllers = {label: make_agent(cfg.agent, spec, device=device, seed=0) if label == str(cfg.agent.name)
-                   else make_baseline(label, spec) for label in labels}
+                   else make_baseline(label, spec, device=device) for label in labels}
     build_s = time.perf_counter() - t0
     t1 = time.perf_counter()
     simulate(cfg, controllers, protocol, sim, log=lambda *a, **k: None)
@@ -191,7 +198,30 @@ def worker_method(job: dict[str, Any]) -> dict[str, Any]:
     return {"ms_per_frame": dt / B * 1e3, "build_s": build_s, "rank": eng.rank, **_peak_memory()}
 
 
-WORKERS = {"env": worker_env, "protocol": worker_protocol, "method": worker_method}
+def worker_phase_diversity(job: dict[str, Any]) -> dict[str, Any]:
+    """The phase-diversity controller (its configured defaults) on ``batch`` static episodes of 20
+    frames, torch engine: ms per frame per episode in its ``act`` and in the simulator."""
+    _setup(job)
+    from ..agents import AgentSpec, make_baseline
+    from ..config import compose
+    from ..runner import run_controllers
+    from ..sim.simulator import Simulator
+
+    cfg = compose("train", list(BASE) + [f"coronagraph={job['coronagraph']}", "sim.engine=torch", f"device={job['device']}",
+                                         f"telescope.pupil_pixels={job['pixels']}"])
+    B, steps = int(job["batch"]), 20
+    t0 = time.perf_counter()
+    sim = Simulator(cfg, num_envs=B)
+    controller = make_baseline("phase_diversity", AgentSpec.from_simulator(sim), device=job["device"])
+    build_s = time.perf_counter() - t0
+    res = run_controllers(sim, {"pd": controller}, 1000, list(range(B)), steps, keep_images=False)["pd"]
+    frames = B * steps
+    return {"agent_ms": 1e3 * res["timing"]["agent_s"] / frames, "sim_ms": 1e3 * res["timing"]["simulation_s"] / frames,
+            "build_s": build_s, "strehl": float(np.mean(res["strehl"][:, 3:])), **_peak_memory()}
+
+
+WORKERS = {"env": worker_env, "protocol": worker_protocol, "method": worker_method,
+           "phase_diversity": worker_phase_diversity}
 
 
 def _run(job: dict[str, Any], timeout_s: float) -> dict[str, Any]:
@@ -230,7 +260,9 @@ def main(argv=None) -> int:
     p.add_argument("--device", default="cpu", help="torch device: cpu | cuda | auto (default cpu)")
     p.add_argument("--threads", type=int, default=1,
                    help="CPU threads of torch and of NumPy/SciPy/HCIPy's BLAS in every measurement (default 1)")
+    p.add_argument("--no-env", action="store_true", help="skip the environment frames-per-second figures (1.)")
     p.add_argument("--no-protocol", action="store_true", help="skip the evaluation-protocol timings")
+    p.add_argument("--no-phase-diversity", action="store_true", help="skip the phase-diversity controller's timings")
     p.add_argument("--methods", action="store_true",
                    help="also time the torch engine's three methods (lowrank, dense, transforms) and HCIPy, engine only")
     p.add_argument("--json", default=None, help="also write all figures to this JSON file")
@@ -258,29 +290,30 @@ def main(argv=None) -> int:
           f"{'quick' if args.quick else 'full'} run")
     results: dict[str, Any] = {"settings": vars(args) | {"load_average_start": os.getloadavg()[0]}}
 
-    print("\n1. Environment frames per second (HCIPy: NcpaEnv, one wavefront at a time, resets included;"
-          f" torch: NcpaVectorEnv, {args.batch} sub-environments)")
-    print(f"  {'coronagraph':<11} {'NCPA':<8} {'HCIPy fps':>10} {'HCIPy steps/s':>14} {'torch fps':>10} {'ratio':>7}"
-          f"   peak memory (HCIPy | torch)")
-    ep_h, ep_t = (1, 1) if args.quick else (2, 2)
-    results["env"] = []
-    for cor in ("svc", "vvc"):
-        for mode in ("static", "dynamic"):
-            h = _run({"kind": "env", "engine": "hcipy", "coronagraph": cor, "ncpa": mode, "episodes": ep_h, **common}, 1800)
-            t = _run({"kind": "env", "engine": "torch", "coronagraph": cor, "ncpa": mode, "episodes": ep_t,
-                      "batch": args.batch, **common}, 1800)
-            row = {"coronagraph": cor, "ncpa": mode, "hcipy": h, "torch": t}
-            results["env"].append(row)
-            if "error" in h or "error" in t:
-                print(f"  {cor:<11} {mode:<8} failed: {h.get('error') or t.get('error')}")
-                continue
-            row["ratio"] = t["fps"] / h["fps"]
-            print(f"  {cor:<11} {mode:<8} {h['fps']:10.1f} {h['steps_per_s']:14.1f} {t['fps']:10.0f} {row['ratio']:7.1f}"
-                  f"   {_mem(h)} | {_mem(t)}", flush=True)
-    ranks = sorted({r["torch"].get("rank") for r in results["env"] if "rank" in r["torch"]})
-    print(f"  (torch: low-rank operator, rank {', '.join(map(str, ranks))} per charge; frames over "
-          f"{ep_t} x 21 steps of {args.batch} sub-environments after a warm-up episode. HCIPy: {ep_h} x 21 frames.)")
-    print("  Bar (issue 5): ratio >= 10 for SVC and VVC at batch 64.")
+    if not args.no_env:
+        print("\n1. Environment frames per second (HCIPy: NcpaEnv, one wavefront at a time, resets included;"
+              f" torch: NcpaVectorEnv, {args.batch} sub-environments)")
+        print(f"  {'coronagraph':<11} {'NCPA':<8} {'HCIPy fps':>10} {'HCIPy steps/s':>14} {'torch fps':>10} {'ratio':>7}"
+              f"   peak memory (HCIPy | torch)")
+        ep_h, ep_t = (1, 1) if args.quick else (2, 2)
+        results["env"] = []
+        for cor in ("svc", "vvc"):
+            for mode in ("static", "dynamic"):
+                h = _run({"kind": "env", "engine": "hcipy", "coronagraph": cor, "ncpa": mode, "episodes": ep_h, **common}, 1800)
+                t = _run({"kind": "env", "engine": "torch", "coronagraph": cor, "ncpa": mode, "episodes": ep_t,
+                          "batch": args.batch, **common}, 1800)
+                row = {"coronagraph": cor, "ncpa": mode, "hcipy": h, "torch": t}
+                results["env"].append(row)
+                if "error" in h or "error" in t:
+                    print(f"  {cor:<11} {mode:<8} failed: {h.get('error') or t.get('error')}")
+                    continue
+                row["ratio"] = t["fps"] / h["fps"]
+                print(f"  {cor:<11} {mode:<8} {h['fps']:10.1f} {h['steps_per_s']:14.1f} {t['fps']:10.0f} {row['ratio']:7.1f}"
+                      f"   {_mem(h)} | {_mem(t)}", flush=True)
+        ranks = sorted({r["torch"].get("rank") for r in results["env"] if "rank" in r["torch"]})
+        print(f"  (torch: low-rank operator, rank {', '.join(map(str, ranks))} per charge; frames over "
+              f"{ep_t} x 21 steps of {args.batch} sub-environments after a warm-up episode. HCIPy: {ep_h} x 21 frames.)")
+        print("  Bar (issue 5): ratio >= 10 for SVC and VVC at batch 64.")
 
     if not args.no_protocol:
         scale = 10 if args.quick else 1
@@ -324,6 +357,20 @@ def main(argv=None) -> int:
                 cells.append(f"{method} " + (f"{r['ms_per_frame']:.3f} (build {r['build_s']:.0f} s, {_mem(r)})"
                                              if "error" not in r else f"failed: {r['error']}"))
             print(f"  {cor.upper()}: " + "; ".join(cells), flush=True)
+    if not args.no_phase_diversity:
+        nb = 4 if args.quick else 16
+        print(f"\n4. Phase-diversity controller (conf/agent/phase_diversity.yaml), {nb} static episodes x 20 frames at "
+              "once: ms per frame per episode")
+        results["phase_diversity"] = {}
+        for cor in ("svc", "vvc"):
+            r = _run({"kind": "phase_diversity", "coronagraph": cor, "batch": nb, **common}, 3600)
+            results["phase_diversity"][cor] = r
+            if "error" in r:
+                print(f"  {cor.upper()}: failed: {r['error']}")
+                continue
+            print(f"  {cor.upper()}: controller {r['agent_ms']:.1f} ms, engine (simulation) {r['sim_ms']:.2f} ms, ratio "
+                  f"{r['agent_ms'] / r['sim_ms']:.0f}; set-up {r['build_s']:.0f} s; {_mem(r)}", flush=True)
+        print("  Goal (issue 21): controller <= 10 ms per frame per episode on one core.")
     print(f"\nbench finished in {time.perf_counter() - t_bench:.0f} s; load average now {os.getloadavg()[0]:.1f}")
     if args.json:
         with open(args.json, "w") as fh:
