@@ -106,6 +106,21 @@ def test_two_frames_tell_the_even_sign_one_does_not():
     single = _run(window=1)
     assert seq["pd"] < 0.5 * seq["open_loop"]
     assert single["pd"] > single["open_loop"]
+    # One frame at a time, but the frames that left the window kept as linearised information
+    # (agent.history): the diversity of the past commands is then in the prior, and the sign is found.
+    recursive = _run(window=1, agent=[("history", True)])
+    assert recursive["pd"] < 0.5 * recursive["open_loop"]
+
+
+def test_probe_is_on_the_even_modes_only():
+    cfg = compose("train", [*TINY, "coronagraph=vvc", "sim.engine=torch", "device=cpu", "dm.n_modes=14"])
+    sim = Simulator(cfg, num_envs=1)
+    acfg = agent_config("phase_diversity")
+    acfg.extra_modes, acfg.prior_screens, acfg.probe_nm = 0, 4, 20.0
+    pd = make_agent(acfg, AgentSpec.from_simulator(sim))
+    even = mode_classes(sim.optics.noll_indices) == "even"
+    assert np.all(pd.probe[~even] == 0)
+    assert np.sqrt(np.sum(pd.probe ** 2)) == pytest.approx(20e-9)
 
 
 def test_model_system_overrides_and_their_errors():

@@ -12,6 +12,13 @@ window: 3
 # Weight of frame s of the window in the fit: frame_decay^(t - s) (1: all alike; below 1 the
 # older frames, whose NCPA has moved on in dynamic NCPA, count less).
 frame_decay: 1.0
+# What the frames that left the window leave behind: false, nothing (each fit's prior is the
+# NCPA's own statistics); true, their information linearised at the estimate when they left (a
+# Gaussian prior, the window's sliding-window filter), moved one frame per frame by the NCPA's
+# motion for dynamic NCPA (an AR(1) per mode whose one-frame change is the RMS change over the
+# prior's screens, times process_noise_scale).
+history: false
+process_noise_scale: 1.0
 # Nuisance modes estimated beside the DM's (the next Noll indices, never commanded): the part of
 # the aberration above the DM's modes otherwise biases the fit.
 extra_modes: 66
@@ -38,6 +45,10 @@ restart_chi2: 4.0
 # stream of its own, never a training or evaluation screen), times `prior_scale`.
 prior_screens: 64
 prior_scale: 1.0
+# A known probe added to the command on the even modes (random signs, this RMS over them in nm),
+# its sign alternating every frame: diversity where the DM would barely move (dynamic NCPA in
+# steady state). 0: none. Its Strehl cost is (2 pi probe / lambda)^2 (20 nm: 1.3e-4 at 11 um).
+probe_nm: 0.0
 # Command = gain x (estimate) + (1 - gain) x (command on the DM); 1 commands the estimate.
 gain: 1.0
 # Prediction against the one-frame delay: none | linear (the estimate plus the least-squares slope

@@ -16,16 +16,22 @@ model system drawn from a stream of their own (never a training or evaluation sc
 
 One image behind a vortex barely tells the sign of an even radial-order mode (defocus,
 astigmatism, ...): ``I(phi) ~ I(-phi)`` for the even part. Two frames with different, known DM
-shapes break the symmetry, so ``window >= 2`` recovers it and ``window = 1`` cannot.
+shapes break the symmetry, so ``window >= 2`` recovers it and ``window = 1`` cannot (unless
+``history`` keeps the earlier frames' information, below).
 
-Solver: Levenberg-Marquardt on the Gauss-Newton normal equations (the frozen-response Jacobian,
-:meth:`~po4ncpa_cli.optics.model.OpticalModel.jacobian_frozen`), batched over episodes and starts:
-at frame 0 ``first_starts`` starts (zero and draws of the even part from the prior); later the
-previous estimate and, with ``flip_restart``, the same with its even part flipped; the start of
-lowest cost wins. Command: the estimate of the commanded modes (divided by the model's DM gain)
-for static NCPA; with ``prediction: linear`` (dynamic NCPA) the estimate plus one frame of the
-least-squares slope of the last ``prediction_frames`` estimates, the same slope shifting the
-earlier frames of the window to the current one.
+Solver (:meth:`PhaseDiversity._fit`), batched over episodes and starts: ``outer_iterations``
+Gauss-Newton linearisations (the model's fields, the frozen-response Jacobian
+:meth:`~po4ncpa_cli.optics.model.OpticalModel.jacobian_frozen` and the Gauss-Newton matrix), each
+followed by ``iterations`` Levenberg steps in prior-whitened coordinates on the local model. At
+an episode's first frame ``first_starts`` starts (zero and draws of the even part from the
+prior); later the previous estimate and, with ``flip_restart``, the same with its even part
+flipped; the start of lowest cost wins. A fit whose reduced chi-square exceeds ``restart_chi2``
+gets the first frame's starts again. With ``history``, the frames that left the window stay as
+their linearised information (a Gaussian prior, moved frame by frame by an AR(1) per mode for
+dynamic NCPA) instead of the NCPA's own statistics. Command: the estimate of the commanded modes
+(divided by the model's DM gain); with ``prediction: linear`` (dynamic NCPA) plus the
+least-squares slope of the last ``prediction_frames`` estimates times the lead (one frame plus
+the window's mean age); plus ``probe_nm`` of a known alternating probe on the even modes, if set.
 """
 
 from __future__ import annotations
@@ -79,8 +85,6 @@ class PhaseDiversity(Agent):
     """Sequential phase-diversity controller; see the module docstring. ``cfg``: ``conf/agent/phase_diversity.yaml``."""
 
     name = "phase_diversity"
-    #: Uses a model of the optics (as fitting uses the truth): reported as such.
-    model_based = True
 
     def __init__(self, spec: AgentSpec, cfg, device=None, seed: int = 0):
         super().__init__(spec, cfg)
@@ -119,8 +123,26 @@ class PhaseDiversity(Agent):
         #: Prior RMS per modelled mode ``(n_total,)`` radians.
         self.prior_std = torch.as_tensor(std * m.phase_per_m * float(cfg.prior_scale), dtype=torch.float64,
                                          device=m.device).clamp(min=1e-12)
+        #: ``history``: frames that left the window are kept as linearised information (else forgotten).
+        self.history = bool(cfg.history)
+        self.change_var = self.rho = None
+        if self.history and ncpa.mode == "dynamic":
+            change = estimate_mode_std(optics, ncpa, int(cfg.prior_screens), int(seed), modes=m.modes,
+                                       stream=STREAM_PRIOR, one_frame_change=True)
+            delta2 = torch.as_tensor((change * m.phase_per_m) ** 2 * float(cfg.process_noise_scale),
+                                     dtype=torch.float64, device=m.device)
+            self.change_var = delta2.clamp(min=1e-12)
+            self.rho = (1 - delta2 / (2 * self.prior_std ** 2)).clamp(0.0, 1.0)
         even = mode_classes(m.noll_indices) == "even"
         self.even = torch.as_tensor(even, device=m.device)
+        #: A known probe ``(n_modes,)`` metres on the commanded even modes (random signs, RMS
+        #: ``probe_nm`` over them), added with alternating sign: diversity when the DM barely moves.
+        self.probe = None
+        if float(cfg.probe_nm) > 0:
+            even_cmd = even[:m.n_commanded]
+            signs = np.random.default_rng(np.random.SeedSequence([int(seed), STREAM_PRIOR, 2])).choice([-1.0, 1.0],
+                                                                                                          m.n_commanded)
+            self.probe = np.where(even_cmd, signs, 0.0) * float(cfg.probe_nm) * 1e-9 / np.sqrt(even_cmd.sum())
         self.dm_gains = np.asarray(optics.dm_gains, dtype=float)
         self.seed = int(seed)
         self.begin_episode(None, None)
@@ -130,6 +152,8 @@ class PhaseDiversity(Agent):
         self.frames: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []  # (y, w, D) per frame
         self.estimates: list[torch.Tensor] = []
         self.c_hat: Optional[torch.Tensor] = None
+        #: Prior (mean ``(B, n)``, precision ``(B, n, n)``) of the frames before the window.
+        self.old: Optional[tuple[torch.Tensor, torch.Tensor]] = None
         #: Lost estimates replaced by a restart (since the controller was built).
         self.restarts = getattr(self, "restarts", 0)
 
@@ -149,62 +173,97 @@ class PhaseDiversity(Agent):
         return starts
 
     # ---- the fit -----------------------------------------------------------------------------
-    def _fit(self, c, y, w, D, outer: int, inner: int):
+    def _fit(self, c, y, w, D, mu, Lam, outer: int, inner: int):
         """Gauss-Newton from starts ``c`` ``(M, n)`` float64 radians for frames ``y``, weights ``w``
-        ``(M, K, n_det)`` and DM shapes ``D`` ``(M, K, n)``: ``(estimate, cost)``.
+        ``(M, K, n_det)`` and DM shapes ``D`` ``(M, K, n)``, with the Gaussian prior of mean ``mu``
+        ``(M, n)`` and precision ``Lam`` ``(M, n, n)``: ``(estimate, cost, H_0, g_0)``, the last two
+        the Gauss-Newton matrix and the data gradient of the window's oldest frame at the estimate
+        (what :meth:`_fold` keeps of it once it leaves the window).
 
         ``outer`` times: the model's fields at the current estimate (the expensive part, ``K``
         propagations per start), the frozen-response Jacobian and the Gauss-Newton matrix there;
-        then ``inner`` Levenberg-Marquardt steps on the local model, whose fields are those plus
-        the field response times the change (exact to first order in the change, and cheap)."""
+        then ``inner`` Levenberg steps on the local model, whose fields are those plus the field
+        response times the change (exact to first order in the change, and cheap)."""
         M, K, P = y.shape
         n = c.shape[1]
         m = self.model
-        inv2 = (1.0 / self.prior_std) ** 2
         wf = w.reshape(M * K, 1, P)
-        cost = None
+        s = self.prior_std
+        cost = H_frames = g_frames = None
         lam = torch.full((M,), 1e-3, dtype=torch.float64, device=c.device)  # carried across outer iterations
         for _ in range(outer):
             c0 = c
             f0 = m.fields((c0[:, None, :] - D).reshape(M * K, n))                       # (M K, n_c, P)
             J = m.jacobian_frozen(f0)                                                    # (M K, n, P)
-            H = torch.bmm(J * wf, J.transpose(1, 2)).reshape(M, K, n, n).sum(1).double() + torch.diag(inv2)
+            H_frames = torch.bmm(J * wf, J.transpose(1, 2)).reshape(M, K, n, n)
+            H = H_frames.sum(1).double() + Lam
             # Levenberg damping in prior-whitened coordinates x = c / sigma: H_x = S H S, and
             # (H_x + lam I)^-1 from one eigendecomposition per outer iteration.
-            s = self.prior_std
             evals, V = torch.linalg.eigh(H * s[:, None] * s[None, :])
 
             def local(c):
-                """Cost ``(M,)`` and gradient ``(M, n)`` of the local model at ``c``."""
+                """Cost ``(M,)``, gradient ``(M, n)`` and per-frame data gradients ``(M, K, n)`` of the
+                local model at ``c``."""
                 delta = (c - c0).to(m.dtype).repeat_interleave(K, dim=0)                # (M K, n)
                 f = f0 + torch.einsum("bk,kcp->bcp", delta, m.G)
                 res = y - m.images(None, fields=f).reshape(M, K, P)
                 wr = (w * res).reshape(M * K, 1, P)
                 # d cost / dc = -2 J^T W res, with J^T v = 2 mean_l Re(G_l conj(f_l) v): no Jacobian needed
                 jt = torch.einsum("kcp,bcp->bk", m.G, f.conj() * wr).real * (2.0 / f.shape[1])
-                g = -2 * jt.reshape(M, K, n).sum(1).double() + 2 * c * inv2
-                return (w * res * res).sum(dim=(1, 2)).double() + (c * c * inv2).sum(dim=1), g
+                gk = -2 * jt.reshape(M, K, n).double()
+                dev = (c - mu)[..., None]
+                prior = torch.bmm(Lam, dev)[..., 0]
+                cost = (w * res * res).sum(dim=(1, 2)).double() + (dev[..., 0] * prior).sum(dim=1)
+                return cost, gk.sum(1) + 2 * prior, gk
 
-            cost, g = local(c)
+            cost, g, g_frames = local(c)
             for _ in range(inner):
                 gx = torch.einsum("mnk,mn->mk", V, g * s) / (2 * (evals + lam[:, None]))
                 new = c - s * torch.einsum("mnk,mk->mn", V, gx)
-                cost_new, g_new = local(new)
+                cost_new, g_new, gk_new = local(new)
                 ok = cost_new < cost
                 c = torch.where(ok[:, None], new, c)
                 cost = torch.where(ok, cost_new, cost)
                 g = torch.where(ok[:, None], g_new, g)
+                g_frames = torch.where(ok[:, None, None], gk_new, g_frames)
                 lam = torch.where(ok, lam / 3, lam * 4).clamp(1e-6, 1e6)
-        return c, cost
+        return c, cost, H_frames[:, 0].double(), g_frames[:, 0]
 
-    def _best(self, starts: list, Y, W, Ds, outer: int, inner: int):
-        """The fit from each start (a list of ``(b, n)``) on frames ``Y``, ``W``, ``Ds`` ``(b, K, ...)``:
-        per episode, the estimate ``(b, n)`` and cost ``(b,)`` of the start that ends lowest."""
+    def _best(self, starts: list, Y, W, Ds, mu, Lam, outer: int, inner: int):
+        """The fit from each start (a list of ``(b, n)``) on frames ``Y``, ``W``, ``Ds`` ``(b, K, ...)``
+        with the prior ``mu``, ``Lam``: per episode, what :meth:`_fit` returns for the start that ends lowest."""
         S, b = len(starts), len(starts[0])
-        c, cost = self._fit(torch.cat(starts), Y.repeat(S, 1, 1), W.repeat(S, 1, 1), Ds.repeat(S, 1, 1), outer, inner)
-        best = cost.reshape(S, b).argmin(0)
-        pick = torch.arange(b, device=c.device)
-        return c.reshape(S, b, -1)[best, pick], cost.reshape(S, b)[best, pick]
+        rep = lambda x: x.repeat((S,) + (1,) * (x.ndim - 1))  # noqa: E731
+        out = self._fit(torch.cat(starts), rep(Y), rep(W), rep(Ds), rep(mu), rep(Lam), outer, inner)
+        best = out[1].reshape(S, b).argmin(0)
+        pick = torch.arange(b, device=best.device)
+        return tuple(x.reshape((S, b) + x.shape[1:])[best, pick] for x in out)
+
+    # ---- what the frames that left the window leave behind (agent.history) --------------------
+    def _stationary(self, b: int):
+        """The NCPA's own prior for ``b`` episodes: mean 0, precision ``diag(1 / sigma^2)``."""
+        n = self.model.n_total
+        return (torch.zeros((b, n), dtype=torch.float64, device=self.model.device),
+                torch.diag(1.0 / self.prior_std ** 2).expand(b, n, n).clone())
+
+    def _fold(self, c, H0, g0) -> None:
+        """Add the linearised information of the frame leaving the window (``H0``, ``g0`` at the
+        estimate ``c``, ``(B, n, n)``, ``(B, n)``) to the prior of the frames before the window."""
+        mu, Lam = self.old
+        new = Lam + H0
+        rhs = torch.bmm(Lam, mu[..., None])[..., 0] + torch.bmm(H0, c[..., None])[..., 0] - g0 / 2
+        self.old = (torch.linalg.solve(new, rhs[..., None])[..., 0], new)
+
+    def _propagate(self) -> None:
+        """One frame of the NCPA's motion on the prior of the frames before the window: an AR(1)
+        per mode, ``phi' = rho phi + w``, ``rho = 1 - delta^2 / (2 sigma^2)``, ``var w = delta^2``
+        (``delta``: the RMS one-frame change; none for static NCPA)."""
+        if self.change_var is None:
+            return
+        mu, Lam = self.old
+        rho = self.rho
+        cov = torch.linalg.inv(Lam) * rho[None, :, None] * rho[None, None, :] + torch.diag(self.change_var)
+        self.old = (mu * rho, torch.linalg.inv(cov))
 
     def _slope(self) -> Optional[torch.Tensor]:
         """Least-squares slope ``(B, n)`` radians per frame of the last ``prediction_frames`` estimates."""
@@ -237,26 +296,39 @@ class PhaseDiversity(Agent):
         if self.frame_decay != 1.0:  # older frames count less (the NCPA has moved since)
             W = W * decay.to(W.dtype)[None, :, None]
         episodes = np.asarray(info.get("episode_index", np.zeros(B)), dtype=np.int64).reshape(-1)
+        if self.old is None:
+            self.old = self._stationary(B)
+        mu, Lam = self.old
         if self.c_hat is None:
-            c_hat, cost = self._best(self._first_starts(episodes), Y, W, Ds, self.first_outer_iterations,
-                                     self.first_iterations)
+            c_hat, cost, H0, g0 = self._best(self._first_starts(episodes), Y, W, Ds, mu, Lam,
+                                             self.first_outer_iterations, self.first_iterations)
         else:
             starts = [self.c_hat]
             if self.flip_restart:
                 starts.append(torch.where(self.even[None], -self.c_hat, self.c_hat))
-            c_hat, cost = self._best(starts, Y, W, Ds, self.outer_iterations, self.iterations)
+            c_hat, cost, H0, g0 = self._best(starts, Y, W, Ds, mu, Lam, self.outer_iterations, self.iterations)
             # A lost estimate (reduced chi-square of the fit above restart_chi2): the first frame's
-            # starts again, on the same frames, for those episodes.
-            chi2 = (cost - (c_hat * c_hat / self.prior_std ** 2).sum(1)) / float(Y.shape[1] * Y.shape[2])
+            # starts again, on the same frames and the NCPA's own prior, for those episodes.
+            dev = (c_hat - mu)[..., None]
+            chi2 = (cost - (dev * torch.bmm(Lam, dev)).sum(dim=(1, 2))) / float(Y.shape[1] * Y.shape[2])
             self.last_chi2 = chi2
             lost = torch.nonzero(chi2 > self.restart_chi2)[:, 0] if self.restart_chi2 > 0 else []
             if len(lost):
-                again, cost_again = self._best(self._first_starts(episodes[lost.cpu().numpy()]), Y[lost], W[lost],
-                                               Ds[lost], self.first_outer_iterations, self.first_iterations)
-                better = cost_again < cost[lost]
-                c_hat[lost[better]] = again[better]
-                self.restarts += int(better.sum())
+                mu0, Lam0 = self._stationary(len(lost))
+                again = self._best(self._first_starts(episodes[lost.cpu().numpy()]), Y[lost], W[lost], Ds[lost],
+                                   mu0, Lam0, self.first_outer_iterations, self.first_iterations)
+                better = lost[again[1] < cost[lost]]
+                keep = again[1] < cost[lost]
+                for x, y_ in zip((c_hat, cost, H0, g0), again):
+                    x[better] = y_[keep]
+                if self.history:  # the old frames' information went with the lost estimate
+                    self.old[0][better], self.old[1][better] = mu0[keep], Lam0[keep]
+                self.restarts += int(keep.sum())
         self.c_hat = c_hat
+        if self.history:
+            if len(self.frames) == max(self.window, 1):  # the oldest frame leaves the window next frame
+                self._fold(c_hat, H0, g0)
+            self._propagate()
         self.estimates.append(self.c_hat)
         del self.estimates[:-max(self.prediction_frames, 1)]
         target = self.c_hat[:, :m.n_commanded]
@@ -267,6 +339,8 @@ class PhaseDiversity(Agent):
             lead = 1.0 + float((age * decay).sum() / decay.sum())
             target = target + lead * slope[:, :m.n_commanded]
         command = (target / m.phase_per_m).cpu().numpy() / self.dm_gains
+        if self.probe is not None:  # the known probe on the even modes, its sign alternating every frame
+            command = command + (1.0 if len(self.estimates) % 2 else -1.0) * self.probe[None]
         if self.gain != 1.0:
             command = self.gain * command + (1 - self.gain) * np.asarray(info["dm_coeffs"], dtype=float)
         return np.clip(command, -self.spec.max_command_m, self.spec.max_command_m)

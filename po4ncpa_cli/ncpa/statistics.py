@@ -43,16 +43,19 @@ def screen_statistics(optics: OpticalSystem, ncpa: NcpaSpec, n_screens: int, see
 
 
 def estimate_mode_std(optics: OpticalSystem, ncpa: NcpaSpec, n_screens: int, seed: int,
-                      modes: Optional[np.ndarray] = None, stream: int = STREAM_ACTION_SCALE) -> np.ndarray:
+                      modes: Optional[np.ndarray] = None, stream: int = STREAM_ACTION_SCALE,
+                      one_frame_change: bool = False) -> np.ndarray:
     """Per-mode RMS (metres, ``(n_modes,)``) of the NCPA modal coefficients over ``n_screens``
     screens of ``ncpa`` (at frame 0) drawn from their own seed stream ``stream`` (independent of
     training and evaluation screens). Zero-mean by symmetry, so the RMS about zero is the standard
     deviation. ``modes`` ``(k, npix)``: another basis, orthonormal under the aperture weights (e.g.
-    the DM's modes and nuisance modes after them), instead of the DM's; the result is then ``(k,)``."""
+    the DM's modes and nuisance modes after them), instead of the DM's; the result is then ``(k,)``.
+    ``one_frame_change``: the RMS of the change from frame 0 to frame 1 instead (zero for static NCPA)."""
     screen = NcpaScreen(optics, ncpa, frame_time_s(optics.camera))
     basis = optics.modes if modes is None else np.asarray(modes)
     coeffs = []
     for k in range(int(n_screens)):
         screen.reset(np.random.SeedSequence([int(seed), int(stream), k]))
-        coeffs.append((screen.opd * optics.pupil_weights) @ basis.T)
+        opd = screen.next_opd - screen.opd if one_frame_change else screen.opd
+        coeffs.append((opd * optics.pupil_weights) @ basis.T)
     return np.sqrt(np.mean(np.square(coeffs), axis=0))
