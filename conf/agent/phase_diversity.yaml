@@ -16,7 +16,7 @@ frame_decay: 1.0
 # NCPA's own statistics); true, their information linearised at the estimate when they left (a
 # Gaussian prior, the window's sliding-window filter), moved one frame per frame by the NCPA's
 # motion for dynamic NCPA (an AR(1) per mode whose one-frame change is the RMS change over the
-# prior's screens, times process_noise_scale).
+# prior's screens; its variance times process_noise_scale). Needs window >= 1.
 history: false
 process_noise_scale: 1.0
 # Nuisance modes estimated beside the DM's (the next Noll indices, never commanded): the part of
@@ -30,7 +30,8 @@ field_model: exact
 # times the change: first order in the change, cheap).
 outer_iterations: 2
 iterations: 8
-# The same at an episode's first frame, and its starts (zero, and draws of the even part from the prior).
+# The same at an episode's first frame, and its starts (zero, and draws of the even part from 0.7
+# times the prior).
 first_outer_iterations: 4
 first_iterations: 8
 first_starts: 6

@@ -152,6 +152,8 @@ class PhaseDiversity(Agent):
         self.frames: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []  # (y, w, D) per frame
         self.estimates: list[torch.Tensor] = []
         self.c_hat: Optional[torch.Tensor] = None
+        #: Frames seen in this episode.
+        self.frame = 0
         #: Prior (mean ``(B, n)``, precision ``(B, n, n)``) of the frames before the window.
         self.old: Optional[tuple[torch.Tensor, torch.Tensor]] = None
         #: Lost estimates replaced by a restart (since the controller was built).
@@ -279,10 +281,12 @@ class PhaseDiversity(Agent):
         B = len(obs)
         obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float64).reshape(B, -1), device=m.device)
         y = ((obs_t - self.offset) / self.peak).float()
-        w = (self.peak ** 2 / (self.background + self.peak * y.clamp(min=0).double())).float()
+        # photons of variance per pixel, at least one (a background of zero: no infinite weight)
+        w = (self.peak ** 2 / (self.background + self.peak * y.clamp(min=0).double()).clamp(min=1.0)).float()
         shape = np.asarray(info["dm_coeffs"], dtype=float) * self.dm_gains                 # the DM's shape, metres
         D = torch.zeros((B, m.n_total), dtype=torch.float64, device=m.device)
         D[:, :m.n_commanded] = m.radians(shape)
+        self.frame += 1
         self.frames.append((y, w, D))
         if self.window:
             del self.frames[:-self.window]
@@ -326,7 +330,7 @@ class PhaseDiversity(Agent):
                 self.restarts += int(keep.sum())
         self.c_hat = c_hat
         if self.history:
-            if len(self.frames) == max(self.window, 1):  # the oldest frame leaves the window next frame
+            if self.window and len(self.frames) == self.window:  # the oldest frame leaves the window next frame
                 self._fold(c_hat, H0, g0)
             self._propagate()
         self.estimates.append(self.c_hat)
@@ -340,7 +344,7 @@ class PhaseDiversity(Agent):
             target = target + lead * slope[:, :m.n_commanded]
         command = (target / m.phase_per_m).cpu().numpy() / self.dm_gains
         if self.probe is not None:  # the known probe on the even modes, its sign alternating every frame
-            command = command + (1.0 if len(self.estimates) % 2 else -1.0) * self.probe[None]
+            command = command + (1.0 if self.frame % 2 else -1.0) * self.probe[None]
         if self.gain != 1.0:
             command = self.gain * command + (1 - self.gain) * np.asarray(info["dm_coeffs"], dtype=float)
         return np.clip(command, -self.spec.max_command_m, self.spec.max_command_m)

@@ -55,6 +55,9 @@ def analyze(target: Path, nperseg: int = 128, log=print) -> list[Path]:
             continue
         if name == agent_name:
             run_dir = train_run_of(eval_dir, summary)
+            if summary.get("run") is None:
+                raise UserError(f"{eval_dir}: an evaluation without a trained run (run=none); po4ncpa analyze reads "
+                                "a trained policy's evaluation")
             if run_dir is None:
                 raise UserError(f"{eval_dir}: the train run it evaluated ({summary['run']}) is not there any more")
             agent, _ = load_trained_agent(run_dir, cfg, spec, resolve_device(str(cfg.device)),

@@ -208,7 +208,7 @@ def evaluate_run(run_dir, overrides: Sequence[str] = (), composed: Optional[Dict
         # needs no training (agent=phase_diversity, a baseline).
         run_cfg = OmegaConf.create({k: v for k, v in OmegaConf.to_container(composed, resolve=True).items()
                                     if k not in EVAL_KEYS})
-        cfg = evaluation_config(run_cfg, composed, ())
+        cfg = evaluation_config(run_cfg, composed, overrides)
         cfg.run = None
         run_dir = Path("outputs") / "evaluate" / f"{cfg.coronagraph.type}_{cfg.ncpa.mode}"
     else:

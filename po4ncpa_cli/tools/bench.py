@@ -204,6 +204,7 @@ def worker_phase_diversity(job: dict[str, Any]) -> dict[str, Any]:
     _setup(job)
     from ..agents import AgentSpec, make_baseline
     from ..config import compose
+    from ..devices import resolve_device
     from ..runner import run_controllers
     from ..sim.simulator import Simulator
 
@@ -212,7 +213,7 @@ def worker_phase_diversity(job: dict[str, Any]) -> dict[str, Any]:
     B, steps = int(job["batch"]), 20
     t0 = time.perf_counter()
     sim = Simulator(cfg, num_envs=B)
-    controller = make_baseline("phase_diversity", AgentSpec.from_simulator(sim), device=job["device"])
+    controller = make_baseline("phase_diversity", AgentSpec.from_simulator(sim), device=resolve_device(job["device"]))
     build_s = time.perf_counter() - t0
     res = run_controllers(sim, {"pd": controller}, 1000, list(range(B)), steps, keep_images=False)["pd"]
     frames = B * steps
