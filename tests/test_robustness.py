@@ -402,6 +402,40 @@ def run_dir_in_use(tmp: Path) -> None:
     _HELD_LOCKS.append(lock_run_dir(tmp / "run"))
 
 
+VICTIM = b"a file of the user's own, outside the run\n"
+
+
+def victim_intact(tmp: Path) -> None:
+    """The file outside the run is byte-identical and still a file."""
+    assert (tmp / "victim.txt").read_bytes() == VICTIM
+
+
+def symlinked_lock(name: str) -> Callable[[Path], None]:
+    """``tmp/run/<name>`` is a symbolic link to a file of the user's own, ``tmp/victim.txt``."""
+
+    def setup(tmp: Path) -> None:
+        (tmp / "victim.txt").write_bytes(VICTIM)
+        (tmp / "run").mkdir()
+        (tmp / "run" / name).symlink_to(tmp / "victim.txt")
+
+    return setup
+
+
+def checkpoint_listing_outside(tmp: Path) -> None:
+    """A real two-episode run whose checkpoint lists, as its oldest episode file, a path to a file
+    outside the run (rotation would delete it)."""
+    from po4ncpa_cli.commands.train import run as train
+    from po4ncpa_cli.config import compose
+    from po4ncpa_cli.io.checkpoint import load_checkpoint, save_checkpoint
+
+    (tmp / "victim.txt").write_bytes(VICTIM)
+    train(compose("train", [*SMALL, "train.episodes=2", f"train.run_dir={tmp}/run"]))
+    path = tmp / "run" / "checkpoints" / "latest.pt"
+    p = load_checkpoint(path)
+    p["trainer"]["files"] = ["../../victim.txt", *p["trainer"]["files"]]
+    save_checkpoint(path, p["kind"], p["config_yaml"], p["agent"], p["trainer"])
+
+
 def release_locks(tmp: Path) -> None:
     while _HELD_LOCKS:
         _HELD_LOCKS.pop().close()
@@ -718,6 +752,11 @@ CASES: list[Case] = [
          "po4ncpa: error: {tmp}/run holds a run trained with coronagraph.type='svc', not 'vvc': resume it with its own "
          "config (po4ncpa train resume={tmp}/run) or train in another directory", setup=resumable_run,
          check=run_record_intact),
+    Case("resume-list-difference", "resuming with a list-valued key changed",
+         ["train", "resume={tmp}/run", "agent.network.channels=[4,4]"],
+         "po4ncpa: error: {tmp}/run holds a run trained with agent.network.channels=[8, 16], not [4, 4]: resume it with "
+         "its own config (po4ncpa train resume={tmp}/run) or train in another directory", setup=resumable_run,
+         check=run_record_intact),
     Case("resume-multirun-job-dir", "resuming a multirun job directory (its name holds `=` and `,`), with another system",
          ["train", "resume={tmp}/sweep/seed=0,dm.n_modes=5", "coronagraph=vvc"],
          "po4ncpa: error: {tmp}/sweep/seed=0,dm.n_modes=5 holds a run trained with coronagraph.type='svc', not 'vvc': "
@@ -740,6 +779,19 @@ CASES: list[Case] = [
     Case("run-dir-in-use", "a second `po4ncpa train` into a directory in use", ["train", *TINY, "hydra.run.dir={tmp}/run"],
          "po4ncpa: error: {tmp}/run is in use by another po4ncpa train (pid ...); wait for it or use another directory",
          setup=run_dir_in_use, check=release_locks),
+    Case("symlinked-train-lock", "a run directory whose `train.lock` is a symbolic link to a file of the user's",
+         ["train", *TINY, "hydra.run.dir={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/train.lock is a symbolic link; po4ncpa does not follow it (remove it if it is not "
+         "yours)", setup=symlinked_lock("train.lock"), check=victim_intact),
+    Case("symlinked-eval-lock", "an evaluation directory whose `eval.lock` is a symbolic link to a file of the user's",
+         ["evaluate", "run=none", *TINY, "evaluate.out_dir={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/eval.lock is a symbolic link; po4ncpa does not follow it (remove it if it is not "
+         "yours)", setup=symlinked_lock("eval.lock"), check=victim_intact),
+    Case("checkpoint-file-outside-run", "resuming from a checkpoint whose episode-file list names a file outside the run",
+         ["train", *SMALL, "train.episodes=4", "hydra.run.dir={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/checkpoints/latest.pt lists the episode file '../../victim.txt', not a file name of "
+         "the run's episodes/ folder (train_<first>-<last>.h5): refused, nothing is deleted", setup=checkpoint_listing_outside,
+         check=victim_intact),
     Case("budget-too-small", "a time budget too small for one episode",
          ["train", *SMALL, "train.max_minutes=0.000001", "hydra.run.dir={tmp}/run"],
          "po4ncpa: error: no episode ran: the budget was spent before the first episode (raise train.max_minutes)"),

@@ -35,6 +35,7 @@ episode is saved (:class:`~po4ncpa_cli.errors.RunFailure`, exit 1, naming the la
 from __future__ import annotations
 
 import math
+import re
 import sys
 import time
 import logging
@@ -151,6 +152,10 @@ class TrainState:
                 "log": self.log, "files": self.files, "pending": pending}
 
 
+#: The name of an episode file of a training (``episodes/train_<first>-<last>.h5``).
+EPISODE_FILE = re.compile(r"train_\d{6,}-\d{6,}\.h5")
+
+
 class RunFiles:
     """Everything a training writes into its run directory (each file atomically): episode
     chunks, the two checkpoints, the log and the training curve."""
@@ -249,6 +254,12 @@ def _restore(agent, payload: dict[str, Any], path: Path) -> TrainState:
     except MALFORMED as exc:
         raise CheckpointError(f"{path}: checkpoint does not fit this configuration or is incomplete "
                               f"({first_line(exc)[:200]})") from None
+    # Its episode file names are data from disk: each must be a file name of the run's episodes/
+    # folder as RunFiles writes them (rotation deletes the oldest), never a path.
+    bad = next((f for f in state.files if not EPISODE_FILE.fullmatch(f)), None)
+    if bad is not None:
+        raise UserError(f"{path} lists the episode file {bad[:80]!r}, not a file name of the run's episodes/ folder "
+                        "(train_<first>-<last>.h5): refused, nothing is deleted")
     return state
 
 

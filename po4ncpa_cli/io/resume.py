@@ -70,9 +70,14 @@ def config_differences(saved: DictConfig, cfg: DictConfig) -> list[tuple[str, An
         return flatten(OmegaConf.to_container(c, resolve=True))
 
     a, b = flat(saved), flat(cfg)
-    # A key added later with a null default (e.g. init) is absent from older records: the same.
+
+    def same(x: Any, y: Any) -> bool:
+        # A key added later with a null default (e.g. init) is absent from older records: the same.
+        # (Values may be lists: compared, never hashed.)
+        return x == y or (x is None and isinstance(y, str) and y == absent) or (y is None and isinstance(x, str) and x == absent)
+
     return [(k, a.get(k, absent), b.get(k, absent)) for k in sorted(set(a) | set(b))
-            if a.get(k, absent) != b.get(k, absent) and {a.get(k, absent), b.get(k, absent)} != {absent, None}]
+            if not same(a.get(k, absent), b.get(k, absent))]
 
 
 def _refuse_other_run(run_dir: Path | str, saved: DictConfig, cfg: DictConfig) -> None:
@@ -230,8 +235,17 @@ def lock_run_dir(run_dir: Path):
 
 def flock_dir(folder: Path, name: str = "train.lock", command: str = "po4ncpa train"):
     """Hold ``<folder>/<name>`` (an advisory lock the OS releases when the process ends, even on
-    SIGKILL); one-line :class:`UserError` when another process holds it."""
-    fh = open(folder / name, "a+")
+    SIGKILL); one-line :class:`UserError` when another process holds it, or when the lock file is
+    a symbolic link (it is never followed: the ``pid`` line would overwrite its target)."""
+    path = folder / name
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+    except OSError as exc:
+        if path.is_symlink():
+            raise UserError(f"{path} is a symbolic link; po4ncpa does not follow it (remove it if it is not "
+                            "yours)") from None
+        raise UserError(f"{path}: cannot open the lock file ({exc.strerror})") from None
+    fh = os.fdopen(fd, "r+")
     try:
         fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
