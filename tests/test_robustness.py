@@ -622,6 +622,13 @@ CASES: list[Case] = [
     Case("range-r0-overflow", "a Fried parameter so small that Cn^2 overflows", ["inspect", "ncpa.r0_m=1e-300"],
          "po4ncpa: error: ncpa.r0_m=1e-300 is not allowed: must be > 0 metres (at least 1e-06 m: a smaller r0 "
          "overflows Cn^2)"),
+    Case("range-L0-overflow", "an outer scale so small that the von Karman spectrum overflows", ["inspect", "ncpa.L0_m=1e-300"],
+         "po4ncpa: error: ncpa.L0_m=1e-300 is not allowed: must be > 0 metres (at least 1e-06 m: a smaller L0 "
+         "overflows the von Karman spectrum)"),
+    Case("range-ao-L0-overflow", "the AO residuals' outer scale so small that their spectrum overflows",
+         ["inspect", "aberrations=elt_like", "aberrations.ao.L0_m=1e-300"],
+         "po4ncpa: error: aberrations.ao.L0_m=1e-300 is not allowed: must be > 0 metres (at least 1e-06 m: a smaller L0 "
+         "overflows the von Karman spectrum)"),
     Case("range-photons-poisson", "more photons than the Poisson sampler takes", ["inspect", "camera.star_photons=1e20"],
          "po4ncpa: error: camera.star_photons=1e+20 is not allowed: must be null or > 0 and < 1e+18 photons per frame "
          "(what the Poisson sampler takes)"),
