@@ -40,7 +40,7 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from .agents import UNTRAINED, AgentSpec, make_agent, make_baseline
-from .config import to_yaml
+from .config import recorded_config, to_yaml
 from .devices import resolve_device
 from .errors import UserError, first_line
 from .io.checkpoint import checkpoint_dir, load_agent
@@ -340,7 +340,7 @@ def prepare_eval_dir(eval_dir: Path, cfg: DictConfig, overrides: Sequence[str]) 
         write_text_atomic(recorded, to_yaml(cfg))
         return [], cfg
     try:
-        saved = OmegaConf.load(recorded)
+        saved = recorded_config(recorded)
     except Exception as exc:  # YAML errors come in several types
         raise UserError(f"{recorded}: unreadable config ({first_line(exc)})") from None
     diff = [d for d in config_differences(saved, cfg) if not any(d[0] == k or d[0].startswith(k + ".")

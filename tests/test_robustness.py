@@ -436,6 +436,13 @@ def checkpoint_listing_outside(tmp: Path) -> None:
     save_checkpoint(path, p["kind"], p["config_yaml"], p["agent"], p["trainer"])
 
 
+def secret_nowhere(tmp: Path) -> None:
+    """No file under ``tmp`` holds the environment variable's value as a resolved r0."""
+    for path in tmp.rglob("*"):
+        if path.is_file() and path.suffix in (".yaml", ".json", ".md", ".log"):
+            assert "r0_m: 95.0" not in path.read_text(errors="replace"), path
+
+
 def release_locks(tmp: Path) -> None:
     while _HELD_LOCKS:
         _HELD_LOCKS.pop().close()
@@ -742,6 +749,11 @@ CASES: list[Case] = [
          ["evaluate", "run={tmp}/run"],
          "po4ncpa: error: {tmp}/run/.hydra/config.yaml: section 'ncpa' is missing or malformed (Interpolation key "
          "'nowhere' not found)", setup=run_config_with(lambda c: c["ncpa"].update(r0_m="${nowhere}"))),
+    Case("run-config-env-resolver", "received run config whose r0 reads an environment variable (`${oc.env:...}`)",
+         ["evaluate", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/.hydra/config.yaml: section 'ncpa' is missing or malformed (...)",
+         setup=run_config_with(lambda c: c["ncpa"].update(r0_m="${oc.env:PO4NCPA_TEST_SECRET}")),
+         inject=lambda mp, tmp: mp.setenv("PO4NCPA_TEST_SECRET", "95.0"), check=secret_nowhere),
     # ---- po4ncpa train: resuming and training failures
     Case("resume-missing", "`resume=` pointing nowhere", ["train", "resume={tmp}/nowhere"],
          "po4ncpa: error: resume={tmp}/nowhere: no such directory"),

@@ -38,7 +38,7 @@ from typing import Any, Iterator, Optional, Sequence
 from omegaconf import DictConfig, OmegaConf
 
 from ..agents import UNTRAINED
-from ..config import compose, validate
+from ..config import compose, recorded_config, validate
 from ..config.checks import MAX_SEED, MAX_STEPS, is_int
 from ..config.sections import section
 from ..errors import ConfigError, UserError, exit_on_error, first_line
@@ -116,7 +116,7 @@ def load_run_config(run_dir) -> DictConfig:
     cfg_path = path / ".hydra" / "config.yaml"
     if cfg_path.is_file():
         try:
-            cfg = OmegaConf.load(cfg_path)
+            cfg = recorded_config(cfg_path)
         except Exception as exc:  # YAML errors come in several types
             raise UserError(f"{cfg_path}: unreadable config ({first_line(exc)})") from None
     else:
@@ -124,7 +124,10 @@ def load_run_config(run_dir) -> DictConfig:
         if not found:
             raise UserError(f"run={run_dir}: not a train run directory (no .hydra/config.yaml)")
         cfg_path = found[0]
-        cfg = OmegaConf.create(load_checkpoint(cfg_path)["config_yaml"])
+        try:
+            cfg = recorded_config(load_checkpoint(cfg_path)["config_yaml"])
+        except Exception as exc:  # a checkpoint whose config does not parse
+            raise UserError(f"{cfg_path}: unreadable config in checkpoint ({first_line(exc)})") from None
     if not isinstance(cfg, DictConfig) or "coronagraph" not in cfg or "ncpa" not in cfg:
         raise UserError(f"{cfg_path}: not a po4ncpa train config (no coronagraph / ncpa sections)")
     for name in SYSTEM_SECTIONS:

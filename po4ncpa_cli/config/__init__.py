@@ -2,6 +2,6 @@
 
 from ..errors import ConfigError
 from .checks import validate
-from .compose import CONF_MODULE, HYDRA_VERSION_BASE, compose, to_yaml
+from .compose import CONF_MODULE, HYDRA_VERSION_BASE, compose, recorded_config, to_yaml
 
-__all__ = ["CONF_MODULE", "HYDRA_VERSION_BASE", "ConfigError", "compose", "to_yaml", "validate"]
+__all__ = ["CONF_MODULE", "HYDRA_VERSION_BASE", "ConfigError", "compose", "recorded_config", "to_yaml", "validate"]

@@ -151,6 +151,31 @@ def compose(config_name: str = "system", overrides: Sequence[str] = (), return_h
     return cfg
 
 
+#: A resolver call in an interpolation (``${oc.env:HOME}``, ``${now:%Y}``), not a plain ``${key}`` reference.
+RESOLVER_CALL = re.compile(r"\$\{\s*[A-Za-z_][\w.]*\s*:")
+
+
+def recorded_config(source) -> DictConfig:
+    """A config recorded by a run, a checkpoint or an episode file (a YAML file's path, or YAML
+    text), as data: in a value that calls a resolver (``${oc.env:...}``, ``${now:...}``, ...) every
+    ``${`` becomes ``$ {``, inert text however often the config is copied and resolved, so reading
+    a received config never reads the environment or the file system (the value then fails its
+    type check, or stays text); plain ``${key}`` references still resolve. YAML errors propagate
+    (the callers give one line)."""
+    cfg = OmegaConf.load(source) if isinstance(source, Path) else OmegaConf.create(source)
+
+    def inert(node):
+        if isinstance(node, dict):
+            return {k: inert(v) for k, v in node.items()}
+        if isinstance(node, list):
+            return [inert(v) for v in node]
+        if isinstance(node, str) and RESOLVER_CALL.search(node):
+            return node.replace("${", "$ {")
+        return node
+
+    return OmegaConf.create(inert(OmegaConf.to_container(cfg, resolve=False)))
+
+
 def to_yaml(cfg: DictConfig) -> str:
     """Resolved YAML text of a config (what runs record)."""
     return OmegaConf.to_yaml(cfg, resolve=True)

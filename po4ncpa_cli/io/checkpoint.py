@@ -33,6 +33,7 @@ from typing import Any, Optional
 
 from omegaconf import DictConfig, OmegaConf
 
+from ..config.compose import recorded_config
 from ..config.sections import canonical_section, flatten
 from ..errors import ConfigError, UserError, first_line
 from .storage import package_versions, write_bytes_atomic
@@ -123,8 +124,8 @@ def load_agent(path: Path | str, spec, device=None, system: Optional[DictConfig]
     payload = load_checkpoint(path)
     state = payload["agent"]
     try:
-        cfg = OmegaConf.create(payload["config_yaml"])
-        agent_cfg = OmegaConf.create(state["agent_config_yaml"])
+        cfg = recorded_config(payload["config_yaml"])
+        agent_cfg = recorded_config(state["agent_config_yaml"])
         agent = Po4ncpaAgent(spec, agent_cfg, device=device, seed=int(cfg.seed))
     except Exception as exc:  # YAML, OmegaConf and construction errors of a malformed file
         raise CheckpointError(f"{path}: incomplete or malformed po4ncpa checkpoint ({first_line(exc)[:200]})") from None

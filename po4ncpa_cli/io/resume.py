@@ -21,6 +21,7 @@ from typing import Any, Optional
 
 from omegaconf import DictConfig, OmegaConf
 
+from ..config.compose import recorded_config
 from ..config.sections import canonical, flatten
 from ..errors import ConfigError, UserError, first_line
 from .checkpoint import LATEST, CheckpointError, checkpoint_dir
@@ -92,7 +93,7 @@ def _refuse_other_run(run_dir: Path | str, saved: DictConfig, cfg: DictConfig) -
 def check_same_run(payload: dict[str, Any], cfg: DictConfig, run_dir: Path) -> None:
     """:class:`ConfigError` (one line) unless ``cfg`` is the config the checkpoint was trained with."""
     try:
-        saved = OmegaConf.create(payload["config_yaml"])
+        saved = recorded_config(payload["config_yaml"])
     except Exception as exc:  # a checkpoint whose config does not parse
         raise CheckpointError(f"{checkpoint_dir(run_dir) / LATEST}: unreadable config in checkpoint "
                               f"({first_line(exc)})") from None
@@ -118,7 +119,7 @@ def check_existing_run(cfg: DictConfig, multirun: bool) -> None:
     if not (checkpoint_dir(run_dir) / LATEST).is_file() or not saved_path.is_file():
         return
     try:
-        saved = OmegaConf.load(saved_path)
+        saved = recorded_config(saved_path)
     except Exception as exc:  # YAML errors come in several types
         raise ConfigError(f"{saved_path}: unreadable config ({first_line(exc)})") from None
     _refuse_other_run(run_dir, saved, cfg)
@@ -183,7 +184,7 @@ def expand_resume(rest: list[str], overrides: list[str], multirun: bool) -> list
     recorded = run / ".hydra" / "config.yaml"
     if recorded.is_file():
         try:
-            recorded_cfg = OmegaConf.load(recorded)
+            recorded_cfg = recorded_config(recorded)
         except Exception:  # an unreadable record: check_existing_run reports it with one line
             recorded_cfg = None
         for key in MOVED_DEFAULTS:
