@@ -21,6 +21,7 @@ import numpy as np
 
 from omegaconf import OmegaConf
 
+from ..config.compose import recorded_config
 from ..config.sections import magnitude_of_photons, section
 from ..errors import UserError
 from ..io.checkpoint import system_difference
@@ -105,7 +106,7 @@ def changed_system(summary: dict, log_path: Optional[Path]) -> Optional[str]:
     if recorded is None or not recorded.is_file():
         return None
     try:
-        return system_difference(OmegaConf.load(recorded), OmegaConf.create(summary["config"]))
+        return system_difference(recorded_config(recorded), OmegaConf.create(summary["config"]))
     except Exception:  # an unreadable record: no reason given from it
         return None
 

@@ -38,7 +38,7 @@ from omegaconf import OmegaConf
 
 from ..commands.evaluate import evaluate_run as po4ncpa_evaluate
 from ..commands.evaluate import load_run_config
-from ..config import compose
+from ..config import compose, recorded_config
 from ..errors import ConfigError, UserError
 from ..io.checkpoint import BEST, LATEST, checkpoint_dir, load_checkpoint
 from ..io.storage import read_episodes, write_json_atomic
@@ -100,7 +100,7 @@ def evaluate_run(run_dir: Path, episodes: int, seed: int, checkpoint: str = LATE
     overrides += [f"evaluate.engine={engine}"] if engine else []
     eval_dir, summary = po4ncpa_evaluate(run_dir, overrides, log=lambda *a, **k: None)
     payload = load_checkpoint(checkpoint_dir(run_dir) / checkpoint)
-    agent_cfg = OmegaConf.create(payload["agent"]["agent_config_yaml"])
+    agent_cfg = recorded_config(payload["agent"]["agent_config_yaml"])
     clip_m = float(agent_cfg.max_command) * payload["agent"]["action_scale"].numpy()
     noll = summary["noll_indices"]
     table = {}
