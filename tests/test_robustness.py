@@ -443,6 +443,16 @@ def secret_nowhere(tmp: Path) -> None:
             assert "r0_m: 95.0" not in path.read_text(errors="replace"), path
 
 
+def opaque_lyot_stop(tmp: Path) -> None:
+    """The stop of a system whose two bars (1 D wide, centre to edge, opposite) cover the pupil."""
+    from po4ncpa_cli.config import compose
+    from po4ncpa_cli.optics.system import OpticalSystem
+
+    bar = "width: 1.0, inner_radius: 0, outer_radius: 1.0"
+    bars = f"[{{angle_deg: 0, {bar}}}, {{angle_deg: 180, {bar}}}]"
+    OpticalSystem.from_config(compose("system", ["telescope=tiny", f"coronagraph.lyot.bars={bars}"])).lyot_stop
+
+
 def release_locks(tmp: Path) -> None:
     while _HELD_LOCKS:
         _HELD_LOCKS.pop().close()
@@ -868,6 +878,10 @@ CASES: list[Case] = [
     Case("report-log-extra-cells", "train_log.csv with a row longer than its header", ["report", "run={tmp}/run"],
          "po4ncpa: error: {tmp}/run/train_log.csv: row 2 has more cells than the header",
          setup=evaluation_file("../../train_log.csv", b"episode,frames\n0,20\n1,40,7\n")),
+    Case("lyot-stop-opaque", "a Lyot stop whose bars cover the whole pupil",
+         ["po4ncpa inspect telescope=tiny 'coronagraph.lyot.bars=[two opposite bars 1 D wide, 0 to 1 D]'"],
+         "ConfigError: coronagraph.lyot: the Lyot stop (its diameters, bars, rotation and shift) transmits none of the "
+         "pupil; open it (smaller bars, a larger outer_diameter)", kind="api", call=opaque_lyot_stop, exit="ConfigError"),
     # ---- episode files (HDF5), read by po4ncpa_cli.io.storage.read_episodes
     Case("h5-missing", "episode file that does not exist", ["read_episodes('bad.h5')  # no such file"],
          "StorageError: {tmp}/bad.h5: no such episode file", kind="api", call=read_bad_h5, exit="StorageError"),

@@ -25,6 +25,7 @@ import numpy as np
 from omegaconf import DictConfig
 
 from ..config.sections import CameraSpec, CoronagraphSpec, DmSpec, LyotBarSpec, TelescopeSpec, section
+from ..errors import ConfigError
 
 # HCIPy's ELT segment pattern has an outer diameter of 39.14634 m; it is stretched to telescope.diameter_m.
 HCIPY_ELT_OUTER_DIAMETER_M = 39.14634
@@ -186,7 +187,11 @@ class OpticalSystem:
             gen = hcipy.make_rotated_aperture(gen, np.radians(float(lyot.rotation_deg)))
         if any(float(v) != 0.0 for v in lyot.shift):
             gen = hcipy.make_shifted_aperture(gen, [float(v) * D for v in lyot.shift])
-        return np.asarray(hcipy.evaluate_supersampled(gen, self.pupil_grid, int(self.telescope.supersampling)))
+        stop = np.asarray(hcipy.evaluate_supersampled(gen, self.pupil_grid, int(self.telescope.supersampling)))
+        if self.vortex_charges and not np.any(stop * self.aperture > 0):
+            raise ConfigError("coronagraph.lyot: the Lyot stop (its diameters, bars, rotation and shift) transmits none "
+                              "of the pupil; open it (smaller bars, a larger outer_diameter)")
+        return stop
 
     @property
     def lyot_throughput(self) -> float:
