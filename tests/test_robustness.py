@@ -639,6 +639,12 @@ CASES: list[Case] = [
     Case("range-r0-overflow", "a Fried parameter so small that Cn^2 overflows", ["inspect", "ncpa.r0_m=1e-300"],
          "po4ncpa: error: ncpa.r0_m=1e-300 is not allowed: must be > 0 metres (at least 1e-06 m: a smaller r0 "
          "overflows Cn^2)"),
+    Case("range-num-envs-huge", "a million training environments side by side", ["train", "train.num_envs=1000000"],
+         "po4ncpa: error: train.num_envs=1000000 is not allowed: must be an integer in [1, 4096]"),
+    Case("range-batch-episodes-huge", "a million evaluation episodes at once",
+         ["evaluate", "run={tmp}/run", "evaluate.batch_episodes=1000000"],
+         "po4ncpa: error: evaluate.batch_episodes=1000000 is not allowed: must be an integer in [1, 4096]",
+         setup=run_config_with(lambda c: None)),
     Case("range-L0-overflow", "an outer scale so small that the von Karman spectrum overflows", ["inspect", "ncpa.L0_m=1e-300"],
          "po4ncpa: error: ncpa.L0_m=1e-300 is not allowed: must be > 0 metres (at least 1e-06 m: a smaller L0 "
          "overflows the von Karman spectrum)"),

@@ -39,7 +39,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from ..agents import UNTRAINED
 from ..config import compose, recorded_config, validate
-from ..config.checks import MAX_SEED, MAX_STEPS, is_int
+from ..config.checks import MAX_BATCH, MAX_SEED, MAX_STEPS, is_int
 from ..config.sections import section
 from ..errors import ConfigError, UserError, exit_on_error, first_line
 from ..evaluation import evaluate
@@ -89,7 +89,7 @@ EXTRA_CHECKS = [
      "an integer in [0, eval.dynamic.steps)"),
     ("eval.seed", lambda v, c: v is None or (is_int(v) and 0 <= v < MAX_SEED), "null or a non-negative integer below 2**63"),
     ("eval.first_episode", lambda v, c: is_int(v) and 0 <= v < MAX_SEED, "a non-negative integer below 2**63"),
-    ("evaluate.batch_episodes", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
+    ("evaluate.batch_episodes", lambda v, c: is_int(v) and 1 <= v <= MAX_BATCH, f"an integer in [1, {MAX_BATCH}]"),
     ("evaluate.out_dir", lambda v, c: v is None or (isinstance(v, (str, int)) and not isinstance(v, bool)
                                                     and str(v).strip() != ""), "null or a directory path"),
     ("evaluate.engine", lambda v, c: v in (None, "hcipy", "torch"), "null, hcipy or torch"),

@@ -24,6 +24,9 @@ MAX_NOLL = 231
 MAX_SEED = 2 ** 63
 #: Floor of the Fried parameter (metres): far above where Cn^2 ~ r0^(-5/3) overflows a float.
 MIN_R0_M = 1e-6
+#: Most episodes simulated side by side (train.num_envs, evaluate.batch_episodes): 1e6 asked for
+#: 7 and 28 GB before allocating anything useful.
+MAX_BATCH = 4096
 #: Photons per pixel NumPy's Poisson sampler takes (it refuses lam > ~9.2e18).
 MAX_PHOTONS = 1e18
 #: N-band magnitudes taken (-17.5 would pass the Poisson sampler's 1e18 photons; 30 is no photon at all).
@@ -119,7 +122,7 @@ RANGE_CHECKS: list[tuple[str, Any, str]] = [
     ("train.keep_episode_files", lambda v, c: is_int(v) and v >= 0, "an integer >= 0"),
     ("train.episodes_per_file", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
     ("train.checkpoint_every", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
-    ("train.num_envs", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
+    ("train.num_envs", lambda v, c: is_int(v) and 1 <= v <= MAX_BATCH, f"an integer in [1, {MAX_BATCH}]"),
     ("train.plot_every", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
     ("train.best_window", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
     ("train.validate_every", lambda v, c: is_int(v) and v >= 0, "an integer >= 0 (0: no validation)"),
