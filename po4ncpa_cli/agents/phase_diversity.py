@@ -145,6 +145,8 @@ class PhaseDiversity(Agent):
             self.probe = np.where(even_cmd, signs, 0.0) * float(cfg.probe_nm) * 1e-9 / np.sqrt(even_cmd.sum())
         self.dm_gains = np.asarray(optics.dm_gains, dtype=float)
         self.seed = int(seed)
+        #: Lost estimates replaced by a restart (since the controller was built).
+        self.restarts = 0
         self.begin_episode(None, None)
 
     # ---- episode state -----------------------------------------------------------------------
@@ -156,8 +158,6 @@ class PhaseDiversity(Agent):
         self.frame = 0
         #: Prior (mean ``(B, n)``, precision ``(B, n, n)``) of the frames before the window.
         self.old: Optional[tuple[torch.Tensor, torch.Tensor]] = None
-        #: Lost estimates replaced by a restart (since the controller was built).
-        self.restarts = getattr(self, "restarts", 0)
 
     def _first_starts(self, episodes: np.ndarray) -> list[torch.Tensor]:
         """Starts at an episode's first frame (and after a lost estimate): zero and
@@ -291,10 +291,9 @@ class PhaseDiversity(Agent):
         if self.window:
             del self.frames[:-self.window]
         K = len(self.frames)
-        recent = self.frames[-K:]
-        Y = torch.stack([f[0] for f in recent], 1)
-        W = torch.stack([f[1] for f in recent], 1)
-        Ds = torch.stack([f[2] for f in recent], 1)                                  # (B, K, n)
+        Y = torch.stack([f[0] for f in self.frames], 1)
+        W = torch.stack([f[1] for f in self.frames], 1)
+        Ds = torch.stack([f[2] for f in self.frames], 1)                             # (B, K, n)
         age = torch.arange(K - 1, -1, -1, dtype=torch.float64, device=m.device)      # t - s of each frame
         decay = self.frame_decay ** age                                              # (K,)
         if self.frame_decay != 1.0:  # older frames count less (the NCPA has moved since)
@@ -315,14 +314,13 @@ class PhaseDiversity(Agent):
             # starts again, on the same frames and the NCPA's own prior, for those episodes.
             dev = (c_hat - mu)[..., None]
             chi2 = (cost - (dev * torch.bmm(Lam, dev)).sum(dim=(1, 2))) / float(Y.shape[1] * Y.shape[2])
-            self.last_chi2 = chi2
             lost = torch.nonzero(chi2 > self.restart_chi2)[:, 0] if self.restart_chi2 > 0 else []
             if len(lost):
                 mu0, Lam0 = self._stationary(len(lost))
                 again = self._best(self._first_starts(episodes[lost.cpu().numpy()]), Y[lost], W[lost], Ds[lost],
                                    mu0, Lam0, self.first_outer_iterations, self.first_iterations)
-                better = lost[again[1] < cost[lost]]
                 keep = again[1] < cost[lost]
+                better = lost[keep]
                 for x, y_ in zip((c_hat, cost, H0, g0), again):
                     x[better] = y_[keep]
                 if self.history:  # the old frames' information went with the lost estimate
