@@ -11,9 +11,9 @@ defaults:
   - reward: sharpening
   - _self_
   # Site settings (a SLURM launcher, a scratch output path, ...) in the git-ignored conf/local/:
-  # conf/local/default.yaml applies to every run when present; `local=<name>` picks another file.
-  # See examples/local/README.md (copy that folder to conf/local/).
-  - optional local: default
+  # `local=<name>` applies conf/local/<name>.yaml; $PO4NCPA_CONF_DIR/local/default.yaml applies to
+  # every run without being named. See examples/local/README.md (copy that folder to conf/local/).
+  - optional local: null
 
 # One seed fixes everything a po4ncpa command runs: NCPA screens, photon noise, network
 # initialisation, exploration. A Gymnasium environment is seeded by reset(seed=...) instead

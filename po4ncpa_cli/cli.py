@@ -12,7 +12,7 @@ import os
 import sys
 from typing import Callable, Optional, Sequence
 
-from .config.compose import CONF_MODULE, HYDRA_VERSION_BASE, compose, with_local_searchpath
+from .config.compose import CONF_MODULE, HYDRA_VERSION_BASE, LOCAL_CONF_ENV, compose, unapplied_site_default, with_local_searchpath
 from .errors import (EXIT_FAILURE, EXIT_INTERRUPT, EXIT_USAGE, INTERRUPTED, ConfigError, UserError, exit_on_error,
                      fail, first_line, os_error_line)
 
@@ -313,10 +313,15 @@ def _main(argv: Optional[Sequence[str]] = None) -> None:
             release_claim()
             fail(os_error_line(exc), EXIT_FAILURE)
 
+    unapplied = unapplied_site_default(overrides)
+    if unapplied is not None:  # it used to apply by itself: say so rather than change results silently
+        print(f"po4ncpa: note: {unapplied} is not applied (a site config applies when named, local=default, "
+              f"or from ${LOCAL_CONF_ENV}/local/)", file=sys.stderr)
+
     import hydra
 
     _guard_hydra_os_errors()
-    # Site configs in <cwd>/conf/local or $PO4NCPA_CONF_DIR/local (compose() adds the same).
+    # Site configs named by local= or in $PO4NCPA_CONF_DIR/local (compose() adds the same).
     rest = rest + with_local_searchpath(overrides)[len(overrides):]
     sys.argv = [f"po4ncpa {sub}"] + rest
     app = hydra.main(config_path=f"pkg://{CONF_MODULE}", config_name=sub, version_base=HYDRA_VERSION_BASE)(

@@ -92,9 +92,10 @@ def test_slurm_site_config_composes(site):
 
 
 @pytest.mark.slow  # 18 s; test_compose_finds_site_configs and test_slurm_site_config_composes stay fast
-def test_site_default_applies_to_every_run(tmp_path):
-    """``conf/local/default.yaml`` is picked up from the working directory and from
-    ``$PO4NCPA_CONF_DIR``, without any override."""
+def test_site_default_applies_only_when_asked(tmp_path):
+    """``local/default.yaml`` applies from ``$PO4NCPA_CONF_DIR`` without any override, and from the
+    working directory's ``conf/`` only when named (``local=default``): a folder the user did not
+    make never changes a command by being the working directory (one note line says it is not applied)."""
     site = tmp_path / "site"
     (site / "local").mkdir(parents=True)
     (site / "local" / "default.yaml").write_text("# @package _global_\nseed: 7\n")
@@ -105,10 +106,14 @@ def test_site_default_applies_to_every_run(tmp_path):
     assert yaml.safe_load(by_env.stdout)["seed"] == 7
     (tmp_path / "conf").mkdir()
     shutil.copytree(site / "local", tmp_path / "conf" / "local")
-    by_cwd = po4ncpa("inspect", "--cfg", "job", cwd=tmp_path)
-    assert yaml.safe_load(by_cwd.stdout)["seed"] == 7
+    in_cwd = po4ncpa("inspect", "--cfg", "job", cwd=tmp_path)
+    assert yaml.safe_load(in_cwd.stdout)["seed"] == 0
+    assert in_cwd.stderr.strip() == (f"po4ncpa: note: {tmp_path.resolve()}/conf/local/default.yaml is not applied (a site "
+                                     "config applies when named, local=default, or from $PO4NCPA_CONF_DIR/local/)")
+    named = po4ncpa("inspect", "--cfg", "job", "local=default", cwd=tmp_path)
+    assert yaml.safe_load(named.stdout)["seed"] == 7 and named.stderr == ""
     # a command-line value still wins over the site default
-    explicit = po4ncpa("inspect", "--cfg", "job", "seed=3", cwd=tmp_path)
+    explicit = po4ncpa("inspect", "--cfg", "job", "seed=3", cwd=tmp_path, env={"PO4NCPA_CONF_DIR": str(site)})
     assert yaml.safe_load(explicit.stdout)["seed"] == 3
 
 
@@ -156,7 +161,7 @@ train: {episodes: 2, num_envs: 1, best_window: 1, torch_threads: 1, progress: li
 @pytest.mark.parametrize("launcher", ["joblib", "submitit_local"])
 def test_train_sweep(tmp_path, launcher):
     """``po4ncpa train -m seed=0,1 coronagraph=svc,vvc``: four trainings, one directory each, named
-    after its overrides, each a complete run (the experiment file comes from ``<cwd>/conf``)."""
+    after its overrides, each a complete run (the experiment file comes from ``$PO4NCPA_CONF_DIR``)."""
     from po4ncpa_cli.io.checkpoint import load_checkpoint
     from po4ncpa_cli.io.storage import read_episodes
 
@@ -164,8 +169,9 @@ def test_train_sweep(tmp_path, launcher):
     (tmp_path / "conf" / "experiment").mkdir()
     (tmp_path / "conf" / "experiment" / "tiny_sweep.yaml").write_text(TINY_EXPERIMENT)
     sweep = tmp_path / "sweep"
+    conf = {"PO4NCPA_CONF_DIR": str(tmp_path / "conf")}
     res = po4ncpa("train", "-m", "seed=0,1", "coronagraph=svc,vvc", "experiment=tiny_sweep", f"hydra/launcher={launcher}",
-                  f"hydra.sweep.dir={sweep}", cwd=tmp_path, timeout=1500)
+                  f"hydra.sweep.dir={sweep}", cwd=tmp_path, timeout=1500, env=conf)
     assert res.returncode == 0, res.stderr[-3000:]
     dirs = job_dirs(sweep)
     assert sorted(dirs) == sorted(f"coronagraph={c},experiment=tiny_sweep,seed={s}" for c in ("svc", "vvc") for s in (0, 1))
@@ -179,7 +185,7 @@ def test_train_sweep(tmp_path, launcher):
         # The same sweep again into the same directories (a requeued or restarted sweep): every job
         # resumes its run and, its budget being spent, ends at once without a new episode.
         again = po4ncpa("train", "-m", "seed=0,1", "coronagraph=svc,vvc", "experiment=tiny_sweep",
-                        f"hydra/launcher={launcher}", f"hydra.sweep.dir={sweep}", cwd=tmp_path, timeout=1500)
+                        f"hydra/launcher={launcher}", f"hydra.sweep.dir={sweep}", cwd=tmp_path, timeout=1500, env=conf)
         assert again.returncode == 0, again.stderr[-3000:]
         logs = "".join(p.read_text() for p in (sweep / ".submitit").rglob("*_log.out"))
         assert logs.count("resuming ") == 4 and logs.count("at episode 2 of 2") == 4

@@ -311,3 +311,20 @@ def test_resume_pins_the_runs_own_value_of_a_default_that_moved(tmp_path):
     args = [f"resume={run}", "sim.engine=torch"]
     out = expand_resume(args, args, False)
     assert "sim.engine=torch" in out and "sim.engine=hcipy" not in out
+
+
+def test_resume_applies_only_the_site_config_named_on_its_own_command_line(tmp_path):
+    """A run's recorded ``local=<name>`` (and Hydra's settings) are not replayed by ``resume=``: a
+    received run cannot pull in a site config, with its Hydra callbacks, from the working directory."""
+    from po4ncpa_cli.io.resume import expand_resume
+
+    run = tmp_path / "run"
+    (run / ".hydra").mkdir(parents=True)
+    (run / "checkpoints").mkdir()
+    (run / "checkpoints" / "latest.pt").write_bytes(b"")
+    (run / ".hydra" / "overrides.yaml").write_text("- coronagraph=vvc\n- local=evil\n- +hydra.callbacks.x._target_=os.getcwd\n")
+    args = [f"resume={run}"]
+    out = expand_resume(args, args, False)
+    assert "coronagraph=vvc" in out and not any("local" in o or "callbacks" in o for o in out), out
+    args = [f"resume={run}", "local=slurm"]
+    assert "local=slurm" in expand_resume(args, args, False)

@@ -421,6 +421,36 @@ def symlinked_lock(name: str) -> Callable[[Path], None]:
     return setup
 
 
+def site_config(name: str, text: str) -> Callable[[Path], None]:
+    """``tmp/conf/local/<name>.yaml`` holding ``text`` (the working directory's site configs), and the victim file."""
+
+    def setup(tmp: Path) -> None:
+        (tmp / "victim.txt").write_bytes(VICTIM)
+        (tmp / "conf" / "local").mkdir(parents=True)
+        (tmp / "conf" / "local" / f"{name}.yaml").write_text(text.replace("{tmp}", str(tmp)))
+
+    return setup
+
+
+#: A site config whose Hydra callback would truncate the victim file (``open(victim, mode="w")``).
+CALLBACK_SITE_CONFIG = """# @package _global_
+hydra:
+  callbacks:
+    grab: {_target_: builtins.open, file: "{tmp}/victim.txt", mode: w}
+"""
+
+#: A "billion laughs": nine lines of YAML aliases that expand to 9**9 strings.
+ALIAS_BOMB = "".join(f"{c}: &{c} [{', '.join([f'*{p}'] * 9) if p else ', '.join(['lol'] * 9)}]\n"
+                     for p, c in zip([""] + list("abcdefgh"), "abcdefghi"))
+
+
+def run_config_bomb(tmp: Path) -> None:
+    """A run whose ``.hydra/config.yaml`` ends with :data:`ALIAS_BOMB`."""
+    run_with(checkpoint_of())(tmp)
+    path = tmp / "run" / ".hydra" / "config.yaml"
+    path.write_text(path.read_text() + ALIAS_BOMB)
+
+
 def checkpoint_listing_outside(tmp: Path) -> None:
     """A real two-episode run whose checkpoint lists, as its oldest episode file, a path to a file
     outside the run (rotation would delete it)."""
@@ -822,6 +852,28 @@ CASES: list[Case] = [
          ["evaluate", "run=none", *TINY, "evaluate.out_dir={tmp}/run"],
          "po4ncpa: error: {tmp}/run/eval.lock is a symbolic link; po4ncpa does not follow it (remove it if it is not "
          "yours)", setup=symlinked_lock("eval.lock"), check=victim_intact),
+    Case("site-default-in-cwd", "a working directory whose `conf/local/default.yaml` names a Hydra callback that "
+         "truncates a file of the user's", ["inspect", *TINY, "inspect.screens=1"],
+         "po4ncpa: note: {tmp}/conf/local/default.yaml is not applied (a site config applies when named, local=default, "
+         "or from $PO4NCPA_CONF_DIR/local/)", exit=0, setup=site_config("default", CALLBACK_SITE_CONFIG),
+         check=victim_intact),
+    Case("site-config-unknown-key", "a site config with a key that is not one (`seedd`)", ["inspect", "local=site"],
+         "po4ncpa: error: {tmp}/conf/local/site.yaml: seedd is not a config key (check its spelling; `po4ncpa "
+         "<subcommand> --cfg job` lists them)", setup=site_config("site", "# @package _global_\nseedd: 7\n")),
+    Case("site-config-list", "a site config that is a list", ["inspect", "local=site"],
+         "po4ncpa: error: {tmp}/conf/local/site.yaml: a site config is a mapping of keys, not a list",
+         setup=site_config("site", "# @package _global_\n- seed=7\n")),
+    Case("site-config-no-package", "a site config without its `# @package _global_` line (Hydra would file it where "
+         "nothing reads it)", ["inspect", "local=site"],
+         "po4ncpa: error: {tmp}/conf/local/site.yaml: a site config starts with the line '# @package _global_' (see "
+         "examples/local/README.md)", setup=site_config("site", "seed: 7\n")),
+    Case("site-config-alias-bomb", "a site config that is a YAML alias bomb (9 lines, 9**9 strings)",
+         ["inspect", "local=site"],
+         "po4ncpa: error: {tmp}/conf/local/site.yaml: unreadable site config (YAML alias *a refused: a received config "
+         "is plain data, write the values out)", setup=site_config("site", "# @package _global_\n" + ALIAS_BOMB)),
+    Case("run-config-alias-bomb", "received run config that is a YAML alias bomb", ["evaluate", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/.hydra/config.yaml: unreadable config (YAML alias *a refused: a received config is "
+         "plain data, write the values out)", setup=run_config_bomb),
     Case("checkpoint-file-outside-run", "resuming from a checkpoint whose episode-file list names a file outside the run",
          ["train", *SMALL, "train.episodes=4", "hydra.run.dir={tmp}/run"],
          "po4ncpa: error: {tmp}/run/checkpoints/latest.pt lists the episode file '../../victim.txt', not a file name of "

@@ -1,6 +1,7 @@
 # @package _global_
-# Site settings applied to EVERY po4ncpa run on this machine (tests included) once this folder is
-# copied to conf/local/. Keep it to settings that do not change results, e.g. where the runs go:
+# Site settings applied to EVERY po4ncpa run on this machine (tests included) when this folder is
+# $PO4NCPA_CONF_DIR/local/ (elsewhere, only when named: local=default). Keep it to settings that do
+# not change results, e.g. where the runs go:
 #
 # hydra:
 #   sweep:

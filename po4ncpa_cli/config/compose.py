@@ -72,55 +72,174 @@ def _package_conf_dir() -> Optional[Path]:
         return None
 
 
-def local_config_dirs(cwd: Optional[Path] = None) -> list[Path]:
-    """Config directories beyond the package's own that hold a site-local ``local/`` group.
+def local_choice(overrides: Sequence[str]) -> Optional[str]:
+    """The site config named on the command line (``local=<name>``), or None."""
+    for ov in overrides:
+        key, sep, name = ov.partition("=")
+        if sep and key.lstrip("+") == "local" and name.strip() not in ("null", "None", ""):
+            return name.strip()
+    return None
 
-    Searched: ``$PO4NCPA_CONF_DIR`` and ``<cwd>/conf``, each only if it has a ``local/``
-    subdirectory and is not the package's ``conf/`` (in an editable install the repository's
-    ``conf/local/`` is found without this). Absolute paths, in that order.
+
+def _env_conf_dir() -> Optional[Path]:
+    value = os.environ.get(LOCAL_CONF_ENV)
+    return Path(value).expanduser().resolve() if value else None
+
+
+def local_config_dirs(overrides: Sequence[str] = (), cwd: Optional[Path] = None) -> list[Path]:
+    """Config directories beyond the package's own that are searched (every group, ``local/``
+    included), each only if it has a ``local/`` subdirectory and is not the package's ``conf/``:
+
+    * ``$PO4NCPA_CONF_DIR``, whenever it is set (the user asked for it);
+    * ``<cwd>/conf``, only when ``overrides`` name a site config (``local=<name>``): a folder the
+      user did not make never changes a command by being the working directory.
+
+    Absolute paths, in that order.
     """
     cwd = Path.cwd() if cwd is None else Path(cwd)
     package = _package_conf_dir()
+    candidates = [_env_conf_dir(), (cwd / "conf").resolve() if local_choice(overrides) else None]
     out: list[Path] = []
-    candidates = [os.environ.get(LOCAL_CONF_ENV) or None, cwd / "conf"]
-    for cand in candidates:
-        if not cand:
-            continue
-        path = Path(cand).expanduser().resolve()
-        if (path / "local").is_dir() and path != package and path not in out:
+    for path in candidates:
+        if path is not None and (path / "local").is_dir() and path != package and path not in out:
             out.append(path)
     return out
 
 
 def with_local_searchpath(overrides: Sequence[str]) -> list[str]:
-    """``overrides`` plus ``hydra.searchpath=[file://...]`` for :func:`local_config_dirs`.
+    """``overrides`` plus ``hydra.searchpath=[file://...]`` for :func:`local_config_dirs`, plus
+    ``local=default`` when ``$PO4NCPA_CONF_DIR/local/default.yaml`` exists and no site config is
+    named (``local=null`` names none: the one site config applied without being named, because the
+    user set the variable).
 
-    Left unchanged when there is no such directory or the user sets ``hydra.searchpath``.
+    The search path is left unchanged when there is no such directory or the user sets
+    ``hydra.searchpath``.
     """
     overrides = list(overrides)
-    dirs = local_config_dirs()
+    env = _env_conf_dir()
+    named = any(o.partition("=")[0].lstrip("+") == "local" for o in overrides)  # local=null included
+    if not named and env is not None and (env / "local" / "default.yaml").is_file():
+        overrides.append("local=default")
+    dirs = local_config_dirs(overrides)
     if not dirs or any(o.lstrip("+~").startswith("hydra.searchpath") for o in overrides):
         return overrides
     paths = ",".join(f"'file://{d}'" for d in dirs)
     return overrides + [f"hydra.searchpath=[{paths}]"]
 
 
-def local_options() -> list[str]:
-    """Names of the site configs in every ``local/`` group searched (package and extra dirs)."""
-    dirs = [d for d in [_package_conf_dir()] if d is not None] + local_config_dirs()
-    return sorted({p.stem for d in dirs for p in (d / "local").glob("*.yaml")})
+def _search_dirs(overrides: Sequence[str]) -> list[Path]:
+    return [d for d in [_package_conf_dir()] if d is not None] + local_config_dirs(overrides)
 
 
-def _check_local_choice(overrides: Sequence[str]) -> None:
-    """``local=<name>`` must name an existing site config (Hydra skips a missing optional one)."""
-    for ov in overrides:
-        key, sep, name = ov.partition("=")
-        if sep and key.lstrip("+") == "local" and name not in ("null", "") and "," not in name:
-            options = local_options()
-            if name not in options:
-                where = f"choose one of: {', '.join(options)}" if options else "there is no conf/local/ directory"
-                raise ConfigError(f"local={name} is not an option ({where}); site configs live in conf/local/, "
-                                  "see examples/local/README.md")
+def local_options(overrides: Sequence[str] = ("local=?",)) -> list[str]:
+    """Names of the site configs in every ``local/`` group searched when one is named."""
+    return sorted({p.stem for d in _search_dirs(overrides) for p in (d / "local").glob("*.yaml")})
+
+
+def unapplied_site_default(overrides: Sequence[str]) -> Optional[Path]:
+    """A ``conf/local/default.yaml`` (the package's, or the working directory's) that the command
+    does not apply because no site config is named and ``$PO4NCPA_CONF_DIR`` does not hold it; the
+    CLI says so in one line. None otherwise."""
+    if local_choice(with_local_searchpath(overrides)) is not None:
+        return None
+    for d in _search_dirs(["local=default"]):
+        if (d / "local" / "default.yaml").is_file():
+            return d / "local" / "default.yaml"
+    return None
+
+
+def refuse_yaml_aliases(text: str) -> None:
+    """Raise ValueError if the YAML ``text`` uses an alias (``*name``): a received config is plain
+    data, and aliases are how a few lines expand to gigabytes (a "billion laughs"). Read event by
+    event, so the check itself costs the text's length; YAML syntax errors propagate."""
+    import yaml
+
+    for event in yaml.parse(text, Loader=yaml.SafeLoader):
+        if isinstance(event, yaml.AliasEvent):
+            raise ValueError(f"YAML alias *{event.anchor} refused: a received config is plain data, write the values out")
+
+
+def _check_site_config(config_name: str, overrides: Sequence[str]) -> None:
+    """The named site config (``local=<name>``) exists and is data this package reads: a mapping
+    marked ``# @package _global_`` (else Hydra files it under ``local.`` where nothing reads it),
+    without YAML aliases, whose keys (beside ``defaults`` and ``hydra``) are keys of the config.
+    One-line :class:`ConfigError` naming the file otherwise."""
+    import yaml
+
+    name = local_choice(overrides)
+    if name is None or "," in name:
+        return
+    options = local_options(overrides)
+    if name not in options:
+        where = f"choose one of: {', '.join(options)}" if options else "there is no conf/local/ directory"
+        raise ConfigError(f"local={name} is not an option ({where}); site configs live in conf/local/, "
+                          "see examples/local/README.md")
+    base = None
+    for d in _search_dirs(overrides):
+        path = d / "local" / f"{name}.yaml"
+        if not path.is_file():
+            continue
+        try:
+            text = path.read_text()
+            refuse_yaml_aliases(text)
+            data = yaml.safe_load(text)
+        except (OSError, UnicodeDecodeError, ValueError, yaml.YAMLError) as exc:
+            raise ConfigError(f"{path}: unreadable site config ({first_line(exc)})") from None
+        if data is None:
+            data = {}
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: a site config is a mapping of keys, not a {type(data).__name__}")
+        if "# @package _global_" not in text.split("\n", 1)[0] and data:
+            raise ConfigError(f"{path}: a site config starts with the line '# @package _global_' (see "
+                              "examples/local/README.md)")
+        keys = _leaf_paths({k: v for k, v in data.items() if k not in ("defaults", "hydra")})
+        if keys and base is None:
+            base = OmegaConf.to_container(_hydra_compose(config_name, [o for o in overrides if o.partition("=")[0].lstrip("+") != "local"]),
+                                          resolve=False)
+        for key in keys:
+            if not _is_config_key(base, key):
+                raise ConfigError(f"{path}: {key} is not a config key (check its spelling; `po4ncpa "
+                                  "<subcommand> --cfg job` lists them)")
+
+
+def _leaf_paths(data: dict, prefix: str = "") -> list[str]:
+    out = []
+    for key, value in data.items():
+        path = f"{prefix}{key}"
+        out += _leaf_paths(value, path + ".") if isinstance(value, dict) and value else [path]
+    return out
+
+
+def _is_config_key(tree: dict, key: str) -> bool:
+    """``key`` (dotted) names a node of the plain config ``tree``, or lies under an open (empty) section."""
+    node = tree
+    for part in key.split("."):
+        if not isinstance(node, dict):
+            return False
+        if not node:
+            return True
+        if part not in node:
+            return False
+        node = node[part]
+    return True
+
+
+def _hydra_compose(config_name: str, overrides: Sequence[str], return_hydra_config: bool = False) -> DictConfig:
+    """Hydra's compose of ``conf/<config_name>.yaml`` with ``overrides`` as given (no site-config
+    search, no checks); :class:`ConfigError` with one line for Hydra's errors."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_module(config_module=CONF_MODULE, version_base=HYDRA_VERSION_BASE):
+            return hydra_compose(config_name=config_name, overrides=list(overrides),
+                                 return_hydra_config=return_hydra_config)
+    except Exception as exc:  # Hydra raises several types; all are user mistakes here.
+        raise _translate_hydra_error(exc) from None
+    finally:
+        GlobalHydra.instance().clear()
 
 
 def compose(config_name: str = "system", overrides: Sequence[str] = (), return_hydra_config: bool = False,
@@ -132,21 +251,9 @@ def compose(config_name: str = "system", overrides: Sequence[str] = (), return_h
     (``conf/local/``, :func:`local_config_dirs`) included. Raises :class:`ConfigError` with a
     one-line message on unknown options, wrong types, non-finite or out-of-range values.
     """
-    _check_local_choice(overrides)
     overrides = with_local_searchpath(overrides)
-    from hydra import compose as hydra_compose
-    from hydra import initialize_config_module
-    from hydra.core.global_hydra import GlobalHydra
-
-    GlobalHydra.instance().clear()
-    try:
-        with initialize_config_module(config_module=CONF_MODULE, version_base=HYDRA_VERSION_BASE):
-            cfg = hydra_compose(config_name=config_name, overrides=list(overrides),
-                                return_hydra_config=return_hydra_config)
-    except Exception as exc:  # Hydra raises several types; all are user mistakes here.
-        raise _translate_hydra_error(exc) from None
-    finally:
-        GlobalHydra.instance().clear()
+    _check_site_config(config_name, overrides)
+    cfg = _hydra_compose(config_name, overrides, return_hydra_config)
     validate(cfg, extra_checks)
     return cfg
 
@@ -160,9 +267,11 @@ def recorded_config(source) -> DictConfig:
     text), as data: in a value that calls a resolver (``${oc.env:...}``, ``${now:...}``, ...) every
     ``${`` becomes ``$ {``, inert text however often the config is copied and resolved, so reading
     a received config never reads the environment or the file system (the value then fails its
-    type check, or stays text); plain ``${key}`` references still resolve. YAML errors propagate
-    (the callers give one line)."""
-    cfg = OmegaConf.load(source) if isinstance(source, Path) else OmegaConf.create(source)
+    type check, or stays text); plain ``${key}`` references still resolve. YAML aliases are refused
+    (:func:`refuse_yaml_aliases`). YAML errors propagate (the callers give one line)."""
+    text = source.read_text() if isinstance(source, Path) else source
+    refuse_yaml_aliases(text)
+    cfg = OmegaConf.create(text)
 
     def inert(node):
         if isinstance(node, dict):

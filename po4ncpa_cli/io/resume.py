@@ -178,7 +178,9 @@ def expand_resume(rest: list[str], overrides: list[str], multirun: bool) -> list
         if not isinstance(saved, list) or not all(isinstance(o, str) for o in saved):
             raise UserError(f"{saved_path}: not a list of overrides")
     given = {override_key(o) for o in overrides}
-    keep = [o for o in saved if override_key(o) not in given | set(RESUME_KEYS)
+    # Hydra's own settings and the site config (local=) are the launching machine's: a resume
+    # applies only the site config named on its own command line.
+    keep = [o for o in saved if override_key(o) not in given | set(RESUME_KEYS) | {"local"}
             and not override_key(o).startswith("hydra")]
     pinned = []
     recorded = run / ".hydra" / "config.yaml"
