@@ -275,8 +275,42 @@ PARTS_DIR = "partial"
 RESUME_MAY_CHANGE = ("evaluate.report", "evaluate.progress_every_s", "evaluate.out_dir")
 
 
+def evaluation_differences(saved: DictConfig, cfg: DictConfig) -> list[tuple[str, Any, Any]]:
+    """``(key, saved, new)`` for every key two evaluation configs differ in, :data:`RESUME_MAY_CHANGE` aside."""
+    return [d for d in config_differences(saved, cfg)
+            if not any(d[0] == k or d[0].startswith(k + ".") for k in RESUME_MAY_CHANGE)]
+
+
 def part_path(eval_dir: Path, batch: int, controller: str) -> Path:
     return Path(eval_dir) / PARTS_DIR / f"batch_{batch:05d}_{controller}.h5"
+
+
+def check_batch(path: Path, record_yaml: str, controller: str, batch: int, episodes: Sequence[int],
+                checkpoint_sha256: str) -> None:
+    """A finished batch file found on resume belongs to this evaluation: the same recorded config
+    (``config_yaml``; :data:`RESUME_MAY_CHANGE` aside), controller, batch index, episode indices and checkpoint (SHA-256). One-line
+    :class:`UserError` naming the file, what differs and how to remove it otherwise (a batch copied
+    in from another evaluation, another seed's, a duplicate under another index), so nothing foreign
+    is ever merged."""
+    try:
+        attrs = read_attrs(path)
+    except UserError as exc:
+        raise UserError(f"{exc}; remove it (rm '{path}') and run the same command again") from None
+    found = [("controller", attrs.get("controller"), controller), ("batch", attrs.get("batch"), batch),
+             ("episodes", attrs.get("episodes"), json.dumps([int(e) for e in episodes]))]
+    what = next(((k, was, now) for k, was, now in found if str(was) != str(now)), None)
+    if what is None:
+        try:
+            diff = evaluation_differences(recorded_config(str(attrs.get("config_yaml"))), recorded_config(record_yaml))
+        except Exception:  # not a config at all
+            diff = [("config", "unreadable", "this evaluation's")]
+        what = diff[0] if diff else None
+    if what is None and str(attrs.get("checkpoint_sha256")) != checkpoint_sha256:
+        what = ("checkpoint SHA-256", attrs.get("checkpoint_sha256"), checkpoint_sha256)
+    if what is not None:
+        key, was, now = what
+        raise UserError(f"{path} is not a batch of this evaluation ({key} {was!r}, here {now!r}): remove it "
+                        f"(rm '{path}') and run the same command again to evaluate that batch anew")
 
 
 def build_summary(cfg: DictConfig, run_dir: Path, eval_dir: Path, protocol: Protocol, optics,
@@ -343,8 +377,7 @@ def prepare_eval_dir(eval_dir: Path, cfg: DictConfig, overrides: Sequence[str]) 
         saved = recorded_config(recorded)
     except Exception as exc:  # YAML errors come in several types
         raise UserError(f"{recorded}: unreadable config ({first_line(exc)})") from None
-    diff = [d for d in config_differences(saved, cfg) if not any(d[0] == k or d[0].startswith(k + ".")
-                                                                  for k in RESUME_MAY_CHANGE)]
+    diff = evaluation_differences(saved, cfg)
     if diff:
         key, was, now = diff[0]
         raise UserError(f"{eval_dir} holds an interrupted evaluation with {key}={was!r}, not {now!r}: resume it with "
@@ -389,13 +422,17 @@ def evaluate(cfg: DictConfig, run_cfg: DictConfig, run_dir: Path, eval_dir: Path
     n_batches = len(episode_batches(cfg, protocol))
     sha = file_sha256(checkpoint)
     first = next(iter(controllers))
+    batches = episode_batches(cfg, protocol)
+    attrs = run_metadata(record, optics) | {"protocol": json.dumps(asdict(protocol)), "kind": "evaluation"}
     if done and str(read_attrs(part_path(eval_dir, done[0], first)).get("checkpoint_sha256")) != sha:
         raise UserError(f"{eval_dir}: its finished batches were evaluated with another checkpoint than "
                         f"{checkpoint} (SHA-256 differs): evaluate again into another evaluate.out_dir")
+    for i in done:
+        for name in controllers:
+            check_batch(part_path(eval_dir, i, name), attrs["config_yaml"], name, i, batches[i], sha)
     log(f"po4ncpa evaluate: {cfg.coronagraph.type} {protocol.mode}, {protocol.episodes} episodes x {protocol.steps} "
         f"frames (first {protocol.discard} left out), controllers {', '.join(controllers)}, engine {cfg.sim.engine}"
         + (f"; resuming {eval_dir}: {len(done)} of {n_batches} batches done" if done else ""))
-    attrs = run_metadata(record, optics) | {"protocol": json.dumps(asdict(protocol)), "kind": "evaluation"}
     # Wall time: this process's, plus the batches an interrupted evaluation had finished.
     earlier_s = sum(float(read_attrs(part_path(eval_dir, i, first))["batch_wall_time_s"]) for i in done)
     # A tqdm bar over the batches on a terminal (the progress lines then print above it).
@@ -408,7 +445,7 @@ def evaluate(cfg: DictConfig, run_cfg: DictConfig, run_dir: Path, eval_dir: Path
             for name, eps in batch.items():
                 write_episodes(part_path(eval_dir, i, name), eps,
                                attrs | {"controller": name, "batch": i, "batch_wall_time_s": time.time() - t_batch,
-                                        "checkpoint_sha256": sha})
+                                        "episodes": json.dumps(batches[i]), "checkpoint_sha256": sha})
             bar.update(1)
             t_batch = time.time()
     reference_psf = reference_psf_of(sim)

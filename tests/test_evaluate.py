@@ -304,6 +304,51 @@ def test_failure_while_writing_keeps_finished_batches_and_resumes(tmp_path, monk
         ev.evaluate_run(run, [*args, f"evaluate.out_dir={eval_dir}"], log=lambda *a: None)
 
 
+def _interrupted_after_first_batch(run: Path, args: list[str], monkeypatch) -> Path:
+    """An evaluation of ``run`` stopped (KeyboardInterrupt) as its second batch is written: its eval dir."""
+    import po4ncpa_cli.evaluation as evaluation
+
+    original = evaluation.write_episodes
+
+    def stop_at_batch_1(path, *a, **k):
+        if Path(path).name.startswith("batch_00001"):
+            raise KeyboardInterrupt("simulated interrupt")
+        return original(path, *a, **k)
+
+    monkeypatch.setattr(evaluation, "write_episodes", stop_at_batch_1)
+    with pytest.raises(KeyboardInterrupt) as exc:
+        ev.evaluate_run(run, args, log=lambda *a: None)
+    monkeypatch.undo()
+    return exc.value.eval_dir
+
+
+def test_foreign_or_duplicated_batch_file_is_refused_and_after_removal_resumes_to_the_uninterrupted_files(
+        tmp_path, monkeypatch):
+    """Batch files carry their identity (the recorded config, controller, batch index, episodes,
+    checkpoint): a batch copied in from an evaluation with another seed, or a finished batch copied
+    under the next index, is refused in one line naming the file; once it is removed the same
+    command resumes and ends with the files of an uninterrupted evaluation."""
+    run = make_dummy_run(tmp_path)
+    args = [*QUICK, "eval.static.episodes=2", "evaluate.batch_episodes=1", "evaluate.controllers=[open_loop]",
+            "evaluate.report=false"]
+    other = _interrupted_after_first_batch(run, [*args, "seed=1", f"evaluate.out_dir={tmp_path / 'other'}"], monkeypatch)
+    eval_dir = _interrupted_after_first_batch(run, [*args, f"evaluate.out_dir={tmp_path / 'ev'}"], monkeypatch)
+    part0, part1 = (eval_dir / "partial" / f"batch_0000{i}_open_loop.h5" for i in (0, 1))
+    resume = [*args, f"evaluate.out_dir={eval_dir}"]
+    own = part0.read_bytes()
+    part0.write_bytes((other / "partial" / part0.name).read_bytes())
+    with pytest.raises(ev.UserError, match=rf"^{part0} is not a batch of this evaluation \(seed 1, here 0\): remove it"):
+        ev.evaluate_run(run, resume, log=lambda *a: None)
+    part0.write_bytes(own)
+    part1.write_bytes(own)  # batch 0 duplicated as batch 1
+    with pytest.raises(ev.UserError, match=rf"^{part1} is not a batch of this evaluation \(batch 0, here 1\)"):
+        ev.evaluate_run(run, resume, log=lambda *a: None)
+    part1.unlink()
+    ev.evaluate_run(run, resume, log=lambda *a: None)
+    fresh, _ = ev.evaluate_run(run, [*args, f"evaluate.out_dir={tmp_path / 'fresh'}"], log=lambda *a: None)
+    _same_files(eval_dir, fresh)
+
+
 def test_sigkill_mid_evaluation_then_resume_gives_the_uninterrupted_files(tmp_path):
     run = make_dummy_run(tmp_path)
     args = [*QUICK, "eval.static.episodes=5", "evaluate.batch_episodes=1", "evaluate.report=false",

@@ -451,6 +451,51 @@ def run_config_bomb(tmp: Path) -> None:
     path.write_text(path.read_text() + ALIAS_BOMB)
 
 
+#: A two-batch evaluation of a dummy run (open loop only), and the command that resumes it into {tmp}/ev.
+BATCH_ARGS = ["eval.static.episodes=2", "eval.static.steps=4", "eval.static.discard=1", "evaluate.batch_episodes=1",
+              "evaluate.controllers=[open_loop]", "evaluate.report=false"]
+
+
+def _interrupted_evaluation(run: Path, args: list[str]) -> Path:
+    """Evaluate ``run`` with ``args`` until its second batch is written (a KeyboardInterrupt there)."""
+    import po4ncpa_cli.evaluation as evaluation
+    from po4ncpa_cli.commands.evaluate import evaluate_run
+
+    original = evaluation.write_episodes
+
+    def stop_at_batch_1(path, *a, **k):
+        if Path(path).name.startswith("batch_00001"):
+            raise KeyboardInterrupt
+        return original(path, *a, **k)
+
+    evaluation.write_episodes = stop_at_batch_1
+    try:
+        evaluate_run(run, args, log=lambda *a: None)
+    except KeyboardInterrupt as exc:
+        return exc.eval_dir
+    finally:
+        evaluation.write_episodes = original
+    raise AssertionError("the evaluation was not interrupted")
+
+
+def batch_files(kind: str) -> Callable[[Path], None]:
+    """An interrupted evaluation in ``tmp/ev`` whose finished batch 0 is replaced by another seed's
+    (``foreign``), or copied as batch 1 (``duplicate``)."""
+
+    def setup(tmp: Path) -> None:
+        from tests.test_evaluate import make_dummy_run
+
+        run = make_dummy_run(tmp, *TINY[2:], tiny=True)
+        part = _interrupted_evaluation(run, [*BATCH_ARGS, f"evaluate.out_dir={tmp}/ev"]) / "partial"
+        if kind == "foreign":
+            other = _interrupted_evaluation(run, [*BATCH_ARGS, "seed=1", f"evaluate.out_dir={tmp}/other"]) / "partial"
+            shutil.copy(other / "batch_00000_open_loop.h5", part / "batch_00000_open_loop.h5")
+        else:
+            shutil.copy(part / "batch_00000_open_loop.h5", part / "batch_00001_open_loop.h5")
+
+    return setup
+
+
 def checkpoint_listing_outside(tmp: Path) -> None:
     """A real two-episode run whose checkpoint lists, as its oldest episode file, a path to a file
     outside the run (rotation would delete it)."""
@@ -874,6 +919,16 @@ CASES: list[Case] = [
     Case("run-config-alias-bomb", "received run config that is a YAML alias bomb", ["evaluate", "run={tmp}/run"],
          "po4ncpa: error: {tmp}/run/.hydra/config.yaml: unreadable config (YAML alias *a refused: a received config is "
          "plain data, write the values out)", setup=run_config_bomb),
+    Case("foreign-batch-file", "resuming an interrupted evaluation whose `partial/` holds a batch of an evaluation "
+         "with another seed", ["evaluate", "run={tmp}/run_open_loop", *BATCH_ARGS, "evaluate.out_dir={tmp}/ev"],
+         "po4ncpa: error: {tmp}/ev/partial/batch_00000_open_loop.h5 is not a batch of this evaluation (seed 1, here 0): "
+         "remove it (rm '{tmp}/ev/partial/batch_00000_open_loop.h5') and run the same command again to evaluate that "
+         "batch anew", setup=batch_files("foreign")),
+    Case("duplicated-batch-file", "resuming an interrupted evaluation whose finished batch was copied under the next "
+         "index", ["evaluate", "run={tmp}/run_open_loop", *BATCH_ARGS, "evaluate.out_dir={tmp}/ev"],
+         "po4ncpa: error: {tmp}/ev/partial/batch_00001_open_loop.h5 is not a batch of this evaluation (batch 0, here 1): "
+         "remove it (rm '{tmp}/ev/partial/batch_00001_open_loop.h5') and run the same command again to evaluate that "
+         "batch anew", setup=batch_files("duplicate")),
     Case("checkpoint-file-outside-run", "resuming from a checkpoint whose episode-file list names a file outside the run",
          ["train", *SMALL, "train.episodes=4", "hydra.run.dir={tmp}/run"],
          "po4ncpa: error: {tmp}/run/checkpoints/latest.pt lists the episode file '../../victim.txt', not a file name of "
