@@ -29,7 +29,7 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from .io.storage import read_episodes
+from .io.storage import StorageError, read_episodes
 from .metrics import NM, mode_classes, modal_errors, retained
 
 #: Step amplitude (metres RMS) of the step-response episodes and the settling band (fraction of it).
@@ -58,6 +58,19 @@ def crossing_frequency(f: np.ndarray, rejection: np.ndarray) -> Optional[float]:
     return None
 
 
+def read_coefficients(eval_dir: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(ncpa_coeffs, dm_coeffs)`` of controller ``name``'s episode file, each ``(episodes,
+    frames, n)`` metres; :class:`StorageError` (one line naming the file, episode and dataset) if a
+    value is NaN or infinite (a damaged or edited file: no spectrum or mean means anything then)."""
+    path = Path(eval_dir) / f"episodes_{name}.h5"
+    eps, _ = read_episodes(path, ["ncpa_coeffs", "dm_coeffs"])
+    for i, e in enumerate(eps):
+        for key in ("ncpa_coeffs", "dm_coeffs"):
+            if not np.all(np.isfinite(e[key])):
+                raise StorageError(f"{path}: episode {e.get('episode', i)} holds NaN or inf in {key} (expected finite metres)")
+    return np.stack([e["ncpa_coeffs"] for e in eps]), np.stack([e["dm_coeffs"] for e in eps])
+
+
 def rejection_curves(eval_dir: Path, controllers: Sequence[str], discard: int, frame_rate_hz: float,
                      noll: Sequence[int], nperseg: int = 128) -> dict[str, Any]:
     """Residual PSDs of ``controllers`` and their rejection against open loop (module docstring):
@@ -66,9 +79,8 @@ def rejection_curves(eval_dir: Path, controllers: Sequence[str], discard: int, f
     classes = mode_classes(noll)
     out: dict[str, Any] = {}
     for name in controllers:  # each file read once; every controller saw the same screens
-        eps, _ = read_episodes(Path(eval_dir) / f"episodes_{name}.h5", ["ncpa_coeffs", "dm_coeffs"])
-        ncpa = np.stack([e["ncpa_coeffs"] for e in eps])
-        err = retained(modal_errors(ncpa, np.stack([e["dm_coeffs"] for e in eps])), discard)
+        ncpa, dm = read_coefficients(eval_dir, name)
+        err = retained(modal_errors(ncpa, dm), discard)
         if not out:
             f, ol = residual_psd(retained(ncpa, discard), frame_rate_hz, nperseg)
             out.update(f=f, open_loop=ol)
@@ -125,12 +137,12 @@ def mean_commands(eval_dir: Path, name: str, discard: int) -> dict[str, np.ndarr
     """Per mode over the retained frames of controller ``name``: mean command and mean modal
     error (metres) and the error's standard error (frames of one episode counted as one sample
     each episode: ``std over episodes of the episode means / sqrt(episodes)``)."""
-    eps, _ = read_episodes(Path(eval_dir) / f"episodes_{name}.h5", ["ncpa_coeffs", "dm_coeffs"])
-    dm = retained(np.stack([e["dm_coeffs"] for e in eps]), discard)
-    err = retained(modal_errors(np.stack([e["ncpa_coeffs"] for e in eps]), np.stack([e["dm_coeffs"] for e in eps])),
-                   discard)
+    ncpa, commands = read_coefficients(eval_dir, name)
+    dm = retained(commands, discard)
+    err = retained(modal_errors(ncpa, commands), discard)
     per_episode = err.mean(axis=1)
-    sem = per_episode.std(axis=0, ddof=1) / np.sqrt(len(eps)) if len(eps) > 1 else np.full(err.shape[-1], np.nan)
+    n_eps = len(ncpa)
+    sem = per_episode.std(axis=0, ddof=1) / np.sqrt(n_eps) if n_eps > 1 else np.full(err.shape[-1], np.nan)
     return {"mean_command": dm.mean(axis=(0, 1)), "mean_error": err.mean(axis=(0, 1)), "error_sem": sem}
 
 

@@ -12,6 +12,7 @@ import os
 import sys
 from typing import Callable, Optional, Sequence
 
+from .config.budget import check_memory
 from .config.compose import CONF_MODULE, HYDRA_VERSION_BASE, LOCAL_CONF_ENV, compose, unapplied_site_default, with_local_searchpath
 from .errors import (EXIT_FAILURE, EXIT_INTERRUPT, EXIT_USAGE, INTERRUPTED, ConfigError, UserError, exit_on_error,
                      fail, first_line, os_error_line)
@@ -146,6 +147,9 @@ def check_overrides(config_name: str, overrides: list[str], multirun: bool):
     for variant in (_expand_sweeps(overrides) if multirun else [overrides]):
         cfg = compose(config_name, variant, return_hydra_config=True, extra_checks=extra)
         _check_added_keys(config_name, variant, cfg)
+        if config_name in ("train", "inspect"):  # evaluate and analyze check theirs once the run's system is known
+            check_memory(cfg, *((int(cfg.train.num_envs), "train.num_envs") if config_name == "train"
+                                else (1, "one environment")))
         if multirun:
             _check_job_dir_name(cfg)
             if config_name == "train":

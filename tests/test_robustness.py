@@ -496,6 +496,39 @@ def batch_files(kind: str) -> Callable[[Path], None]:
     return setup
 
 
+def dynamic_evaluation(edit: Callable[[Path], None]) -> Callable[[Path], None]:
+    """A short dynamic evaluation of the untrained controllers in ``tmp/ev`` (run=none), then ``edit(tmp/ev)``."""
+
+    def setup(tmp: Path) -> None:
+        from po4ncpa_cli.commands.evaluate import evaluate_run
+
+        evaluate_run("none", [*TINY, "ncpa=dynamic", "eval.dynamic.episodes=1", "eval.dynamic.steps=12",
+                              "eval.dynamic.discard=2", "evaluate.controllers=[open_loop,fitting_delay]",
+                              "evaluate.report=false", f"evaluate.out_dir={tmp}/ev"], log=lambda *a: None)
+        edit(tmp / "ev")
+
+    return setup
+
+
+def huge_episode_steps(ev: Path) -> None:
+    summary = json.loads((ev / "summary.json").read_text())
+    summary["config"]["sim"]["episode_steps"] = 100_000_000
+    (ev / "summary.json").write_text(json.dumps(summary))
+
+
+def nan_command(ev: Path) -> None:
+    with h5py.File(ev / "episodes_fitting_delay.h5", "r+") as f:
+        group = f["episodes"][sorted(f["episodes"])[0]]
+        dm = group["dm_coeffs"][()]
+        dm[3, 0] = np.nan
+        group["dm_coeffs"][...] = dm
+
+
+def machine_of(gib: float):
+    """Inject: the machine has ``gib`` GiB available (what :func:`~po4ncpa_cli.config.budget.available_bytes` says)."""
+    return lambda mp, tmp: mp.setattr("po4ncpa_cli.config.budget.available_bytes", lambda: int(gib * 2 ** 30))
+
+
 def checkpoint_listing_outside(tmp: Path) -> None:
     """A real two-episode run whose checkpoint lists, as its oldest episode file, a path to a file
     outside the run (rotation would delete it)."""
@@ -692,7 +725,7 @@ CASES: list[Case] = [
     Case("type-float-for-int", "fraction for an integer", ["inspect", "sim.episode_steps=1.5"],
          "po4ncpa: error: sim.episode_steps: Value '1.5' of type 'float' could not be converted to Integer"),
     Case("type-untyped-section", "text where a count is expected (section without schema)",
-         ["inspect", "inspect.screens=abc"], "po4ncpa: error: inspect.screens='abc' is not allowed: must be an integer >= 1"),
+         ["inspect", "inspect.screens=abc"], "po4ncpa: error: inspect.screens='abc' is not allowed: must be an integer in [1, 10000000]"),
     # ---- configuration: out of range
     Case("range-negative", "negative pupil sampling", ["inspect", "telescope.pupil_pixels=-3"],
          "po4ncpa: error: telescope.pupil_pixels=-3 is not allowed: must be an integer in [16, 2048]"),
@@ -765,10 +798,10 @@ CASES: list[Case] = [
          "po4ncpa: error: seed=True is not allowed: must be a non-negative integer below 2**63"),
     Case("agent-range-in-sweep", "an agent value out of range in the second job of a sweep",
          ["train", "-m", "agent.h_min=2,0", "hydra.sweep.dir={tmp}/sweep"],
-         "po4ncpa: error: agent.h_min=0 is not allowed: must be an integer >= 1", check=no_sweep_dir),
+         "po4ncpa: error: agent.h_min=0 is not allowed: must be an integer in [1, 100000]", check=no_sweep_dir),
     Case("eval-range-in-sweep", "an evaluation protocol value out of range in a sweep",
          ["evaluate", "-m", "run={tmp}/nowhere", "eval.static.episodes=1,0", "hydra.sweep.dir={tmp}/sweep"],
-         "po4ncpa: error: eval.static.episodes=0 is not allowed: must be an integer >= 1", check=no_sweep_dir),
+         "po4ncpa: error: eval.static.episodes=0 is not allowed: must be an integer in [1, 10000000]", check=no_sweep_dir),
     Case("plus-misspelt-key", "a misspelt key added with `+`", ["train", "+agent.hmin=3"],
          "po4ncpa: error: +agent.hmin: agent.hmin is not a config key, so nothing would read it (check its spelling; "
          "`po4ncpa <subcommand> --cfg job` lists them)"),
@@ -776,11 +809,11 @@ CASES: list[Case] = [
          "po4ncpa: error: ++agent.hmin: agent.hmin is not a config key, so nothing would read it (check its spelling; "
          "`po4ncpa <subcommand> --cfg job` lists them)"),
     Case("range-episodes", "zero training episodes", ["train", "train.episodes=0"],
-         "po4ncpa: error: train.episodes=0 is not allowed: must be an integer >= 1"),
+         "po4ncpa: error: train.episodes=0 is not allowed: must be an integer in [1, 10000000]"),
     Case("range-budget", "negative time budget", ["train", "train.max_minutes=-5"],
          "po4ncpa: error: train.max_minutes=-5 is not allowed: must be null or > 0 minutes"),
     Case("range-screens", "zero screens", ["inspect", "inspect.screens=0"],
-         "po4ncpa: error: inspect.screens=0 is not allowed: must be an integer >= 1"),
+         "po4ncpa: error: inspect.screens=0 is not allowed: must be an integer in [1, 10000000]"),
     Case("conflicting-flags", "Hydra flags that exclude each other", ["inspect", "-m", "--cfg", "job"],
          "po4ncpa: error: Only one of --run, --multirun, --cfg, --info and --shell_completion can be specified"),
     Case("sweep-name-too-long", "a multirun whose job directory names would exceed 255 bytes",
@@ -929,6 +962,32 @@ CASES: list[Case] = [
          "po4ncpa: error: {tmp}/ev/partial/batch_00001_open_loop.h5 is not a batch of this evaluation (batch 0, here 1): "
          "remove it (rm '{tmp}/ev/partial/batch_00001_open_loop.h5') and run the same command again to evaluate that "
          "batch anew", setup=batch_files("duplicate")),
+    Case("memory-pupil-pixels", "a pupil grid the machine cannot hold (`telescope.pupil_pixels=2048`, on 16 GiB)",
+         ["train", "telescope.pupil_pixels=2048"],
+         "po4ncpa: error: this command needs about 108.3 GiB of memory, more than the 16.0 GiB available (largest: the "
+         "optical system, 107.1 GiB): reduce telescope.pupil_pixels", inject=machine_of(16)),
+    Case("memory-ao-subframes", "1000 AO sub-frames in 64 environments, on 16 GiB",
+         ["train", "aberrations.ao.rms_nm=100", "aberrations.ao.subframes=1000", "train.num_envs=64"],
+         "po4ncpa: error: this command needs about 25.8 GiB of memory, more than the 16.0 GiB available (largest: one "
+         "frame of 64 environments x 1000 AO sub-frames, 24.4 GiB): reduce aberrations.ao.subframes, "
+         "telescope.pupil_pixels, train.num_envs", inject=machine_of(16)),
+    Case("memory-evaluation", "an evaluation whose system the machine cannot hold, on 16 GiB",
+         ["evaluate", "run=none", "telescope.pupil_pixels=1024"],
+         "po4ncpa: error: this command needs about 29.7 GiB of memory, more than the 16.0 GiB available (largest: the "
+         "optical system, 27.2 GiB): reduce telescope.pupil_pixels", inject=machine_of(16)),
+    Case("analyze-summary-config", "analyze an evaluation whose summary.json records 1e8 frames per episode (the "
+         "step responses would never end)", ["analyze", "run={tmp}/ev"],
+         "po4ncpa: error: {tmp}/ev/summary.json: its recorded config is not valid (sim.episode_steps=100000000 is not "
+         "allowed: must be an integer in [1, 100000])", setup=dynamic_evaluation(huge_episode_steps)),
+    Case("analyze-nan-episode", "analyze a dynamic evaluation whose episode file holds a NaN command",
+         ["analyze", "run={tmp}/ev"],
+         "po4ncpa: error: {tmp}/ev/episodes_fitting_delay.h5: episode 100000 holds NaN or inf in dm_coeffs (expected "
+         "finite metres)", setup=dynamic_evaluation(nan_command)),
+    Case("count-without-bound", "a period of 1e11 episodes", ["train", "train.checkpoint_every=100000000000"],
+         "po4ncpa: error: train.checkpoint_every=100000000000 is not allowed: must be an integer in [1, 10000000]"),
+    Case("env-fractional-num-envs", "a fractional number of environments", ["make_env('telescope=tiny', num_envs=2.5)"],
+         "ConfigError: num_envs=2.5 is not allowed: must be an integer in [1, 4096]", exit="ConfigError", kind="api",
+         call=lambda tmp: __import__("po4ncpa_cli.sim.env", fromlist=["make_env"]).make_env("telescope=tiny", num_envs=2.5)),
     Case("checkpoint-file-outside-run", "resuming from a checkpoint whose episode-file list names a file outside the run",
          ["train", *SMALL, "train.episodes=4", "hydra.run.dir={tmp}/run"],
          "po4ncpa: error: {tmp}/run/checkpoints/latest.pt lists the episode file '../../victim.txt', not a file name of "

@@ -46,7 +46,7 @@ import numpy as np
 import torch
 from omegaconf import OmegaConf
 
-from ..config.checks import is_int
+from ..config.checks import MAX_EPISODES, MAX_STEPS, is_int
 from .base import Agent, AgentSpec
 from .imagination import POLICY_OBJECTIVES, Rollout, dynamics_inputs, imagine, policy_inputs, rollout_loss
 from .models import CONDITIONINGS, DynamicsEnsemble, Policy, per_member_clip_
@@ -58,35 +58,41 @@ STREAM_AGENT = 102
 CHECKPOINT_AGENT_VERSION = 1
 
 _pos_int = lambda v, c: is_int(v) and v >= 1  # noqa: E731
-_nonneg_int = lambda v, c: is_int(v) and v >= 0  # noqa: E731
+
+
+def _int_in(lo: int, hi: int) -> tuple:
+    """``(test, allowed)`` of a check row for an integer in ``[lo, hi]`` (every count has a bound)."""
+    return (lambda v, c: is_int(v) and lo <= v <= hi), f"an integer in [{lo}, {hi}]"
+
+
 _po4 = lambda test: (lambda v, c: c.agent.name != "po4ncpa" or test(v, c))  # noqa: E731
 
 #: Range checks of ``conf/agent/po4ncpa.yaml`` for :func:`po4ncpa_cli.config.checks.validate`.
 AGENT_CHECKS = [(f"agent.{key}", _po4(test), allowed) for key, test, allowed in [
-    ("ensemble_size", _pos_int, "an integer >= 1"),
-    ("h_min", _pos_int, "an integer >= 1"),
-    ("h_max", lambda v, c: _pos_int(v, c) and v >= c.agent.h_min, "an integer >= agent.h_min"),
-    ("dynamics_iters", _nonneg_int, "an integer >= 0"),
-    ("policy_iters", _nonneg_int, "an integer >= 0"),
-    ("minibatch", _pos_int, "an integer >= 1"),
+    ("ensemble_size", *_int_in(1, 64)),
+    ("h_min", *_int_in(1, MAX_STEPS)),
+    ("h_max", lambda v, c: _pos_int(v, c) and c.agent.h_min <= v <= MAX_STEPS, f"an integer in [agent.h_min, {MAX_STEPS}]"),
+    ("dynamics_iters", *_int_in(0, MAX_EPISODES)),
+    ("policy_iters", *_int_in(0, MAX_EPISODES)),
+    ("minibatch", *_int_in(1, 65536)),
     ("obs_transform", lambda v, c: v in ("linear", "cbrt") and (v == "linear" or OmegaConf.select(c, "reward.type") != "dark_hole"),
      "one of linear, cbrt, and linear under reward=dark_hole (its loss is linear in the intensity)"),
     ("obs_scale", lambda v, c: v > 0, "> 0"),
     ("obs_mask_radius", lambda v, c: v is None or v > 0, "null or > 0 (units of the image half width)"),
     ("action_scale", lambda v, c: v in ("per_mode", "uniform"), "one of per_mode, uniform"),
-    ("action_scale_screens", lambda v, c: _pos_int(v, c) and v >= 2, "an integer >= 2"),
+    ("action_scale_screens", *_int_in(2, 100_000)),
     ("max_increment", lambda v, c: v > 0, "> 0 (action-scale units)"),
     ("max_command", lambda v, c: v > 0, "> 0 (action-scale units)"),
     ("leak", lambda v, c: 0 < v <= 1, "in (0, 1]"),
     ("action_history", lambda v, c: is_int(v) and v in (1, 2), "1 or 2"),
     ("command_inputs", lambda v, c: v in ("relative", "absolute"), "one of relative, absolute"),
     ("network.decoder", lambda v, c: v in ("quadratic", "mlp"), "one of quadratic, mlp"),
-    ("network.fields", _pos_int, "an integer >= 1"),
+    ("network.fields", *_int_in(1, 1024)),
     ("network.conditioning", lambda v, c: v in CONDITIONINGS, "one of " + ", ".join(CONDITIONINGS)),
-    ("warmup_episodes", _nonneg_int, "an integer >= 0"),
+    ("warmup_episodes", *_int_in(0, MAX_EPISODES)),
     ("warmup_std", lambda v, c: v >= 0, ">= 0"),
     ("explore_std", lambda v, c: v >= 0, ">= 0"),
-    ("explore_decay_episodes", _nonneg_int, "an integer >= 0"),
+    ("explore_decay_episodes", *_int_in(0, MAX_EPISODES)),
     ("dynamics_loss", lambda v, c: v in ("mse", "relative"), "one of mse, relative"),
     ("relative_loss_eps", lambda v, c: v > 0, "> 0"),
     ("dynamics_lr", lambda v, c: v > 0, "> 0"),
@@ -100,12 +106,13 @@ AGENT_CHECKS = [(f"agent.{key}", _po4(test), allowed) for key, test, allowed in 
     ("disagreement_penalty", lambda v, c: v >= 0, ">= 0"),
     ("clip_gradient", lambda v, c: v in ("zero", "straight_through"), "one of zero, straight_through"),
     ("dither_std", lambda v, c: v >= 0, ">= 0 (action-scale units)"),
-    ("replay_capacity", _pos_int, "an integer >= 1"),
-    ("network.channels", lambda v, c: len(v) >= 1 and all(_pos_int(x, c) for x in v), "a non-empty list of integers >= 1"),
+    ("replay_capacity", *_int_in(1, MAX_EPISODES)),
+    ("network.channels", lambda v, c: 1 <= len(v) <= 64 and all(_pos_int(x, c) and x <= 4096 for x in v),
+     "a list of 1 to 64 integers in [1, 4096]"),
     ("network.strides", lambda v, c: len(v) == len(c.agent.network.channels) and all(x in (1, 2, 3) for x in v),
      "a list of strides in {1, 2, 3}, as long as agent.network.channels"),
-    ("network.hidden", _pos_int, "an integer >= 1"),
-    ("network.hidden_layers", _nonneg_int, "an integer >= 0"),
+    ("network.hidden", *_int_in(1, 65536)),
+    ("network.hidden_layers", *_int_in(0, 64)),
     ("network.masked_output", lambda v, c: isinstance(v, bool), "true or false"),
     ("residual_dynamics", lambda v, c: isinstance(v, bool), "true or false"),
 ]]

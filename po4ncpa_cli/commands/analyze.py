@@ -11,12 +11,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from .. import analysis as an
 from ..agents import AgentSpec, make_baseline
+from ..config import recorded_config, validate
+from ..config.budget import check_memory
 from ..devices import resolve_device
-from ..errors import UserError, exit_on_error
+from ..errors import ConfigError, UserError, exit_on_error
 from ..evaluation import load_trained_agent
 from ..io.resume import evaluation_target
 from ..report.figures import controller_order
@@ -37,11 +39,16 @@ def analyze(target: Path, nperseg: int = 128, log=print) -> list[Path]:
     if eval_dir is None:
         raise UserError(f"run={target}: neither an evaluation (summary.json) nor an evaluated train run")
     summary = load_summary(eval_dir)
-    cfg = OmegaConf.create(summary["config"])
+    try:  # the config inside a received summary is data like any recorded config, checked before use
+        cfg = recorded_config(summary["config"])
+        validate(cfg)
+    except ConfigError as exc:
+        raise UserError(f"{eval_dir / 'summary.json'}: its recorded config is not valid ({exc})") from None
     names = controller_order(summary)
     agent_name = summary["agent"]
     discard = int(summary["protocol"]["discard"])
     noll = summary["noll_indices"]
+    check_memory(cfg, 2 * len(noll), "dm.n_modes (two step-response episodes a mode)")
     curves = None
     present = [n for n in names if n != "open_loop"]
     if summary["ncpa_mode"] == "dynamic" and present:

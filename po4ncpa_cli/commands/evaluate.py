@@ -39,10 +39,11 @@ from omegaconf import DictConfig, OmegaConf
 
 from ..agents import UNTRAINED
 from ..config import compose, recorded_config, validate
-from ..config.checks import MAX_BATCH, MAX_SEED, MAX_STEPS, is_int
+from ..config.budget import check_memory
+from ..config.checks import MAX_BATCH, MAX_EPISODES, MAX_SEED, MAX_STEPS, is_int
 from ..config.sections import section
 from ..errors import ConfigError, UserError, exit_on_error, first_line
-from ..evaluation import evaluate
+from ..evaluation import Protocol, batch_episodes, controller_labels, evaluate
 from ..io.checkpoint import SYSTEM_SECTIONS, load_checkpoint
 from ..io.resume import flock_dir, resolve_latest
 from ..report.markdown import find_training_log, worse_than_open_loop, write_report
@@ -79,8 +80,8 @@ def new_eval_dir(parent: Path) -> Path:
 # Configuration
 # --------------------------------------------------------------------------------------------
 EXTRA_CHECKS = [
-    ("eval.static.episodes", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
-    ("eval.dynamic.episodes", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
+    ("eval.static.episodes", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
+    ("eval.dynamic.episodes", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
     ("eval.static.steps", lambda v, c: is_int(v) and 2 <= v <= MAX_STEPS, f"an integer in [2, {MAX_STEPS}]"),
     ("eval.dynamic.steps", lambda v, c: is_int(v) and 2 <= v <= MAX_STEPS, f"an integer in [2, {MAX_STEPS}]"),
     ("eval.static.discard", lambda v, c: is_int(v) and 0 <= v < c.eval.static.steps,
@@ -219,6 +220,8 @@ def evaluate_run(run_dir, overrides: Sequence[str] = (), composed: Optional[Dict
         cfg = evaluation_config(run_cfg, composed, overrides)
         run_dir = Path(str(run_dir))
         cfg.run = str(run_dir.resolve())  # the run itself, not `latest` (which may later name another run)
+    check_memory(cfg, len(controller_labels(cfg)) * batch_episodes(cfg, Protocol.from_config(cfg)),
+                 "evaluate.batch_episodes (times the controllers)")
     out_dir = cfg.evaluate.get("out_dir")
     if out_dir is not None:
         eval_dir = Path(str(out_dir)).expanduser()

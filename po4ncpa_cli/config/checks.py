@@ -33,6 +33,9 @@ MAX_PHOTONS = 1e18
 MIN_MAGNITUDE, MAX_MAGNITUDE = -15.0, 30.0
 #: Frames per episode: 1e5 frames of a 33 x 33 image are 0.4 GB per episode on disk.
 MAX_STEPS = 100_000
+#: Episodes of one command (a training, an evaluation protocol, inspect's screens), and every
+#: period counted in episodes: 1e7 episodes of a second each are 4 months of one core.
+MAX_EPISODES = 10_000_000
 
 # (key, test, what is allowed). Tests take the value and the whole config.
 RANGE_CHECKS: list[tuple[str, Any, str]] = [
@@ -116,20 +119,21 @@ RANGE_CHECKS: list[tuple[str, Any, str]] = [
     ("env.commands", lambda v, c: 0 <= v <= 64 and (v == 0 or c.env.spaces == "normalised"),
      "an integer in [0, 64], and 0 unless env.spaces=normalised"),
     # Subcommand sections (absent keys are skipped, so each applies where its section exists).
-    ("inspect.screens", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
-    ("train.episodes", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
+    ("inspect.screens", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
+    ("train.episodes", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
     ("train.max_minutes", lambda v, c: v is None or (is_number(v) and v > 0), "null or > 0 minutes"),
-    ("train.keep_episode_files", lambda v, c: is_int(v) and v >= 0, "an integer >= 0"),
-    ("train.episodes_per_file", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
-    ("train.checkpoint_every", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
+    ("train.keep_episode_files", lambda v, c: is_int(v) and 0 <= v <= MAX_EPISODES, f"an integer in [0, {MAX_EPISODES}]"),
+    ("train.episodes_per_file", lambda v, c: is_int(v) and 1 <= v <= MAX_BATCH, f"an integer in [1, {MAX_BATCH}]"),
+    ("train.checkpoint_every", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
     ("train.num_envs", lambda v, c: is_int(v) and 1 <= v <= MAX_BATCH, f"an integer in [1, {MAX_BATCH}]"),
-    ("train.plot_every", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
-    ("train.best_window", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
-    ("train.validate_every", lambda v, c: is_int(v) and v >= 0, "an integer >= 0 (0: no validation)"),
+    ("train.plot_every", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
+    ("train.best_window", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
+    ("train.validate_every", lambda v, c: is_int(v) and 0 <= v <= MAX_EPISODES,
+     f"an integer in [0, {MAX_EPISODES}] (0: no validation)"),
     ("train.validate_episodes", lambda v, c: is_int(v) and 1 <= v <= 1000, "an integer in [1, 1000]"),
-    ("train.torch_threads", lambda v, c: v is None or (is_int(v) and v >= 1), "null or an integer >= 1"),
+    ("train.torch_threads", lambda v, c: v is None or (is_int(v) and 1 <= v <= 1024), "null or an integer in [1, 1024]"),
     ("train.progress", lambda v, c: v in ("auto", "bar", "lines", "none"), "one of auto, bar, lines, none"),
-    ("train.progress_every", lambda v, c: is_int(v) and v >= 1, "an integer >= 1"),
+    ("train.progress_every", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
     ("train.init_checkpoint", lambda v, c: v in ("latest", "best"), "one of latest, best"),
     ("train.init_replay", lambda v, c: isinstance(v, bool), "true or false"),
     ("init", lambda v, c: v is None or (isinstance(v, str) and v != ""), "null or a train run directory"),

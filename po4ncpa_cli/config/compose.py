@@ -264,14 +264,17 @@ RESOLVER_CALL = re.compile(r"\$\{\s*[A-Za-z_][\w.]*\s*:")
 
 def recorded_config(source) -> DictConfig:
     """A config recorded by a run, a checkpoint or an episode file (a YAML file's path, or YAML
-    text), as data: in a value that calls a resolver (``${oc.env:...}``, ``${now:...}``, ...) every
+    text; or a summary's, a dict), as data: in a value that calls a resolver (``${oc.env:...}``, ``${now:...}``, ...) every
     ``${`` becomes ``$ {``, inert text however often the config is copied and resolved, so reading
     a received config never reads the environment or the file system (the value then fails its
     type check, or stays text); plain ``${key}`` references still resolve. YAML aliases are refused
     (:func:`refuse_yaml_aliases`). YAML errors propagate (the callers give one line)."""
-    text = source.read_text() if isinstance(source, Path) else source
-    refuse_yaml_aliases(text)
-    cfg = OmegaConf.create(text)
+    if isinstance(source, dict):  # JSON data (a summary's config): no aliases there
+        cfg = OmegaConf.create(source)
+    else:
+        text = source.read_text() if isinstance(source, Path) else source
+        refuse_yaml_aliases(text)
+        cfg = OmegaConf.create(text)
 
     def inert(node):
         if isinstance(node, dict):

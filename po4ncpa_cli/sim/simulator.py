@@ -19,11 +19,13 @@ default: about 1e-7 relative precision) and returned as float64 NumPy arrays.
 
 from __future__ import annotations
 
+import numbers
 from typing import Optional
 
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
+from ..config.checks import MAX_BATCH
 from ..config.sections import section
 from ..optics.camera import Camera, frame_time_s
 from ..errors import ConfigError
@@ -60,8 +62,8 @@ class Simulator:
     """
 
     def __init__(self, cfg: DictConfig, num_envs: int = 1, optics: Optional[OpticalSystem] = None):
-        if num_envs < 1:
-            raise ConfigError(f"num_envs={num_envs} is not allowed: must be an integer >= 1")
+        if not isinstance(num_envs, numbers.Integral) or isinstance(num_envs, bool) or not 1 <= num_envs <= MAX_BATCH:
+            raise ConfigError(f"num_envs={num_envs!r} is not allowed: must be an integer in [1, {MAX_BATCH}]")
         self.cfg = cfg
         self.num_envs = int(num_envs)
         self.optics = optics if optics is not None else OpticalSystem.from_config(cfg)
