@@ -148,13 +148,30 @@ def check_overrides(config_name: str, overrides: list[str], multirun: bool):
         cfg = compose(config_name, variant, return_hydra_config=True, extra_checks=extra)
         _check_added_keys(config_name, variant, cfg)
         if config_name in ("train", "inspect"):  # evaluate and analyze check theirs once the run's system is known
-            check_memory(cfg, *((int(cfg.train.num_envs), "train.num_envs") if config_name == "train"
-                                else (1, "one environment")))
+            _check_system(config_name, cfg)
         if multirun:
             _check_job_dir_name(cfg)
             if config_name == "train":
                 check_existing_run(cfg, multirun)
     return None if multirun else cfg
+
+
+def _check_system(config_name: str, cfg) -> None:
+    """What a job would find wrong only after Hydra made its run directory, checked before: the
+    memory it needs, an empty dark-hole region, the ``init=`` checkpoint's presence."""
+    from pathlib import Path
+
+    from .config.sections import section
+    from .metrics import dark_hole_region
+    from .optics.system import OpticalSystem
+
+    check_memory(cfg, *((int(cfg.train.num_envs), "train.num_envs") if config_name == "train" else (1, "one environment")))
+    if cfg.reward.type == "dark_hole":
+        dark_hole_region(OpticalSystem.from_config(cfg), section(cfg, "reward"))
+    if config_name == "train" and cfg.get("init"):
+        from .commands.train import init_checkpoint
+
+        init_checkpoint(Path(str(cfg.init)), str(cfg.train.init_checkpoint))
 
 
 def _fixed_run_dir(cfg) -> Optional[str]:

@@ -37,6 +37,8 @@ from typing import Any, Mapping, Sequence
 import hcipy
 import numpy as np
 
+from .errors import ConfigError
+
 NM = 1e9  # metres -> nanometres
 
 
@@ -147,6 +149,16 @@ def dark_hole_mask(optics, spec) -> np.ndarray:
     r = np.hypot(x, y)
     ring = (r >= inner) & (r < outer)
     return ring & (u > 0) if spec.region == "half_annulus" else ring
+
+
+def dark_hole_region(optics, spec) -> np.ndarray:
+    """:func:`dark_hole_mask`, which must hold a pixel: :class:`ConfigError` (one line) otherwise.
+    Only the detector grid is built (cheap): the CLI checks a config with it before any job."""
+    mask = dark_hole_mask(optics, spec)
+    if not mask.any():
+        raise ConfigError(f"reward.region={spec.region} between {spec.inner_lambda_d:g} and {spec.outer_lambda_d:g} "
+                          f"lambda/D holds no pixel of the +-{optics.camera.field_lambda_d:g} lambda/D image")
+    return mask
 
 
 def region_contrast(image: np.ndarray, mask: np.ndarray, peak_photons: float) -> float:

@@ -460,3 +460,21 @@ def test_minari_export_reads_back_as_the_episode_file(static_eval, tmp_path, mon
         assert got.truncations[-1] and not got.truncations[:-1].any() and not got.terminations.any()
         np.testing.assert_array_equal(got.infos["strehl"], ep["strehl"])
     assert main([str(path), "--dataset-id", "po4ncpa/tiny/fitting-v0"]) == 2  # exists: one line, refused
+
+
+def test_printed_resume_command_reads_back_as_the_same_paths_in_the_shell_and_in_hydra(tmp_path):
+    """The ``Resume:`` line of an interrupted evaluation, for a run and an eval directory whose
+    names hold a space, non-ASCII letters, a quote, ``=`` and ``,``: split as a shell would, each
+    override parses (Hydra's own parser) to the very paths."""
+    import shlex
+
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    run = tmp_path / "résumé run" / "seed=0,coronagraph=vvc"
+    eval_dir = tmp_path / "it's eval"
+    words = shlex.split(ev.resume_command(run, ["eval.static.episodes=3", "evaluate.out_dir=x"], eval_dir))
+    assert words[:3] == ["po4ncpa", "evaluate", words[2]] and words[3] == "eval.static.episodes=3"
+    parser = OverridesParser.create()
+    values = {o.key_or_group: o.value() for o in parser.parse_overrides([words[2], words[-1]])}
+    assert values == {"run": str(run.resolve()), "evaluate.out_dir": str(eval_dir)}
+    assert shlex.split(ev.resume_command("none", [], eval_dir))[2] == "run=none"

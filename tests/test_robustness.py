@@ -405,6 +405,11 @@ def run_dir_in_use(tmp: Path) -> None:
 VICTIM = b"a file of the user's own, outside the run\n"
 
 
+def _absent(path: Path) -> None:
+    """A rejected command made no directory at ``path``."""
+    assert not path.exists(), sorted(path.rglob("*"))
+
+
 def victim_intact(tmp: Path) -> None:
     """The file outside the run is byte-identical and still a file."""
     assert (tmp / "victim.txt").read_bytes() == VICTIM
@@ -527,6 +532,15 @@ def nan_command(ev: Path) -> None:
 def machine_of(gib: float):
     """Inject: the machine has ``gib`` GiB available (what :func:`~po4ncpa_cli.config.budget.available_bytes` says)."""
     return lambda mp, tmp: mp.setattr("po4ncpa_cli.config.budget.available_bytes", lambda: int(gib * 2 ** 30))
+
+
+def _export_without_config(tmp: Path) -> None:
+    from po4ncpa_cli.tools.minari_export import episode_buffers
+
+    write_good_h5(tmp / "bad.h5")
+    with h5py.File(tmp / "bad.h5", "r+") as f:
+        del f.attrs["config_yaml"]
+    episode_buffers([tmp / "bad.h5"])
 
 
 def checkpoint_listing_outside(tmp: Path) -> None:
@@ -771,7 +785,10 @@ CASES: list[Case] = [
     Case("init-nowhere", "fine-tune from a run that does not exist", ["train", "init={tmp}/nowhere", "train.episodes=1",
                                                                       "hydra.run.dir={tmp}/ft"],
          "po4ncpa: error: init={tmp}/nowhere: no checkpoint {tmp}/nowhere/checkpoints/latest.pt "
-         "(train.init_checkpoint=latest)"),
+         "(train.init_checkpoint=latest)", check=lambda tmp: _absent(tmp / "ft")),
+    Case("dark-hole-empty", "a dark-hole region outside the image (8 to 9 lambda/D)",
+         ["train", *TINY, "reward=dark_hole", "reward.inner_lambda_d=8", "reward.outer_lambda_d=9"],
+         "po4ncpa: error: reward.region=annulus between 8 and 9 lambda/D holds no pixel of the +-5.5 lambda/D image"),
     Case("range-flux-twice", "the star's flux given twice, as photons and as a magnitude",
          ["inspect", "camera.star_photons=1e9", "camera.star_magnitude=3"],
          "po4ncpa: error: camera.star_magnitude=3 is not allowed: must be null or in [-15, 30], and null when "
@@ -988,6 +1005,10 @@ CASES: list[Case] = [
     Case("env-fractional-num-envs", "a fractional number of environments", ["make_env('telescope=tiny', num_envs=2.5)"],
          "ConfigError: num_envs=2.5 is not allowed: must be an integer in [1, 4096]", exit="ConfigError", kind="api",
          call=lambda tmp: __import__("po4ncpa_cli.sim.env", fromlist=["make_env"]).make_env("telescope=tiny", num_envs=2.5)),
+    Case("minari-export-no-config", "exporting to Minari an episode file without its `config_yaml` attribute",
+         ["episode_buffers(['bad.h5'])"],
+         "ValueError: {tmp}/bad.h5: no config_yaml attribute (the config of the system its episodes ran on), which the "
+         "dataset must carry: export files written by po4ncpa", exit="ValueError", kind="api", call=_export_without_config),
     Case("checkpoint-file-outside-run", "resuming from a checkpoint whose episode-file list names a file outside the run",
          ["train", *SMALL, "train.episodes=4", "hydra.run.dir={tmp}/run"],
          "po4ncpa: error: {tmp}/run/checkpoints/latest.pt lists the episode file '../../victim.txt', not a file name of "

@@ -45,7 +45,7 @@ from ..config.sections import section
 from ..errors import ConfigError, UserError, exit_on_error, first_line
 from ..evaluation import Protocol, batch_episodes, controller_labels, evaluate
 from ..io.checkpoint import SYSTEM_SECTIONS, load_checkpoint
-from ..io.resume import flock_dir, resolve_latest
+from ..io.resume import flock_dir, hydra_quote, resolve_latest
 from ..report.markdown import find_training_log, worse_than_open_loop, write_report
 
 #: Top-level keys of the evaluate config that are the evaluation's own, never the run's.
@@ -264,6 +264,19 @@ class Interrupted(KeyboardInterrupt):
         self.eval_dir, self.finished = eval_dir, finished
 
 
+def path_argument(key: str, path) -> str:
+    """``key=<path>`` as one shell word that Hydra reads back as ``path`` (quoted for both)."""
+    return shlex.quote(f"{key}={hydra_quote(str(path))}")
+
+
+def resume_command(run_value, overrides: Sequence[str], eval_dir: Path) -> str:
+    """The shell command that resumes an interrupted evaluation into ``eval_dir``: the same
+    overrides, the run's absolute path (or ``none``), paths quoted for the shell and for Hydra."""
+    again = [shlex.quote(o) for o in overrides if not o.startswith(("evaluate.out_dir=", "run="))]
+    run = f"run={NO_RUN}" if is_no_run(run_value) else path_argument("run", Path(str(run_value)).resolve())
+    return " ".join(["po4ncpa evaluate", run, *again, path_argument("evaluate.out_dir", eval_dir)])
+
+
 @exit_on_error
 def run(cfg: DictConfig) -> dict[str, Any]:
     """Entry point of ``po4ncpa evaluate`` (a Hydra task): user mistakes exit 2 with one line."""
@@ -279,12 +292,10 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     except Interrupted as exc:
         if exc.finished:
             print(f"po4ncpa evaluate: interrupted while drawing the report; the evaluation in {exc.eval_dir} is "
-                  f"complete: po4ncpa report run={shlex.quote(str(exc.eval_dir))}", file=sys.stderr)
+                  f"complete: po4ncpa report {path_argument('run', exc.eval_dir)}", file=sys.stderr)
             sys.exit(130)
-        again = " ".join(shlex.quote(o) for o in overrides if not o.startswith(("evaluate.out_dir=", "run=")))
         print(f"po4ncpa evaluate: interrupted; finished batches are kept in {exc.eval_dir} (no half-written file). "
-              f"Resume: po4ncpa evaluate run={NO_RUN if is_no_run(run_value) else shlex.quote(str(Path(str(run_value)).resolve()))} {again} "
-              f"evaluate.out_dir={shlex.quote(str(exc.eval_dir))}", file=sys.stderr)
+              f"Resume: {resume_command(run_value, overrides, exc.eval_dir)}", file=sys.stderr)
         sys.exit(130)
     except KeyboardInterrupt:
         print("po4ncpa evaluate: interrupted before anything was written", file=sys.stderr)

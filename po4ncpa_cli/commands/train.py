@@ -50,7 +50,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from ..agents import AgentSpec, make_agent
 from ..agents.po4ncpa import AGENT_CHECKS
-from ..config import to_yaml, validate
+from ..config import recorded_config, to_yaml, validate
 from ..devices import resolve_device
 from ..errors import ConfigError, RunFailure, UserError, console_logging, first_line
 from ..io.checkpoint import BEST, LATEST, MALFORMED, CheckpointError, checkpoint_dir, load_checkpoint, save_checkpoint
@@ -293,7 +293,7 @@ def initialise_from(agent, run: Path, which: str, with_replay: bool, n_frames: i
         raise UserError(f"init={run}: its networks are for {n_modes} modes and {shape[0]} x {shape[1]} images, not "
                         f"{agent.n_modes} modes and {agent.spec.image_shape[0]} x {agent.spec.image_shape[1]} "
                         "(dm.n_modes, camera.* must match)")
-    old = OmegaConf.create(state.get("agent_config_yaml", "{}"))
+    old = recorded_config(state.get("agent_config_yaml", "{}"))
     for key in INIT_SAME_MEANING:
         was, now = OmegaConf.select(old, key, default=None), OmegaConf.select(agent.cfg, key, default=None)
         if was != now:

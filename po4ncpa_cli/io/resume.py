@@ -133,7 +133,9 @@ def override_key(override: str) -> str:
     return override.lstrip("+~").split("=", 1)[0].strip()
 
 
-def _hydra_value(path: str) -> str:
+def hydra_quote(path: str) -> str:
+    """``path`` as a Hydra override value: as it is when plain, else single-quoted with ``\\`` and
+    ``'`` escaped (spaces, ``=``, ``,``, non-ASCII letters)."""
     return path if re.fullmatch(r"[\w./-]+", path, re.ASCII) else "'" + path.replace("\\", "\\\\").replace("'", "\\'") + "'"
 
 
@@ -161,7 +163,7 @@ def expand_resume(rest: list[str], overrides: list[str], multirun: bool) -> list
     if not given_resume:
         return rest
     target = _resume_target(given_resume[0])
-    rest = [f"{override_key(a)}={_hydra_value(_resume_target(a))}" if a in given_resume else a for a in rest]
+    rest = [f"{override_key(a)}={hydra_quote(_resume_target(a))}" if a in given_resume else a for a in rest]
     if multirun:
         raise UserError(f"resume={target}: resume one run at a time (without -m)")
     run = Path(target).expanduser()
@@ -192,8 +194,8 @@ def expand_resume(rest: list[str], overrides: list[str], multirun: bool) -> list
         for key in MOVED_DEFAULTS:
             value = None if recorded_cfg is None else OmegaConf.select(recorded_cfg, key, default=None)
             if value is not None and key not in given and key not in {override_key(o) for o in keep}:
-                pinned.append(f"{key}={_hydra_value(str(value))}")
-    run_dir = [] if "hydra.run.dir" in given else [f"hydra.run.dir={_hydra_value(str(run))}"]
+                pinned.append(f"{key}={hydra_quote(str(value))}")
+    run_dir = [] if "hydra.run.dir" in given else [f"hydra.run.dir={hydra_quote(str(run))}"]
     return keep + pinned + list(rest) + run_dir
 
 

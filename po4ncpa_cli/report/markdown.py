@@ -106,7 +106,7 @@ def changed_system(summary: dict, log_path: Optional[Path]) -> Optional[str]:
     if recorded is None or not recorded.is_file():
         return None
     try:
-        return system_difference(recorded_config(recorded), OmegaConf.create(summary["config"]))
+        return system_difference(recorded_config(recorded), recorded_config(summary["config"]))
     except Exception:  # an unreadable record: no reason given from it
         return None
 

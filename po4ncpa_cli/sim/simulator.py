@@ -29,7 +29,7 @@ from ..config.checks import MAX_BATCH
 from ..config.sections import section
 from ..optics.camera import Camera, frame_time_s
 from ..errors import ConfigError
-from ..metrics import dark_hole_mask
+from ..metrics import dark_hole_region
 from ..ncpa.aberrations import AberrationDraws
 from ..ncpa.screens import STREAM_NCPA, STREAM_NOISE, NcpaScreen, episode_seed
 from ..optics.system import OpticalSystem
@@ -101,11 +101,7 @@ class Simulator:
         self.reward_spec = section(cfg, "reward")
         self.reward_mask = None
         if self.reward_spec.type == "dark_hole":
-            self.reward_mask = dark_hole_mask(self.optics, self.reward_spec)
-            if not self.reward_mask.any():
-                raise ConfigError(f"reward.region={self.reward_spec.region} between {self.reward_spec.inner_lambda_d:g} and "
-                                  f"{self.reward_spec.outer_lambda_d:g} lambda/D holds no pixel of the "
-                                  f"+-{self.optics.camera.field_lambda_d:g} lambda/D image")
+            self.reward_mask = dark_hole_region(self.optics, self.reward_spec)
         # The last observe()'s residual OPD (B, npix) metres (engine array) and noise-free science
         # images (B, ny, nx) photons, without background: what an evaluation averages.
         self.last_residual = None

@@ -32,8 +32,7 @@ from typing import Optional, Sequence
 
 import gymnasium as gym
 import numpy as np
-from omegaconf import OmegaConf
-
+from ..config import recorded_config
 from ..errors import UserError
 from ..io.storage import read_attrs, read_episodes
 
@@ -47,9 +46,12 @@ def episode_buffers(paths: Sequence[Path | str]):
     buffers, config, shape, n_modes = [], None, None, None
     for path in paths:
         episodes, attrs = read_episodes(path)
+        if "config_yaml" not in attrs:
+            raise ValueError(f"{path}: no config_yaml attribute (the config of the system its episodes ran on), "
+                             "which the dataset must carry: export files written by po4ncpa")
         if config is None:
-            config = str(attrs.get("config_yaml", ""))
-        elif str(attrs.get("config_yaml", "")) != config:
+            config = str(attrs["config_yaml"])
+        elif str(attrs["config_yaml"]) != config:
             raise ValueError(f"{path}: another system's episodes (its config_yaml differs from the first file's): "
                              "export one system per dataset")
         for ep in episodes:
@@ -68,8 +70,10 @@ def episode_buffers(paths: Sequence[Path | str]):
                 infos={k: np.asarray(ep[k]) for k in INFO_KEYS if k in ep}))
     if not buffers:
         raise ValueError("no episodes in the given files")
-    config = config or ""
-    max_command = float(OmegaConf.create(config).dm.max_command_m)
+    try:
+        max_command = float(recorded_config(config).dm.max_command_m)
+    except Exception as exc:  # YAML errors come in several types; a config without dm.max_command_m
+        raise ValueError(f"{paths[0]}: its config_yaml is not a po4ncpa config ({str(exc).splitlines()[0]})") from None
     observation_space = gym.spaces.Box(-np.inf, np.inf, shape, np.float32)
     action_space = gym.spaces.Box(-max_command, max_command, (n_modes,), np.float64)
     return buffers, observation_space, action_space, config
