@@ -147,6 +147,7 @@ def check_overrides(config_name: str, overrides: list[str], multirun: bool):
     for variant in (_expand_sweeps(overrides) if multirun else [overrides]):
         cfg = compose(config_name, variant, return_hydra_config=True, extra_checks=extra)
         _check_added_keys(config_name, variant, cfg)
+        _check_hydra_targets(cfg)
         if config_name in ("train", "inspect"):  # evaluate and analyze check theirs once the run's system is known
             _check_system(config_name, cfg)
         if multirun:
@@ -154,6 +155,41 @@ def check_overrides(config_name: str, overrides: list[str], multirun: bool):
             if config_name == "train":
                 check_existing_run(cfg, multirun)
     return None if multirun else cfg
+
+
+def _check_hydra_targets(cfg) -> None:
+    """The objects Hydra instantiates (launcher, sweeper, callbacks) are of the kind it expects: a
+    ``_target_`` that cannot be imported, or that names anything else (``builtins.open``, a shell
+    call), is one line naming the key, before any job; nothing is called to check it."""
+    import logging
+
+    from hydra.experimental.callback import Callback
+    from hydra.plugins.launcher import Launcher
+    from hydra.plugins.sweeper import Sweeper
+    from hydra.utils import get_class
+    from omegaconf import OmegaConf
+
+    hydra_cfg = OmegaConf.select(cfg, "hydra", default=None)
+    if hydra_cfg is None:
+        return
+    callbacks = OmegaConf.select(hydra_cfg, "callbacks", default=None) or {}
+    wanted = [("hydra.launcher", hydra_cfg.get("launcher"), Launcher), ("hydra.sweeper", hydra_cfg.get("sweeper"), Sweeper)]
+    wanted += [(f"hydra.callbacks.{name}", node, Callback) for name, node in callbacks.items()]
+    for key, node, kind in wanted:
+        target = None if node is None else OmegaConf.select(node, "_target_", default=None)
+        if target is None:
+            continue
+        quiet = logging.getLogger("hydra.utils")  # get_class logs its failures besides raising them
+        level, quiet.level = quiet.level, logging.CRITICAL
+        try:
+            cls = get_class(str(target))
+        except Exception as exc:  # Hydra wraps import errors and non-classes alike
+            raise ConfigError(f"{key}._target_={target}: cannot be used ({' '.join(str(exc).split())})") from None
+        finally:
+            quiet.level = level
+        if not issubclass(cls, kind):
+            raise ConfigError(f"{key}._target_={target} is not a {kind.__module__}.{kind.__name__}: refused "
+                              "(Hydra would call it)")
 
 
 def _check_system(config_name: str, cfg) -> None:

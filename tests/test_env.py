@@ -133,3 +133,19 @@ def test_fitting_delay_strehl_dynamic():
             if t >= 3:
                 strehls.append(info["strehl"])
     assert np.median(strehls) * 100 == pytest.approx(99.6, abs=0.1)
+
+
+@pytest.mark.parametrize("mode", ["static", "dynamic"])
+def test_environment_pickles_mid_episode_and_goes_on_identically(mode):
+    """A pickled environment (HCIPy's frozen-flow layer holds a local function: a dynamic screen is
+    stored as its seed and frame and replayed) steps on exactly as the original: same frames, noise included."""
+    import pickle
+
+    env = make_env("telescope=tiny", "dm.n_modes=5", f"ncpa={mode}")
+    env.reset(seed=3)
+    for _ in range(3):
+        env.step(np.zeros(env.action_space.shape))
+    copy = pickle.loads(pickle.dumps(env))
+    action = np.full(env.action_space.shape, 1e-8)
+    for _ in range(2):
+        np.testing.assert_array_equal(env.step(action)[0], copy.step(action)[0])

@@ -952,6 +952,22 @@ CASES: list[Case] = [
          "po4ncpa: note: {tmp}/conf/local/default.yaml is not applied (a site config applies when named, local=default, "
          "or from $PO4NCPA_CONF_DIR/local/)", exit=0, setup=site_config("default", CALLBACK_SITE_CONFIG),
          check=victim_intact),
+    Case("site-config-callback-not-a-callback", "a named site config whose Hydra callback is `builtins.open` on a "
+         "file of the user's", ["inspect", *TINY, "local=site"],
+         "po4ncpa: error: hydra.callbacks.grab._target_=builtins.open: cannot be used (Located non-class of type "
+         "'builtin_function_or_method' while loading 'builtins.open')", setup=site_config("site", CALLBACK_SITE_CONFIG),
+         check=victim_intact),
+    Case("hydra-launcher-target", "a launcher `_target_` that is a shell call", ["inspect", "hydra.launcher._target_=os.system"],
+         "po4ncpa: error: hydra.launcher._target_=os.system: cannot be used (Located non-class of type "
+         "'builtin_function_or_method' while loading 'os.system')"),
+    Case("hydra-callback-unimportable", "a Hydra callback that cannot be imported",
+         ["inspect", "+hydra.callbacks.x._target_=no.such.Thing"],
+         "po4ncpa: error: hydra.callbacks.x._target_=no.such.Thing: cannot be used (Error loading 'no.such.Thing': "
+         "ModuleNotFoundError(\"No module named 'no'\") Are you sure that module 'no' is installed?)"),
+    Case("hydra-callback-other-class", "a Hydra callback that is another class (`subprocess.Popen`)",
+         ["inspect", "+hydra.callbacks.x._target_=subprocess.Popen"],
+         "po4ncpa: error: hydra.callbacks.x._target_=subprocess.Popen is not a hydra.experimental.callback.Callback: "
+         "refused (Hydra would call it)"),
     Case("site-config-unknown-key", "a site config with a key that is not one (`seedd`)", ["inspect", "local=site"],
          "po4ncpa: error: {tmp}/conf/local/site.yaml: seedd is not a config key (check its spelling; `po4ncpa "
          "<subcommand> --cfg job` lists them)", setup=site_config("site", "# @package _global_\nseedd: 7\n")),

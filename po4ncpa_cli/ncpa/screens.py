@@ -58,6 +58,7 @@ class NcpaScreen:
         self.frame_time_s = float(frame_time_s)
         self.frame = 0
         self._layer = None
+        self._seed = None
         self._scale = 1.0
         self.opd = np.zeros(optics.pupil_grid.size)
         self.next_opd = self.opd
@@ -87,6 +88,25 @@ class NcpaScreen:
             self._scale = float(self.spec.target_rms_nm) * 1e-9 / float(self.optics.rms(opd))
         self.opd = self._scale * opd
         self.next_opd = self._evolve(1) if self.dynamic else self.opd
+        if not self.dynamic:
+            self._layer = None  # a static screen is its OPD: nothing more to draw
+        self._seed = seed
+
+    def __getstate__(self) -> dict:
+        """Picklable (an environment is): HCIPy's frozen-flow layer holds a local function, so a
+        dynamic screen is stored as its seed and frame and replayed frame by frame when loaded."""
+        state = dict(self.__dict__)
+        state["_layer"] = None
+        state["_replay"] = self._layer is not None
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        replay, frame = state.pop("_replay", False), state["frame"]
+        self.__dict__.update(state)
+        if replay:
+            self.reset(self._seed)
+            for _ in range(frame):
+                self.advance()
 
     def set_static(self, opd: np.ndarray) -> None:
         """Replace the NCPA by a fixed OPD (metres, ``(npix,)``) for the rest of the episode."""
