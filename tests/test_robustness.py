@@ -1073,6 +1073,11 @@ CASES: list[Case] = [
     Case("report-summary-missing-key", "summary.json without its protocol", ["report", "run={tmp}/run"],
          "po4ncpa: error: {tmp}/run/eval/.../summary.json: not a valid po4ncpa evaluation summary (protocol is missing)",
          setup=summary_edited(lambda s: s.pop("protocol"))),
+    Case("report-summary-file-outside", "summary.json naming as a controller's episode file a path outside the "
+         "evaluation", ["report", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/eval/.../summary.json: not a valid po4ncpa evaluation summary "
+         "(files.fitting is '../../../victim.h5', not a file name of the evaluation directory)",
+         setup=summary_edited(lambda s: s["files"].update(fitting="../../../victim.h5"))),
     Case("report-summary-short-list", "summary.json with a per-mode list shorter than the modes",
          ["report", "run={tmp}/run"],
          "po4ncpa: error: {tmp}/run/eval/.../summary.json: not a valid po4ncpa evaluation summary "
