@@ -12,7 +12,8 @@ defaults:
   - _self_
   # Site settings (a SLURM launcher, a scratch output path, ...) in the git-ignored conf/local/:
   # `local=<name>` applies conf/local/<name>.yaml; $PO4NCPA_CONF_DIR/local/default.yaml applies to
-  # every run without being named. See examples/local/README.md (copy that folder to conf/local/).
+  # every train, evaluate and inspect run without being named. See examples/local/README.md (copy
+  # that folder to conf/local/).
   - optional local: null
 
 # One seed fixes everything a po4ncpa command runs: NCPA screens, photon noise, network

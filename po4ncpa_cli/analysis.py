@@ -25,7 +25,7 @@ Units: coefficients in metres (nm in the outputs), frequencies in Hz, frames of
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Optional, Sequence
+from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -58,11 +58,10 @@ def crossing_frequency(f: np.ndarray, rejection: np.ndarray) -> Optional[float]:
     return None
 
 
-def read_coefficients(eval_dir: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
-    """``(ncpa_coeffs, dm_coeffs)`` of controller ``name``'s episode file, each ``(episodes,
-    frames, n)`` metres; :class:`StorageError` (one line naming the file, episode and dataset) if a
-    value is NaN or infinite (a damaged or edited file: no spectrum or mean means anything then)."""
-    path = Path(eval_dir) / f"episodes_{name}.h5"
+def read_coefficients(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """``(ncpa_coeffs, dm_coeffs)`` of a controller's episode file, each ``(episodes, frames, n)``
+    metres; :class:`StorageError` (one line naming the file, episode and dataset) if a value is NaN
+    or infinite (a damaged or edited file: no spectrum or mean means anything then)."""
     eps, _ = read_episodes(path, ["ncpa_coeffs", "dm_coeffs"])
     for i, e in enumerate(eps):
         for key in ("ncpa_coeffs", "dm_coeffs"):
@@ -71,15 +70,15 @@ def read_coefficients(eval_dir: Path, name: str) -> tuple[np.ndarray, np.ndarray
     return np.stack([e["ncpa_coeffs"] for e in eps]), np.stack([e["dm_coeffs"] for e in eps])
 
 
-def rejection_curves(eval_dir: Path, controllers: Sequence[str], discard: int, frame_rate_hz: float,
+def rejection_curves(files: Mapping[str, Path], discard: int, frame_rate_hz: float,
                      noll: Sequence[int], nperseg: int = 128) -> dict[str, Any]:
-    """Residual PSDs of ``controllers`` and their rejection against open loop (module docstring):
-    ``{"f": (F,), "open_loop": psd (F, n), name: {"psd", "rejection" (F,), "rejection_<class>",
-    "crossing_hz"}}``."""
+    """Residual PSDs of the controllers of ``files`` (controller -> its episode file) and their
+    rejection against open loop (module docstring): ``{"f": (F,), "open_loop": psd (F, n), name:
+    {"psd", "rejection" (F,), "rejection_<class>", "crossing_hz"}}``."""
     classes = mode_classes(noll)
     out: dict[str, Any] = {}
-    for name in controllers:  # each file read once; every controller saw the same screens
-        ncpa, dm = read_coefficients(eval_dir, name)
+    for name, path in files.items():  # each file read once; every controller saw the same screens
+        ncpa, dm = read_coefficients(path)
         err = retained(modal_errors(ncpa, dm), discard)
         if not out:
             f, ol = residual_psd(retained(ncpa, discard), frame_rate_hz, nperseg)
@@ -133,11 +132,11 @@ def step_response(sim, agent, amplitude_m: float = STEP_M, settle_fraction: floa
     return {"gain": gain, "sign_right": gain > 0, "settle_frames": settle, "dm": dm}
 
 
-def mean_commands(eval_dir: Path, name: str, discard: int) -> dict[str, np.ndarray]:
-    """Per mode over the retained frames of controller ``name``: mean command and mean modal
+def mean_commands(path: Path, discard: int) -> dict[str, np.ndarray]:
+    """Per mode over the retained frames of a controller's episode file: mean command and mean modal
     error (metres) and the error's standard error (frames of one episode counted as one sample
     each episode: ``std over episodes of the episode means / sqrt(episodes)``)."""
-    ncpa, commands = read_coefficients(eval_dir, name)
+    ncpa, commands = read_coefficients(path)
     dm = retained(commands, discard)
     err = retained(modal_errors(ncpa, commands), discard)
     per_episode = err.mean(axis=1)

@@ -157,27 +157,42 @@ def check_overrides(config_name: str, overrides: list[str], multirun: bool):
     return None if multirun else cfg
 
 
+#: Where Hydra's own launchers and sweepers live (it refuses any other for these two).
+HYDRA_PLUGIN_PREFIXES = ("hydra._internal.core_plugins.", "hydra_plugins.")
+
+
 def _check_hydra_targets(cfg) -> None:
-    """The objects Hydra instantiates (launcher, sweeper, callbacks) are of the kind it expects: a
-    ``_target_`` that cannot be imported, or that names anything else (``builtins.open``, a shell
-    call), is one line naming the key, before any job; nothing is called to check it."""
+    """What Hydra instantiates (launcher, sweeper, callbacks) is of the kind it expects, before any
+    job and without calling anything: a launcher or sweeper outside Hydra's plugin packages is
+    refused by its name (not imported); a callback must import as a subclass of Hydra's
+    ``Callback`` (``builtins.open``, ``os.system``, ``subprocess.Popen`` are not); no ``_target_``
+    may sit deeper inside these nodes (Hydra instantiates recursively). One line naming the key."""
     import logging
 
     from hydra.experimental.callback import Callback
-    from hydra.plugins.launcher import Launcher
-    from hydra.plugins.sweeper import Sweeper
     from hydra.utils import get_class
     from omegaconf import OmegaConf
 
     hydra_cfg = OmegaConf.select(cfg, "hydra", default=None)
     if hydra_cfg is None:
         return
-    callbacks = OmegaConf.select(hydra_cfg, "callbacks", default=None) or {}
-    wanted = [("hydra.launcher", hydra_cfg.get("launcher"), Launcher), ("hydra.sweeper", hydra_cfg.get("sweeper"), Sweeper)]
-    wanted += [(f"hydra.callbacks.{name}", node, Callback) for name, node in callbacks.items()]
-    for key, node, kind in wanted:
-        target = None if node is None else OmegaConf.select(node, "_target_", default=None)
+    nodes = [("hydra.launcher", hydra_cfg.get("launcher"), None), ("hydra.sweeper", hydra_cfg.get("sweeper"), None)]
+    nodes += [(f"hydra.callbacks.{name}", node, Callback)
+              for name, node in (OmegaConf.select(hydra_cfg, "callbacks", default=None) or {}).items()]
+    for key, node, kind in nodes:
+        if node is None:
+            continue
+        tree = OmegaConf.to_container(node, resolve=False)
+        target = tree.pop("_target_", None) if isinstance(tree, dict) else None
+        nested = _nested_target(tree)
+        if nested:
+            raise ConfigError(f"{key}.{nested}: a _target_ inside a Hydra {key.split('.')[1].rstrip('s')} is refused "
+                              "(Hydra would call it)")
         if target is None:
+            continue
+        if kind is None:
+            if not str(target).startswith(HYDRA_PLUGIN_PREFIXES):
+                raise ConfigError(f"{key}._target_={target} is not one of Hydra's plugins (hydra_plugins.*): refused")
             continue
         quiet = logging.getLogger("hydra.utils")  # get_class logs its failures besides raising them
         level, quiet.level = quiet.level, logging.CRITICAL
@@ -192,16 +207,34 @@ def _check_hydra_targets(cfg) -> None:
                               "(Hydra would call it)")
 
 
+def _nested_target(tree, prefix: str = "") -> Optional[str]:
+    """The dotted path of the first ``_target_`` inside ``tree`` (a plain container), or None."""
+    items = tree.items() if isinstance(tree, dict) else enumerate(tree) if isinstance(tree, list) else ()
+    for k, v in items:
+        path = f"{prefix}{k}"
+        if k == "_target_":
+            return path
+        found = _nested_target(v, path + ".")
+        if found:
+            return found
+    return None
+
+
 def _check_system(config_name: str, cfg) -> None:
     """What a job would find wrong only after Hydra made its run directory, checked before: the
     memory it needs, an empty dark-hole region, the ``init=`` checkpoint's presence."""
     from pathlib import Path
 
+    from omegaconf import OmegaConf
+
     from .config.sections import section
     from .metrics import dark_hole_region
     from .optics.system import OpticalSystem
 
-    check_memory(cfg, *((int(cfg.train.num_envs), "train.num_envs") if config_name == "train" else (1, "one environment")))
+    launcher = str(OmegaConf.select(cfg, "hydra.launcher._target_", default=""))
+    if "slurm" not in launcher.lower():  # a cluster's job checks its own node (po4ncpa train does)
+        check_memory(cfg, *((int(cfg.train.num_envs), "train.num_envs") if config_name == "train"
+                            else (1, "one environment")))
     if cfg.reward.type == "dark_hole":
         dark_hole_region(OpticalSystem.from_config(cfg), section(cfg, "reward"))
     if config_name == "train" and cfg.get("init"):
@@ -370,7 +403,7 @@ def _main(argv: Optional[Sequence[str]] = None) -> None:
             release_claim()
             fail(os_error_line(exc), EXIT_FAILURE)
 
-    unapplied = unapplied_site_default(overrides)
+    unapplied = unapplied_site_default(sub, overrides)
     if unapplied is not None:  # it used to apply by itself: say so rather than change results silently
         print(f"po4ncpa: note: {unapplied} is not applied (a site config applies when named, local=default, "
               f"or from ${LOCAL_CONF_ENV}/local/)", file=sys.stderr)
@@ -379,7 +412,7 @@ def _main(argv: Optional[Sequence[str]] = None) -> None:
 
     _guard_hydra_os_errors()
     # Site configs named by local= or in $PO4NCPA_CONF_DIR/local (compose() adds the same).
-    rest = rest + with_local_searchpath(overrides)[len(overrides):]
+    rest = rest + with_local_searchpath(sub, overrides)[len(overrides):]
     sys.argv = [f"po4ncpa {sub}"] + rest
     app = hydra.main(config_path=f"pkg://{CONF_MODULE}", config_name=sub, version_base=HYDRA_VERSION_BASE)(
         exit_on_error(lambda cfg: subcommand_run(sub)(cfg)))

@@ -296,8 +296,9 @@ def check_batch(path: Path, record_yaml: str, controller: str, batch: int, episo
         attrs = read_attrs(path)
     except UserError as exc:
         raise UserError(f"{exc}; remove it (rm '{path}') and run the same command again") from None
-    found = [("controller", attrs.get("controller"), controller), ("batch", attrs.get("batch"), batch),
-             ("episodes", attrs.get("episodes"), json.dumps([int(e) for e in episodes]))]
+    found = [("controller", attrs.get("controller"), controller), ("batch", attrs.get("batch"), batch)]
+    if "episodes" in attrs:  # follows from the config and the batch index; not in files written before 2026-12-18
+        found.append(("episodes", attrs["episodes"], json.dumps([int(e) for e in episodes])))
     what = next(((k, was, now) for k, was, now in found if str(was) != str(now)), None)
     if what is None:
         try:

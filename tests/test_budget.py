@@ -58,6 +58,7 @@ def test_replay_and_episode_terms_scale_with_their_keys():
     assert more["the episodes of one episode file"] == 3 * base["the episodes of one episode file"]
 
 
-def test_available_memory_is_known_on_this_machine():
+def test_available_memory_is_known_on_linux():
     avail = available_bytes()
-    assert avail is None or 0 < avail < 2 ** 50
+    if sys.platform == "linux":
+        assert avail is not None and 0 < avail < 2 ** 50

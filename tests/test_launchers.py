@@ -99,30 +99,54 @@ def test_site_default_applies_only_when_asked(tmp_path):
     site = tmp_path / "site"
     (site / "local").mkdir(parents=True)
     (site / "local" / "default.yaml").write_text("# @package _global_\nseed: 7\n")
+    in_cwd_default = "# @package _global_\nseed: 5\n"
     plain = po4ncpa("inspect", "--cfg", "job", cwd=tmp_path)
     assert yaml.safe_load(plain.stdout)["seed"] == 0
     by_env = po4ncpa("inspect", "--cfg", "job", cwd=tmp_path, env={"PO4NCPA_CONF_DIR": str(site)})
     assert by_env.returncode == 0, by_env.stderr
     assert yaml.safe_load(by_env.stdout)["seed"] == 7
-    (tmp_path / "conf").mkdir()
-    shutil.copytree(site / "local", tmp_path / "conf" / "local")
+    (tmp_path / "conf" / "local").mkdir(parents=True)
+    (tmp_path / "conf" / "local" / "default.yaml").write_text(in_cwd_default)
     in_cwd = po4ncpa("inspect", "--cfg", "job", cwd=tmp_path)
     assert yaml.safe_load(in_cwd.stdout)["seed"] == 0
     assert in_cwd.stderr.strip() == (f"po4ncpa: note: {tmp_path.resolve()}/conf/local/default.yaml is not applied (a site "
                                      "config applies when named, local=default, or from $PO4NCPA_CONF_DIR/local/)")
     named = po4ncpa("inspect", "--cfg", "job", "local=default", cwd=tmp_path)
-    assert yaml.safe_load(named.stdout)["seed"] == 7 and named.stderr == ""
+    assert yaml.safe_load(named.stdout)["seed"] == 5 and named.stderr == ""
+    # with the variable set, its default applies and the working directory's is not even searched
+    both = po4ncpa("inspect", "--cfg", "job", cwd=tmp_path, env={"PO4NCPA_CONF_DIR": str(site)})
+    assert yaml.safe_load(both.stdout)["seed"] == 7 and both.stderr == ""
     # a command-line value still wins over the site default
     explicit = po4ncpa("inspect", "--cfg", "job", "seed=3", cwd=tmp_path, env={"PO4NCPA_CONF_DIR": str(site)})
     assert yaml.safe_load(explicit.stdout)["seed"] == 3
 
 
+def test_site_default_of_the_variable_leaves_report_and_analyze_alone(tmp_path, monkeypatch):
+    """``$PO4NCPA_CONF_DIR/local/default.yaml`` applies to the configs that take site configs (those
+    with ``system.yaml`` in their defaults, :data:`SITE_CONFIG_USERS`) and not to report and
+    analyze, which read files (a ``local=`` there is one line)."""
+    from po4ncpa_cli.config import ConfigError
+    from po4ncpa_cli.config.compose import SITE_CONFIG_USERS, compose
+
+    conf = REPO / "conf"
+    users = {p.stem for p in conf.glob("*.yaml")
+             if p.stem == "system" or "system" in (yaml.safe_load(p.read_text()).get("defaults") or [])}
+    assert users == set(SITE_CONFIG_USERS)
+    (tmp_path / "local").mkdir()
+    (tmp_path / "local" / "default.yaml").write_text("# @package _global_\nseed: 7\ntrain: {torch_threads: 1}\n")
+    monkeypatch.setenv("PO4NCPA_CONF_DIR", str(tmp_path))
+    assert compose("inspect").seed == 7 and compose("train").seed == 7  # train.* there is no unknown key for inspect
+    assert compose("report", ["run=x"]).run == "x" and compose("analyze", ["run=x"]).run == "x"
+    with pytest.raises(ConfigError, match="^local=default: po4ncpa report takes no site config"):
+        compose("report", ["run=x", "local=default"])
+
+
 def test_compose_finds_site_configs(site, monkeypatch):
     """The compose API (what tests and scripts use) sees the same site configs as the CLI."""
-    from po4ncpa_cli.config.compose import compose, local_options
+    from po4ncpa_cli.config.compose import compose, local_config_dirs, local_options
 
     monkeypatch.chdir(site)
-    assert {"default", "slurm", "workstation"} <= set(local_options())
+    assert {"default", "slurm", "workstation"} <= set(local_options(local_config_dirs(["local=slurm"])))
     cfg = compose("inspect", ["local=workstation"], return_hydra_config=True)
     assert cfg.hydra.launcher.n_jobs == 2
 

@@ -121,7 +121,7 @@ def test_sigkill_mid_run_then_relaunch_resumes_without_loss(tmp_path, reference)
     assert_complete(run_dir, 6)
     assert_same_run(run_dir, reference)
     # the non-interactive progress: one line per episode of the resumed part
-    lines = [line for line in done.stderr.splitlines() if line.startswith("po4ncpa train: episode ")]
+    lines = [line for line in (done.stdout + done.stderr).splitlines() if line.startswith("po4ncpa train: episode ")]
     assert [int(line.split()[3]) for line in lines] == list(range(killed_at + 1, 7))
 
 

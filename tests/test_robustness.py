@@ -444,9 +444,27 @@ hydra:
     grab: {_target_: builtins.open, file: "{tmp}/victim.txt", mode: w}
 """
 
+#: A Hydra callback of the right class whose arguments hold a callable (Hydra instantiates recursively).
+NESTED_TARGET_SITE_CONFIG = """# @package _global_
+hydra:
+  callbacks:
+    log:
+      _target_: hydra.experimental.callbacks.LogJobReturnCallback
+      grab: {_target_: builtins.open, file: "{tmp}/victim.txt", mode: w}
+"""
+
 #: A "billion laughs": nine lines of YAML aliases that expand to 9**9 strings.
 ALIAS_BOMB = "".join(f"{c}: &{c} [{', '.join([f'*{p}'] * 9) if p else ', '.join(['lol'] * 9)}]\n"
                      for p, c in zip([""] + list("abcdefgh"), "abcdefghi"))
+
+
+def site_default_not_applied(tmp: Path) -> None:
+    """The victim is intact and the run's recorded config has the package's seed, not the site default's 7."""
+    import yaml
+
+    victim_intact(tmp)
+    (recorded,) = tmp.glob("outputs/inspect/*/*/.hydra/config.yaml")
+    assert yaml.safe_load(recorded.read_text())["seed"] == 0
 
 
 def run_config_bomb(tmp: Path) -> None:
@@ -950,20 +968,23 @@ CASES: list[Case] = [
     Case("site-default-in-cwd", "a working directory whose `conf/local/default.yaml` names a Hydra callback that "
          "truncates a file of the user's", ["inspect", *TINY, "inspect.screens=1"],
          "po4ncpa: note: {tmp}/conf/local/default.yaml is not applied (a site config applies when named, local=default, "
-         "or from $PO4NCPA_CONF_DIR/local/)", exit=0, setup=site_config("default", CALLBACK_SITE_CONFIG),
-         check=victim_intact),
+         "or from $PO4NCPA_CONF_DIR/local/)", exit=0, setup=site_config("default", CALLBACK_SITE_CONFIG + "seed: 7\n"),
+         check=site_default_not_applied),
     Case("site-config-callback-not-a-callback", "a named site config whose Hydra callback is `builtins.open` on a "
          "file of the user's", ["inspect", *TINY, "local=site"],
          "po4ncpa: error: hydra.callbacks.grab._target_=builtins.open: cannot be used (Located non-class of type "
          "'builtin_function_or_method' while loading 'builtins.open')", setup=site_config("site", CALLBACK_SITE_CONFIG),
          check=victim_intact),
     Case("hydra-launcher-target", "a launcher `_target_` that is a shell call", ["inspect", "hydra.launcher._target_=os.system"],
-         "po4ncpa: error: hydra.launcher._target_=os.system: cannot be used (Located non-class of type "
-         "'builtin_function_or_method' while loading 'os.system')"),
+         "po4ncpa: error: hydra.launcher._target_=os.system is not one of Hydra's plugins (hydra_plugins.*): refused"),
     Case("hydra-callback-unimportable", "a Hydra callback that cannot be imported",
          ["inspect", "+hydra.callbacks.x._target_=no.such.Thing"],
          "po4ncpa: error: hydra.callbacks.x._target_=no.such.Thing: cannot be used (Error loading 'no.such.Thing': "
          "ModuleNotFoundError(\"No module named 'no'\") Are you sure that module 'no' is installed?)"),
+    Case("hydra-callback-nested-target", "a Hydra callback of the right class holding a `_target_` (`builtins.open` "
+         "on a file of the user's) among its arguments", ["inspect", *TINY, "local=site"],
+         "po4ncpa: error: hydra.callbacks.log.grab._target_: a _target_ inside a Hydra callback is refused (Hydra would "
+         "call it)", setup=site_config("site", NESTED_TARGET_SITE_CONFIG), check=victim_intact),
     Case("hydra-callback-other-class", "a Hydra callback that is another class (`subprocess.Popen`)",
          ["inspect", "+hydra.callbacks.x._target_=subprocess.Popen"],
          "po4ncpa: error: hydra.callbacks.x._target_=subprocess.Popen is not a hydra.experimental.callback.Callback: "

@@ -1,7 +1,8 @@
 # @package _global_
-# Site settings applied to EVERY po4ncpa run on this machine (tests included) when this folder is
-# $PO4NCPA_CONF_DIR/local/ (elsewhere, only when named: local=default). Keep it to settings that do
-# not change results, e.g. where the runs go:
+# Site settings applied to EVERY po4ncpa train, evaluate and inspect run on this machine (tests
+# included) when this folder is $PO4NCPA_CONF_DIR/local/ (elsewhere, only when named:
+# local=default). A subcommand's own values (train.yaml's train section, ...) win over it. Keep it
+# to settings that do not change results, e.g. where the runs go:
 #
 # hydra:
 #   sweep:

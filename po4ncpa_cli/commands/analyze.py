@@ -17,9 +17,11 @@ from .. import analysis as an
 from ..agents import AgentSpec, make_baseline
 from ..config import recorded_config, validate
 from ..config.budget import check_memory
+from ..config.sections import section
 from ..devices import resolve_device
 from ..errors import ConfigError, UserError, exit_on_error
 from ..evaluation import load_trained_agent
+from ..io.checkpoint import SYSTEM_SECTIONS
 from ..io.resume import evaluation_target
 from ..report.figures import controller_order
 from ..report.markdown import is_eval_dir, latest_eval_dir, load_summary, train_run_of, write_analysis, write_report
@@ -42,17 +44,20 @@ def analyze(target: Path, nperseg: int = 128, log=print) -> list[Path]:
     try:  # the config inside a received summary is data like any recorded config, checked before use
         cfg = recorded_config(summary["config"])
         validate(cfg)
+        for name in (*SYSTEM_SECTIONS, "sim"):
+            section(cfg, name)
     except ConfigError as exc:
         raise UserError(f"{eval_dir / 'summary.json'}: its recorded config is not valid ({exc})") from None
     names = controller_order(summary)
     agent_name = summary["agent"]
     discard = int(summary["protocol"]["discard"])
     noll = summary["noll_indices"]
-    check_memory(cfg, 2 * len(noll), "dm.n_modes (two step-response episodes a mode)")
+    check_memory(cfg, 2 * len(noll), "dm.n_modes (two step-response episodes a mode)", held=False)
     curves = None
     present = [n for n in names if n != "open_loop"]
     if summary["ncpa_mode"] == "dynamic" and present:
-        curves = an.rejection_curves(eval_dir, present, discard, float(cfg.camera.frame_rate_hz), noll, nperseg)
+        files = {name: Path(eval_dir) / summary["files"][name] for name in present}
+        curves = an.rejection_curves(files, discard, float(cfg.camera.frame_rate_hz), noll, nperseg)
     n = len(noll)
     sim = Simulator(cfg, num_envs=2 * n)
     spec = AgentSpec.from_simulator(sim)
@@ -73,7 +78,7 @@ def analyze(target: Path, nperseg: int = 128, log=print) -> list[Path]:
             agent = make_baseline(name, spec)
         log(f"po4ncpa analyze: step response of {name} ({2 * n} episodes of {cfg.sim.episode_steps} frames)")
         responses[name] = an.step_response(sim, agent, seed=int(cfg.seed))
-    mean = an.mean_commands(eval_dir, agent_name, discard) if agent_name in names else None
+    mean = an.mean_commands(Path(eval_dir) / summary["files"][agent_name], discard) if agent_name in names else None
     result = an.summarize(curves, responses, mean, agent_name, noll, int(cfg.sim.episode_steps), nperseg)
     return [write_analysis(eval_dir, result, curves, responses, mean, summary), write_report(eval_dir)]
 

@@ -51,6 +51,7 @@ from omegaconf import DictConfig, OmegaConf
 from ..agents import AgentSpec, make_agent
 from ..agents.po4ncpa import AGENT_CHECKS
 from ..config import recorded_config, to_yaml, validate
+from ..config.budget import check_memory
 from ..devices import resolve_device
 from ..errors import ConfigError, RunFailure, UserError, console_logging, first_line
 from ..io.checkpoint import BEST, LATEST, MALFORMED, CheckpointError, checkpoint_dir, load_checkpoint, save_checkpoint
@@ -347,6 +348,7 @@ def _log_rows(res: dict[str, Any], episodes: list[int], phase: str, losses: dict
 def run(cfg: DictConfig) -> Path:
     """Train the agent of ``cfg`` (must be ``agent=po4ncpa``); returns the run directory."""
     validate(cfg, AGENT_CHECKS)
+    check_memory(cfg, int(cfg.train.num_envs), "train.num_envs")  # again on the node a launcher chose
     console_logging(LOG)
     if cfg.agent.name != "po4ncpa":
         raise ConfigError(f"agent={cfg.agent.name} does not learn: po4ncpa train needs agent=po4ncpa "

@@ -2,7 +2,7 @@
 
 :func:`check_memory` sums the largest arrays a command will hold (:func:`memory_terms`) and refuses,
 with one :class:`ConfigError` line, a config that needs more than the machine has available
-(``MemAvailable``, or a cgroup's limit when lower, e.g. a SLURM job's). The estimates are upper
+(``MemAvailable``, or the headroom of the process's cgroup when lower, e.g. a SLURM job's). The estimates are upper
 bounds of measured peaks (``tests/test_budget.py`` checks one against a real process):
 
 * building the optical system: ``OPTICS_BASE_MIB + OPTICS_MIB_PER_PIXEL2 * P^2`` for a pupil of
@@ -25,6 +25,7 @@ from typing import Optional
 from omegaconf import DictConfig, OmegaConf
 
 from ..errors import ConfigError
+from .sections import section
 
 MIB = 2 ** 20
 GIB = 2 ** 30
@@ -42,22 +43,26 @@ def _get(cfg: DictConfig, key: str, default=None):
 
 def detector_pixels(cfg: DictConfig) -> int:
     """Pixels of one detector image: ``(2 round(field x sampling) + 1)^2``."""
-    half = round(float(cfg.camera.field_lambda_d) * float(cfg.camera.pixels_per_lambda_d))
-    return (2 * half + 1) ** 2
+    camera = section(cfg, "camera")
+    return (2 * round(float(camera.field_lambda_d) * float(camera.pixels_per_lambda_d)) + 1) ** 2
 
 
-def memory_terms(cfg: DictConfig, num_envs: int, envs_key: str) -> list[tuple[str, float, str]]:
+def memory_terms(cfg: DictConfig, num_envs: int, envs_key: str, held: bool = True) -> list[tuple[str, float, str]]:
     """``(what, bytes, keys that set it)`` for the largest arrays of a command simulating
-    ``num_envs`` environments at once (set by ``envs_key``) with ``cfg`` (sections absent from
-    ``cfg`` are skipped)."""
-    P = int(cfg.telescope.pupil_pixels)
-    steps = int(cfg.sim.episode_steps)
+    ``num_envs`` environments at once (set by ``envs_key``) with ``cfg``; ``held``: with the frames a
+    training or an evaluation keeps (sections absent from ``cfg`` are skipped). The system's
+    sections must be there (:class:`ConfigError` otherwise)."""
+    P = int(section(cfg, "telescope").pupil_pixels)
+    steps = int(section(cfg, "sim").episode_steps)
     stored = detector_pixels(cfg) * STORED_BYTES_PER_PIXEL  # bytes per kept frame
-    K = int(cfg.aberrations.ao.subframes) if float(cfg.aberrations.ao.rms_nm) > 0 else 1
+    ao = section(cfg, "aberrations").ao
+    K = int(ao.subframes) if float(ao.rms_nm) > 0 else 1
     terms = [("the optical system", (OPTICS_BASE_MIB + OPTICS_MIB_PER_PIXEL2 * P * P) * MIB, "telescope.pupil_pixels"),
              (f"one frame of {num_envs} environments x {K} AO sub-frames",
               num_envs * K * P * P * FRAME_BYTES_PER_PIXEL + K * (2 * P) ** 2 * 16,
               f"aberrations.ao.subframes, telescope.pupil_pixels, {envs_key}")]
+    if not held:
+        return terms
     capacity = _get(cfg, "agent.replay_capacity")
     if capacity is not None and _get(cfg, "train") is not None:
         terms.append(("the replay buffer", int(capacity) * steps * stored, "agent.replay_capacity, sim.episode_steps"))
@@ -97,19 +102,38 @@ def available_bytes() -> Optional[int]:
             avail = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
         except (ValueError, OSError, AttributeError):
             return None
-    limit, used = _read_int("/sys/fs/cgroup/memory.max"), _read_int("/sys/fs/cgroup/memory.current")
-    if limit is not None and used is not None:
-        avail = min(avail, max(limit - used, 0))
-    return avail
+    headroom = _cgroup_headroom()
+    return avail if headroom is None else min(avail, headroom)
 
 
-def check_memory(cfg: DictConfig, num_envs: int, envs_key: str) -> None:
+def _cgroup_headroom() -> Optional[int]:
+    """Bytes this process's cgroup (v2, e.g. a SLURM job's or a container's) may still allocate:
+    ``memory.max`` minus what it uses beside reclaimable page cache; None without a limit."""
+    try:
+        line = next(ln for ln in Path("/proc/self/cgroup").read_text().splitlines() if ln.startswith("0::"))
+    except (OSError, StopIteration):
+        return None
+    group = Path("/sys/fs/cgroup") / line[3:].lstrip("/")
+    limit, used = _read_int(str(group / "memory.max")), _read_int(str(group / "memory.current"))
+    if limit is None or used is None:  # "max": no limit
+        return None
+    cache = 0
+    try:
+        for stat in (group / "memory.stat").read_text().splitlines():
+            if stat.startswith("inactive_file "):
+                cache = int(stat.split()[1])
+    except (OSError, ValueError, IndexError):
+        pass
+    return max(limit - (used - cache), 0)
+
+
+def check_memory(cfg: DictConfig, num_envs: int, envs_key: str, held: bool = True) -> None:
     """:class:`ConfigError` (one line: the estimate, what is available, the largest term and the
     keys that set it) when :func:`memory_terms` add up to more than :func:`available_bytes`."""
     avail = available_bytes()
     if avail is None:
         return
-    terms = memory_terms(cfg, num_envs, envs_key)
+    terms = memory_terms(cfg, num_envs, envs_key, held)
     total = sum(b for _, b, _ in terms)
     if total <= avail:
         return

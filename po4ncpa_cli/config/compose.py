@@ -35,9 +35,7 @@ def _translate_hydra_error(exc: BaseException) -> ConfigError:
             group, name = m.group(1).rsplit("/", 1)
             allowed = ", ".join(sorted(o for o in (options or []) if not o.startswith("_")))
             if group == "local":
-                where = f"choose one of: {allowed}" if allowed else "there is no conf/local/ directory"
-                return ConfigError(f"local={name} is not an option ({where}); site configs live in conf/local/, "
-                                   "see examples/local/README.md")
+                return unknown_site_config(name, sorted(o for o in (options or []) if not o.startswith("_")))
             return ConfigError(f"{group}={name} is not an option; choose one of: {allowed}")
     m = re.search(r"Could not override '([^']+)'", msg)
     if m and m.group(1) == "local":
@@ -59,8 +57,13 @@ def _translate_hydra_error(exc: BaseException) -> ConfigError:
     return ConfigError(first_line(exc).replace("\n", " "))
 
 
-#: Environment variable naming an extra config directory whose ``local/`` group is searched.
+#: Environment variable naming an extra config directory (every group searched, ``local/`` included).
 LOCAL_CONF_ENV = "PO4NCPA_CONF_DIR"
+#: The configs whose defaults list holds the ``local`` group (through ``system.yaml``); report and
+#: analyze read files, not a system, and take no site config (tests/test_launchers.py checks this).
+SITE_CONFIG_USERS = ("system", "train", "evaluate", "inspect")
+#: The header line Hydra reads as "these keys are global" (leading blank and comment lines allowed).
+GLOBAL_PACKAGE = re.compile(r"\A(?:[ \t]*(?:#.*)?\n)*?[ \t]*#[ \t]*@package[ \t]+_global_[ \t]*(?:\n|\Z)")
 
 
 def _package_conf_dir() -> Optional[Path]:
@@ -72,11 +75,15 @@ def _package_conf_dir() -> Optional[Path]:
         return None
 
 
+def _local_key(override: str) -> bool:
+    return override.partition("=")[0].lstrip("+~") == "local"
+
+
 def local_choice(overrides: Sequence[str]) -> Optional[str]:
     """The site config named on the command line (``local=<name>``), or None."""
     for ov in overrides:
-        key, sep, name = ov.partition("=")
-        if sep and key.lstrip("+") == "local" and name.strip() not in ("null", "None", ""):
+        _, sep, name = ov.partition("=")
+        if sep and _local_key(ov) and name.strip() not in ("null", "None", ""):
             return name.strip()
     return None
 
@@ -87,65 +94,77 @@ def _env_conf_dir() -> Optional[Path]:
 
 
 def local_config_dirs(overrides: Sequence[str] = (), cwd: Optional[Path] = None) -> list[Path]:
-    """Config directories beyond the package's own that are searched (every group, ``local/``
-    included), each only if it has a ``local/`` subdirectory and is not the package's ``conf/``:
+    """Config directories beyond the package's own searched for the user's ``overrides`` (every
+    group, ``local/`` included), absolute, in this order:
 
     * ``$PO4NCPA_CONF_DIR``, whenever it is set (the user asked for it);
-    * ``<cwd>/conf``, only when ``overrides`` name a site config (``local=<name>``): a folder the
-      user did not make never changes a command by being the working directory.
-
-    Absolute paths, in that order.
+    * ``<cwd>/conf``, only when ``overrides`` name a site config (``local=<name>``) and it has a
+      ``local/`` folder: a folder the user did not make never changes a command by being the
+      working directory.
     """
     cwd = Path.cwd() if cwd is None else Path(cwd)
     package = _package_conf_dir()
-    candidates = [_env_conf_dir(), (cwd / "conf").resolve() if local_choice(overrides) else None]
+    env = _env_conf_dir()
+    cwd_conf = (cwd / "conf").resolve()
+    candidates = ([env] if env is not None and env.is_dir() else []) + \
+        ([cwd_conf] if local_choice(overrides) and (cwd_conf / "local").is_dir() else [])
     out: list[Path] = []
     for path in candidates:
-        if path is not None and (path / "local").is_dir() and path != package and path not in out:
+        if path != package and path not in out:
             out.append(path)
     return out
 
 
-def with_local_searchpath(overrides: Sequence[str]) -> list[str]:
-    """``overrides`` plus ``hydra.searchpath=[file://...]`` for :func:`local_config_dirs`, plus
-    ``local=default`` when ``$PO4NCPA_CONF_DIR/local/default.yaml`` exists and no site config is
-    named (``local=null`` names none: the one site config applied without being named, because the
-    user set the variable).
-
-    The search path is left unchanged when there is no such directory or the user sets
-    ``hydra.searchpath``.
-    """
-    overrides = list(overrides)
-    env = _env_conf_dir()
-    named = any(o.partition("=")[0].lstrip("+") == "local" for o in overrides)  # local=null included
-    if not named and env is not None and (env / "local" / "default.yaml").is_file():
-        overrides.append("local=default")
+def site_search(config_name: str, overrides: Sequence[str]) -> tuple[list[Path], list[str]]:
+    """``(directories, overrides to add)`` for the user's ``overrides`` of ``config_name``: the
+    directories of :func:`local_config_dirs` as ``hydra.searchpath`` (unless the user sets it), and
+    ``local=default`` when ``$PO4NCPA_CONF_DIR/local/default.yaml`` exists, the config takes site
+    configs and none is named (``local=null`` names none): the one site config applied unnamed,
+    because the user set the variable."""
     dirs = local_config_dirs(overrides)
-    if not dirs or any(o.lstrip("+~").startswith("hydra.searchpath") for o in overrides):
-        return overrides
-    paths = ",".join(f"'file://{d}'" for d in dirs)
-    return overrides + [f"hydra.searchpath=[{paths}]"]
+    add = []
+    env = _env_conf_dir()
+    if (config_name in SITE_CONFIG_USERS and not any(_local_key(o) for o in overrides)
+            and env is not None and (env / "local" / "default.yaml").is_file()):
+        add.append("local=default")
+    if dirs and not any(o.lstrip("+~").startswith("hydra.searchpath") for o in overrides):
+        add.append("hydra.searchpath=[" + ",".join(f"'file://{d}'" for d in dirs) + "]")
+    return dirs, add
 
 
-def _search_dirs(overrides: Sequence[str]) -> list[Path]:
-    return [d for d in [_package_conf_dir()] if d is not None] + local_config_dirs(overrides)
+def with_local_searchpath(config_name: str, overrides: Sequence[str]) -> list[str]:
+    """``overrides`` plus what :func:`site_search` adds (what the CLI hands to Hydra)."""
+    return list(overrides) + site_search(config_name, overrides)[1]
 
 
-def local_options(overrides: Sequence[str] = ("local=?",)) -> list[str]:
-    """Names of the site configs in every ``local/`` group searched when one is named."""
-    return sorted({p.stem for d in _search_dirs(overrides) for p in (d / "local").glob("*.yaml")})
+def _site_files(name: str, dirs: Sequence[Path]) -> list[Path]:
+    """``local/<name>.yaml`` in the package's ``conf/`` and in ``dirs``, where it exists."""
+    package = _package_conf_dir()
+    roots = ([package] if package is not None else []) + list(dirs)
+    return [d / "local" / f"{name}.yaml" for d in roots if (d / "local" / f"{name}.yaml").is_file()]
 
 
-def unapplied_site_default(overrides: Sequence[str]) -> Optional[Path]:
-    """A ``conf/local/default.yaml`` (the package's, or the working directory's) that the command
-    does not apply because no site config is named and ``$PO4NCPA_CONF_DIR`` does not hold it; the
-    CLI says so in one line. None otherwise."""
-    if local_choice(with_local_searchpath(overrides)) is not None:
+def local_options(dirs: Sequence[Path]) -> list[str]:
+    """Names of the site configs in the package's ``conf/local/`` and in ``dirs``."""
+    package = _package_conf_dir()
+    roots = ([package] if package is not None else []) + list(dirs)
+    return sorted({p.stem for d in roots for p in (d / "local").glob("*.yaml")})
+
+
+def unknown_site_config(name: str, options: Sequence[str]) -> ConfigError:
+    where = f"choose one of: {', '.join(options)}" if options else "there is no conf/local/ directory"
+    return ConfigError(f"local={name} is not an option ({where}); site configs live in conf/local/, "
+                       "see examples/local/README.md")
+
+
+def unapplied_site_default(config_name: str, overrides: Sequence[str]) -> Optional[Path]:
+    """A ``local/default.yaml`` (the package's, or the working directory's) that the command does
+    not apply, because no site config is named and ``$PO4NCPA_CONF_DIR`` does not hold it; the CLI
+    says so in one line. None otherwise."""
+    if config_name not in SITE_CONFIG_USERS or local_choice(with_local_searchpath(config_name, overrides)):
         return None
-    for d in _search_dirs(["local=default"]):
-        if (d / "local" / "default.yaml").is_file():
-            return d / "local" / "default.yaml"
-    return None
+    found = _site_files("default", local_config_dirs(["local=default"]))
+    return found[0] if found else None
 
 
 def refuse_yaml_aliases(text: str) -> None:
@@ -159,26 +178,37 @@ def refuse_yaml_aliases(text: str) -> None:
             raise ValueError(f"YAML alias *{event.anchor} refused: a received config is plain data, write the values out")
 
 
-def _check_site_config(config_name: str, overrides: Sequence[str]) -> None:
+def _known_top_level() -> set[str]:
+    """Top-level names of any subcommand's config: the package's config groups and the keys of
+    its ``conf/*.yaml`` (a site default may set ``train.*``, which inspect does not have)."""
+    import yaml
+
+    package = _package_conf_dir()
+    if package is None:  # pragma: no cover
+        return set()
+    names = {d.name for d in package.iterdir() if d.is_dir() and not d.name.startswith("_")}
+    for path in package.glob("*.yaml"):
+        names |= set(yaml.safe_load(path.read_text()) or {})
+    return names
+
+
+def _check_site_config(config_name: str, overrides: Sequence[str], dirs: Sequence[Path]) -> None:
     """The named site config (``local=<name>``) exists and is data this package reads: a mapping
     marked ``# @package _global_`` (else Hydra files it under ``local.`` where nothing reads it),
-    without YAML aliases, whose keys (beside ``defaults`` and ``hydra``) are keys of the config.
-    One-line :class:`ConfigError` naming the file otherwise."""
+    without YAML aliases, whose keys (beside ``defaults`` and ``hydra``) are keys of the config
+    (or of another subcommand's section). One-line :class:`ConfigError` naming the file otherwise."""
     import yaml
 
     name = local_choice(overrides)
     if name is None or "," in name:
         return
-    options = local_options(overrides)
-    if name not in options:
-        where = f"choose one of: {', '.join(options)}" if options else "there is no conf/local/ directory"
-        raise ConfigError(f"local={name} is not an option ({where}); site configs live in conf/local/, "
-                          "see examples/local/README.md")
+    if config_name not in SITE_CONFIG_USERS:
+        raise ConfigError(f"local={name}: po4ncpa {config_name} takes no site config (it reads files, not a system)")
+    files = _site_files(name, dirs)
+    if not files:
+        raise unknown_site_config(name, local_options(dirs))
     base = None
-    for d in _search_dirs(overrides):
-        path = d / "local" / f"{name}.yaml"
-        if not path.is_file():
-            continue
+    for path in files:
         try:
             text = path.read_text()
             refuse_yaml_aliases(text)
@@ -189,15 +219,16 @@ def _check_site_config(config_name: str, overrides: Sequence[str]) -> None:
             data = {}
         if not isinstance(data, dict):
             raise ConfigError(f"{path}: a site config is a mapping of keys, not a {type(data).__name__}")
-        if "# @package _global_" not in text.split("\n", 1)[0] and data:
+        if data and not GLOBAL_PACKAGE.match(text):
             raise ConfigError(f"{path}: a site config starts with the line '# @package _global_' (see "
                               "examples/local/README.md)")
         keys = _leaf_paths({k: v for k, v in data.items() if k not in ("defaults", "hydra")})
         if keys and base is None:
-            base = OmegaConf.to_container(_hydra_compose(config_name, [o for o in overrides if o.partition("=")[0].lstrip("+") != "local"]),
+            base = OmegaConf.to_container(_hydra_compose(config_name, [o for o in overrides if not _local_key(o)]),
                                           resolve=False)
+            others = _known_top_level() - set(base)
         for key in keys:
-            if not _is_config_key(base, key):
+            if key.split(".")[0] not in others and not _is_config_key(base, key):
                 raise ConfigError(f"{path}: {key} is not a config key (check its spelling; `po4ncpa "
                                   "<subcommand> --cfg job` lists them)")
 
@@ -251,8 +282,9 @@ def compose(config_name: str = "system", overrides: Sequence[str] = (), return_h
     (``conf/local/``, :func:`local_config_dirs`) included. Raises :class:`ConfigError` with a
     one-line message on unknown options, wrong types, non-finite or out-of-range values.
     """
-    overrides = with_local_searchpath(overrides)
-    _check_site_config(config_name, overrides)
+    dirs, add = site_search(config_name, overrides)
+    overrides = list(overrides) + add
+    _check_site_config(config_name, overrides, dirs)
     cfg = _hydra_compose(config_name, overrides, return_hydra_config)
     validate(cfg, extra_checks)
     return cfg

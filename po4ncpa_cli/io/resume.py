@@ -86,8 +86,24 @@ def _refuse_other_run(run_dir: Path | str, saved: DictConfig, cfg: DictConfig) -
     if diff:
         key, was, now = diff[0]
         more = f" (and {len(diff) - 1} more)" if len(diff) > 1 else ""
+        site = _recorded_site_config(Path(run_dir))
+        own = f"resume={shlex.quote(str(run_dir))}" + (f" local={site}" if site else "")
         raise ConfigError(f"{run_dir} holds a run trained with {key}={was!r}, not {now!r}{more}: resume it with its "
-                          f"own config (po4ncpa train resume={shlex.quote(str(run_dir))}) or train in another directory")
+                          f"own config (po4ncpa train {own}) or train in another directory")
+
+
+def _recorded_site_config(run_dir: Path) -> Optional[str]:
+    """The site config a run was launched with (``local=<name>`` in its ``.hydra/overrides.yaml``),
+    which a resume applies only when named again; None if none or unreadable."""
+    import yaml
+
+    try:
+        saved = yaml.safe_load((run_dir / ".hydra" / "overrides.yaml").read_text())
+    except (OSError, UnicodeDecodeError, yaml.YAMLError):
+        return None
+    names = [o.split("=", 1)[1] for o in saved if isinstance(o, str) and override_key(o) == "local" and "=" in o] \
+        if isinstance(saved, list) else []
+    return hydra_quote(names[0]) if names and names[0] not in ("null", "") else None
 
 
 def check_same_run(payload: dict[str, Any], cfg: DictConfig, run_dir: Path) -> None:
@@ -154,7 +170,8 @@ def _resume_target(override: str) -> str:
 
 def expand_resume(rest: list[str], overrides: list[str], multirun: bool) -> list[str]:
     """``po4ncpa train resume=<dir> [overrides]``: the run's own overrides (``<dir>/.hydra/
-    overrides.yaml``) first, then the given ones (which win), then ``hydra.run.dir=<dir>``, so the
+    overrides.yaml``; Hydra's and the site config, ``local=``, left out: those belong to the machine
+    that launched it) first, then the given ones (which win), then ``hydra.run.dir=<dir>``, so the
     resumed job composes the run's config and writes into the run. ``<dir>`` is taken as typed
     (or Hydra-quoted) and handed on quoted. Unchanged without ``resume=``. Raises
     :class:`UserError` (one line) for a directory that is absent or holds no checkpoint."""

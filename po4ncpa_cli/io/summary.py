@@ -85,7 +85,7 @@ def summary_problem(summary: Any) -> Optional[str]:
         if name not in summary["files"]:
             return f"files.{name} is missing"
         file = summary["files"][name]
-        if Path(file).name != file or file in (".", ".."):  # read from the evaluation's own directory only
+        if not isinstance(file, str) or not file or Path(file).name != file or file in (".", ".."):  # read from the evaluation's own directory only
             return f"files.{name} is {file!r}, not a file name of the evaluation directory"
         for key in ("modal_rms_nm", "modal_mean_nm", "modal_std_nm"):
             if len(c[key]) != n_modes:

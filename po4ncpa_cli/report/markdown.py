@@ -19,7 +19,6 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from omegaconf import OmegaConf
 
 from ..config.compose import recorded_config
 from ..config.sections import magnitude_of_photons, section
@@ -183,7 +182,7 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
 def system_extras(cfg: dict) -> str:
     """What the system adds to the paper's, for the report's system line: the star's flux, an
     asymmetric Lyot stop, the aberrations that are on ("" for the paper's system)."""
-    c = OmegaConf.create(cfg)
+    c = recorded_config(cfg)
     camera, lyot, ab = section(c, "camera"), section(c, "coronagraph").lyot, section(c, "aberrations")
     parts = [f"star {camera.photons:.3g} photons per frame (magnitude {magnitude_of_photons(camera.photons):.3g})"]
     if lyot.bars:
@@ -416,10 +415,10 @@ def magnitude_sweep(eval_dirs: Sequence[Path]) -> list[tuple[float, dict]]:
     summaries = [load_summary(d) for d in eval_dirs]
     if not summaries:
         return []
-    latest = OmegaConf.create(summaries[-1]["config"])
+    latest = recorded_config(summaries[-1]["config"])
     by_flux: dict[float, dict] = {}
     for s in summaries:
-        cfg = OmegaConf.create(s["config"])
+        cfg = recorded_config(s["config"])
         diff = [k for k, _, _ in config_differences(latest, cfg) if k not in SWEEP_FREE_KEYS]
         if set(diff) <= {"camera.star_photons"}:
             by_flux[section(cfg, "camera").photons] = s
@@ -436,7 +435,7 @@ def write_magnitude_sweep(run_dir: Path, points: list[tuple[float, dict]], forma
     header = ["magnitude", "photons per frame"] + [f"{label(n)} Strehl [%] / RMSE [nm]" for n in names]
     rows = []
     for mag, s in points:
-        flux = section(OmegaConf.create(s["config"]), "camera").photons
+        flux = section(recorded_config(s["config"]), "camera").photons
         rows.append([f"{mag:g}", f"{flux:.3g}"] + [f"{s['controllers'][n]['strehl_percent']:.2f} / "
                                                    f"{s['controllers'][n]['median_rmse_nm']:.1f}" for n in names])
     s0 = points[0][1]
