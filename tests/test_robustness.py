@@ -561,6 +561,17 @@ def _export_without_config(tmp: Path) -> None:
     episode_buffers([tmp / "bad.h5"])
 
 
+def checkpoint_reading_env(tmp: Path) -> None:
+    """A run written elsewhere (no ``.hydra/``) whose checkpoint's config reads r0 from the environment."""
+    from po4ncpa_cli.config import compose, to_yaml
+
+    cfg = compose("train", TINY)
+    payload = checkpoint_payload(agent_config_yaml=to_yaml(cfg.agent))
+    payload["config_yaml"] = to_yaml(cfg).replace("r0_m: 95.0", "r0_m: ${oc.env:PO4NCPA_TEST_SECRET}")
+    assert "oc.env" in payload["config_yaml"]
+    write_checkpoint(tmp, payload)
+
+
 def checkpoint_listing_outside(tmp: Path) -> None:
     """A real two-episode run whose checkpoint lists, as its oldest episode file, a path to a file
     outside the run (rotation would delete it)."""
@@ -913,6 +924,11 @@ CASES: list[Case] = [
          "po4ncpa: error: {tmp}/run/.hydra/config.yaml: section 'ncpa' is missing or malformed (...)",
          setup=run_config_with(lambda c: c["ncpa"].update(r0_m="${oc.env:PO4NCPA_TEST_SECRET}")),
          inject=lambda mp, tmp: mp.setenv("PO4NCPA_TEST_SECRET", "95.0"), check=secret_nowhere),
+    Case("checkpoint-config-env-resolver", "received run (no `.hydra/`) whose checkpoint's config reads r0 from an "
+         "environment variable", ["evaluate", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/checkpoints/latest.pt: section 'ncpa' is missing or malformed (...)",
+         setup=checkpoint_reading_env, inject=lambda mp, tmp: mp.setenv("PO4NCPA_TEST_SECRET", "95.0"),
+         check=secret_nowhere),
     # ---- po4ncpa train: resuming and training failures
     Case("resume-missing", "`resume=` pointing nowhere", ["train", "resume={tmp}/nowhere"],
          "po4ncpa: error: resume={tmp}/nowhere: no such directory"),
