@@ -1,0 +1,109 @@
+"""Calibrating the optical model's DM gains and flux from frames (:mod:`po4ncpa_cli.agents.calibration`)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from po4ncpa_cli.agents.calibration import fit_calibration
+from po4ncpa_cli.config import compose
+from po4ncpa_cli.config.sections import section
+from po4ncpa_cli.optics.model import OpticalModel
+from po4ncpa_cli.optics.system import OpticalSystem
+from po4ncpa_cli.sim.simulator import Simulator
+
+NOMINAL = ["telescope=tiny", "dm.n_modes=5", "coronagraph=svc"]
+#: The DM of the issue's "system that is not the one on paper": 10 % low, 5 % RMS per mode.
+GAIN_ERROR = ["dm.gain=0.9", "dm.gain_rms=0.05"]
+
+
+def frames_of(overrides, episodes=4, frames=20, command_nm=100.0, seed=1):
+    """Frames of ``episodes`` static episodes (NCPA 80 nm RMS per mode, in the DM's modes) under
+    random DM commands (``command_nm`` RMS per mode per frame; none in frame 0): ``(frames
+    (E, T, ny, nx) photons, commands (E, T, n) metres, the simulator)``."""
+    cfg = compose("system", overrides)
+    sim = Simulator(cfg, num_envs=episodes)
+    rng = np.random.default_rng(seed)
+    n = sim.optics.n_modes
+    for b in range(episodes):
+        sim.reset_one(b, 0, b, ncpa_coeffs=rng.normal(0, 80e-9, n))
+    commands = [np.zeros((episodes, n))] + [rng.normal(0, command_nm * 1e-9, (episodes, n)) for _ in range(frames - 1)]
+    images = []
+    for t, c in enumerate(commands):
+        if t:
+            sim.step_dm(c)
+        images.append(sim.observe()[0])
+    return np.stack(images, 1), np.stack(commands, 1), sim
+
+
+def calibrate(overrides, **kw):
+    frames, commands, sim = frames_of(overrides, **kw)
+    camera = section(sim.cfg, "camera")
+    model = OpticalModel(OpticalSystem.from_config(compose("system", NOMINAL)), dtype=torch.complex128)
+    offset = 0.0 if camera.subtract_background else float(camera.background_photons)
+    return fit_calibration(model, frames, commands, float(camera.background_photons), offset), sim
+
+
+def test_recovers_the_dm_gain_per_mode_under_photon_noise():
+    """Photon + background noise at the default flux, 4 episodes x 20 frames: the fitted gains are
+    within 0.01 of the truth (the nominal model's error is ~0.1: 90 % of it removed), the flux
+    within 1 %, and the fit reaches the noise (reduced chi-square 1 within 5 %)."""
+    cal, sim = calibrate([*NOMINAL, *GAIN_ERROR])
+    truth = sim.optics.dm_gains
+    assert np.max(np.abs(1.0 - truth)) > 0.09  # the nominal model is this far off
+    np.testing.assert_allclose(cal.dm_gain, truth, atol=0.01)
+    assert abs(cal.flux_scale - 1.0) < 0.01
+    assert abs(cal.reduced_chi2 - 1.0) < 0.05
+
+
+def test_noise_free_frames_give_the_exact_gains_and_aberrations():
+    cal, sim = calibrate([*NOMINAL, *GAIN_ERROR, "camera.noise=false"], episodes=2, frames=10)
+    np.testing.assert_allclose(cal.dm_gain, sim.optics.dm_gains, rtol=1e-4)
+    assert cal.reduced_chi2 < 1e-6
+
+
+def test_without_diversity_the_gains_are_not_identifiable_and_stay_nominal():
+    """Frames with the same (zero) command carry no information on the DM's gain: its derivative
+    is zero and the fit leaves it at 1 (it does not invent one)."""
+    cal, _ = calibrate([*NOMINAL, *GAIN_ERROR], episodes=2, frames=6, command_nm=0.0)
+    np.testing.assert_array_equal(cal.dm_gain, np.ones(5))
+
+
+def test_frames_and_commands_must_fit_the_model():
+    model = OpticalModel(OpticalSystem.from_config(compose("system", NOMINAL)))
+    with pytest.raises(ValueError, match="do not fit a model of 5 modes"):
+        fit_calibration(model, np.zeros((1, 2, 33 * 33)), np.zeros((1, 2, 4)), 0.0)
+
+
+def test_recovers_a_shifted_lyot_stop_and_the_gains_behind_it():
+    """A Lyot stop shifted by 0.02 D in x (and the DM's gain error) behind a nominal model: the
+    profile likelihood over the shift (grids of 0, +-0.02 D in x and y, refined by a parabola)
+    finds the shift within 0.005 D (a quarter of the error it removes) and the gains at it within
+    0.01, where the nominal stop's fit leaves a reduced chi-square far above 1."""
+    from po4ncpa_cli.agents.calibration import fit_registration
+
+    frames, commands, sim = frames_of([*NOMINAL, *GAIN_ERROR, "coronagraph.lyot.shift=[0.02,0]"])
+    camera = section(sim.cfg, "camera")
+    offset = 0.0 if camera.subtract_background else float(camera.background_photons)
+    reg = fit_registration(OpticalSystem.from_config(compose("system", NOMINAL)), frames, commands,
+                           float(camera.background_photons), offset, rotations_deg=(0.0,), shifts=(-0.02, 0.0, 0.02), refine_deg=(),
+                           dtype=torch.complex128)
+    nominal_chi2 = next(c for r, x, y, c in reg.tried if x == 0.0 and y == 0.0)
+    assert abs(reg.shift[0] - 0.02) < 0.005 and abs(reg.shift[1]) < 0.005, reg.tried
+    np.testing.assert_allclose(reg.calibration.dm_gain, sim.optics.dm_gains, atol=0.01)
+    assert nominal_chi2 > 2 * reg.calibration.reduced_chi2, reg.tried
+
+
+def test_calibrate_tool_prints_the_fit_beside_the_truth(capsys):
+    """``python -m po4ncpa_cli.tools.calibrate`` on a tiny system with real NCPA screens (their modes
+    beyond the DM's are the model's 30 nuisance modes) under photon noise: the median gain error
+    below 0.005, against the nominal model's 0.095."""
+    from po4ncpa_cli.tools.calibrate import main
+
+    assert main(["--nominal", *NOMINAL, "--truth", *GAIN_ERROR, "--extra", "30"]) == 0
+    out = capsys.readouterr().out
+    assert "calibrate: 4 episodes x 20 frames, 30 nuisance modes" in out
+    median = float(out.split("DM gain error |fit - true|: median ")[1].split(",")[0])
+    assert median < 0.005, out
+    assert main(["--nominal", "telescope=nowhere"]) == 2
