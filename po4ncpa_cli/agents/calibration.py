@@ -1,9 +1,10 @@
-"""Calibrating the optical model from a controller's own frames: the DM's gain per mode and the flux.
+"""Calibrating the optical model from frames and the commands that produced them: the DM's gain
+per mode, the flux and the Lyot stop's registration.
 
-The phase-diversity controller and an optical dynamics model see the instrument through an
+The phase-diversity controller sees the instrument through an
 :class:`~po4ncpa_cli.optics.model.OpticalModel` of the nominal system. When the DM's shape is not
 its command (a gain error per mode, ``dm.gain``, ``dm.gain_rms``) every diversity the commands
-provide is mis-scaled. :func:`fit_calibration` estimates, by maximum likelihood under photon +
+provide is mis-scaled; when the Lyot stop is rotated or shifted the model's images are wrong. :func:`fit_calibration` estimates, by maximum likelihood under photon +
 background noise (the weighted least squares of the phase-diversity controller), jointly:
 
 * ``g`` ``(n_modes,)``: the DM's gain per mode (shape = ``g`` x command);
