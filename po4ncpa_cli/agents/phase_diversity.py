@@ -42,6 +42,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from ..config.compose import leaf_paths
 from ..config.sections import section
 from ..errors import ConfigError
 from ..metrics import mode_classes
@@ -52,15 +53,6 @@ PREDICTIONS = ("auto", "none", "linear")
 
 #: The sections of the system a controller's model may change (``agent.model_system``).
 MODEL_SECTIONS = ("telescope", "coronagraph", "dm", "camera", "ncpa")
-
-
-def _leaves(tree: dict, prefix: str = "") -> list[str]:
-    """Dotted paths of the leaves of a nested mapping (lists are leaves)."""
-    out = []
-    for key, value in tree.items():
-        path = f"{prefix}{key}"
-        out += _leaves(value, path + ".") if isinstance(value, dict) and value else [path]
-    return out
 
 
 def model_system_config(system: DictConfig, overrides) -> DictConfig:
@@ -74,7 +66,7 @@ def model_system_config(system: DictConfig, overrides) -> DictConfig:
             if key not in MODEL_SECTIONS:
                 raise ConfigError(f"agent.model_system.{key} is not allowed: the model system's sections are "
                                   f"{', '.join(MODEL_SECTIONS)}")
-        for path in _leaves(OmegaConf.to_container(extra)):
+        for path in leaf_paths(OmegaConf.to_container(extra)):
             if OmegaConf.select(cfg, path, default="__absent__") == "__absent__":
                 raise ConfigError(f"agent.model_system.{path} is not a key of the system (check its spelling)")
         cfg = OmegaConf.merge(cfg, extra)

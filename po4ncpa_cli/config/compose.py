@@ -222,7 +222,7 @@ def _check_site_config(config_name: str, overrides: Sequence[str], dirs: Sequenc
         if data and not GLOBAL_PACKAGE.match(text):
             raise ConfigError(f"{path}: a site config starts with the line '# @package _global_' (see "
                               "examples/local/README.md)")
-        keys = _leaf_paths({k: v for k, v in data.items() if k not in ("defaults", "hydra")})
+        keys = leaf_paths({k: v for k, v in data.items() if k not in ("defaults", "hydra")})
         if keys and base is None:
             base = OmegaConf.to_container(_hydra_compose(config_name, [o for o in overrides if not _local_key(o)]),
                                           resolve=False)
@@ -233,11 +233,12 @@ def _check_site_config(config_name: str, overrides: Sequence[str], dirs: Sequenc
                                   "<subcommand> --cfg job` lists them)")
 
 
-def _leaf_paths(data: dict, prefix: str = "") -> list[str]:
+def leaf_paths(tree: dict, prefix: str = "") -> list[str]:
+    """Dotted paths of the leaves of a nested mapping (lists and empty mappings are leaves)."""
     out = []
-    for key, value in data.items():
+    for key, value in tree.items():
         path = f"{prefix}{key}"
-        out += _leaf_paths(value, path + ".") if isinstance(value, dict) and value else [path]
+        out += leaf_paths(value, path + ".") if isinstance(value, dict) and value else [path]
     return out
 
 
