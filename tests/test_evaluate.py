@@ -304,8 +304,9 @@ def test_failure_while_writing_keeps_finished_batches_and_resumes(tmp_path, monk
         ev.evaluate_run(run, [*args, f"evaluate.out_dir={eval_dir}"], log=lambda *a: None)
 
 
-def _interrupted_after_first_batch(run: Path, args: list[str], monkeypatch) -> Path:
-    """An evaluation of ``run`` stopped (KeyboardInterrupt) as its second batch is written: its eval dir."""
+def interrupted_after_first_batch(run: Path, args: list[str]) -> Path:
+    """An evaluation of ``run`` with ``args`` stopped (KeyboardInterrupt) as its second batch is
+    written: its eval dir, holding the first batch in ``partial/``."""
     import po4ncpa_cli.evaluation as evaluation
 
     original = evaluation.write_episodes
@@ -315,15 +316,17 @@ def _interrupted_after_first_batch(run: Path, args: list[str], monkeypatch) -> P
             raise KeyboardInterrupt("simulated interrupt")
         return original(path, *a, **k)
 
-    monkeypatch.setattr(evaluation, "write_episodes", stop_at_batch_1)
-    with pytest.raises(KeyboardInterrupt) as exc:
-        ev.evaluate_run(run, args, log=lambda *a: None)
-    monkeypatch.undo()
+    evaluation.write_episodes = stop_at_batch_1
+    try:
+        with pytest.raises(KeyboardInterrupt) as exc:
+            ev.evaluate_run(run, args, log=lambda *a: None)
+    finally:
+        evaluation.write_episodes = original
     return exc.value.eval_dir
 
 
 def test_foreign_or_duplicated_batch_file_is_refused_and_after_removal_resumes_to_the_uninterrupted_files(
-        tmp_path, monkeypatch):
+        tmp_path):
     """Batch files carry their identity (the recorded config, controller, batch index, episodes,
     checkpoint): a batch copied in from an evaluation with another seed, or a finished batch copied
     under the next index, is refused in one line naming the file; once it is removed the same
@@ -331,8 +334,8 @@ def test_foreign_or_duplicated_batch_file_is_refused_and_after_removal_resumes_t
     run = make_dummy_run(tmp_path)
     args = [*QUICK, "eval.static.episodes=2", "evaluate.batch_episodes=1", "evaluate.controllers=[open_loop]",
             "evaluate.report=false"]
-    other = _interrupted_after_first_batch(run, [*args, "seed=1", f"evaluate.out_dir={tmp_path / 'other'}"], monkeypatch)
-    eval_dir = _interrupted_after_first_batch(run, [*args, f"evaluate.out_dir={tmp_path / 'ev'}"], monkeypatch)
+    other = interrupted_after_first_batch(run, [*args, "seed=1", f"evaluate.out_dir={tmp_path / 'other'}"])
+    eval_dir = interrupted_after_first_batch(run, [*args, f"evaluate.out_dir={tmp_path / 'ev'}"])
     part0, part1 = (eval_dir / "partial" / f"batch_0000{i}_open_loop.h5" for i in (0, 1))
     resume = [*args, f"evaluate.out_dir={eval_dir}"]
     own = part0.read_bytes()

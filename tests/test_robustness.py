@@ -479,39 +479,17 @@ BATCH_ARGS = ["eval.static.episodes=2", "eval.static.steps=4", "eval.static.disc
               "evaluate.controllers=[open_loop]", "evaluate.report=false"]
 
 
-def _interrupted_evaluation(run: Path, args: list[str]) -> Path:
-    """Evaluate ``run`` with ``args`` until its second batch is written (a KeyboardInterrupt there)."""
-    import po4ncpa_cli.evaluation as evaluation
-    from po4ncpa_cli.commands.evaluate import evaluate_run
-
-    original = evaluation.write_episodes
-
-    def stop_at_batch_1(path, *a, **k):
-        if Path(path).name.startswith("batch_00001"):
-            raise KeyboardInterrupt
-        return original(path, *a, **k)
-
-    evaluation.write_episodes = stop_at_batch_1
-    try:
-        evaluate_run(run, args, log=lambda *a: None)
-    except KeyboardInterrupt as exc:
-        return exc.eval_dir
-    finally:
-        evaluation.write_episodes = original
-    raise AssertionError("the evaluation was not interrupted")
-
-
 def batch_files(kind: str) -> Callable[[Path], None]:
     """An interrupted evaluation in ``tmp/ev`` whose finished batch 0 is replaced by another seed's
     (``foreign``), or copied as batch 1 (``duplicate``)."""
 
     def setup(tmp: Path) -> None:
-        from tests.test_evaluate import make_dummy_run
+        from tests.test_evaluate import interrupted_after_first_batch, make_dummy_run
 
         run = make_dummy_run(tmp, *TINY[2:], tiny=True)
-        part = _interrupted_evaluation(run, [*BATCH_ARGS, f"evaluate.out_dir={tmp}/ev"]) / "partial"
+        part = interrupted_after_first_batch(run, [*BATCH_ARGS, f"evaluate.out_dir={tmp}/ev"]) / "partial"
         if kind == "foreign":
-            other = _interrupted_evaluation(run, [*BATCH_ARGS, "seed=1", f"evaluate.out_dir={tmp}/other"]) / "partial"
+            other = interrupted_after_first_batch(run, [*BATCH_ARGS, "seed=1", f"evaluate.out_dir={tmp}/other"]) / "partial"
             shutil.copy(other / "batch_00000_open_loop.h5", part / "batch_00000_open_loop.h5")
         else:
             shutil.copy(part / "batch_00000_open_loop.h5", part / "batch_00001_open_loop.h5")
