@@ -39,6 +39,11 @@ import numpy as np
 
 from .errors import ConfigError
 
+#: Frames ``t < FIRST_KEPT_FRAME`` of every episode are left out of every metric: the flat-DM
+#: frame 0 and the first two closed-loop frames, while the one-frame delay fills (the paper drops
+#: the first three steps). ``eval.<mode>.discard`` defaults to it for the static protocols.
+FIRST_KEPT_FRAME = 3
+
 NM = 1e9  # metres -> nanometres
 
 

@@ -22,11 +22,8 @@ from typing import Any, Mapping, Optional, Protocol, Sequence
 import numpy as np
 
 from .agents.base import Agent
+from .metrics import FIRST_KEPT_FRAME  # noqa: F401 (where the episode loop's users read it)
 
-#: Frames ``t < FIRST_KEPT_FRAME`` of every episode are left out of every metric: the flat-DM
-#: frame 0 and the first two closed-loop frames, while the one-frame delay fills (the paper drops
-#: the first three steps). ``eval.<mode>.discard`` defaults to it for the static protocols.
-FIRST_KEPT_FRAME = 3
 #: Per-frame arrays of a run, with their trailing shapes (see :func:`run_controllers`).
 FRAME_KEYS = ("images", "dm_coeffs", "ncpa_coeffs", "residual_rms", "strehl", "reward", "time")
 #: The per-frame arrays a training episode file holds (po4ncpa_cli.io.storage layout).

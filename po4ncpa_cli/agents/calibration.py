@@ -30,7 +30,7 @@ calibration at the refined registration.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 import torch
@@ -47,7 +47,8 @@ class Calibration:
     dm_gain: np.ndarray
     #: Flux over the model's nominal flux.
     flux_scale: float
-    #: Each episode's static residual aberration ``(episodes, n_total)`` metres in the model's modes.
+    #: Each episode's residual aberration ``(episodes, n_blocks, n_total)`` metres in the model's modes
+    #: (``n_blocks = 1``: static over the episode).
     aberration_m: np.ndarray
     #: Weighted residual sum of squares per pixel and frame at the optimum (about 1 for a fit to the noise).
     reduced_chi2: float
@@ -67,13 +68,20 @@ def _lbfgs(params, loss_fn, iterations: int) -> None:
 
 
 def fit_calibration(model: OpticalModel, frames: np.ndarray, commands_m: np.ndarray, background_photons: float,
-                    offset_photons: float = 0.0, iterations: int = 200) -> Calibration:
+                    offset_photons: float = 0.0, iterations: int = 200, dm_gain0: Optional[np.ndarray] = None,
+                    flux_scale0: float = 1.0, aberration0_m: Optional[np.ndarray] = None,
+                    frames_per_aberration: Optional[int] = None) -> Calibration:
     """Maximum-likelihood DM gains, flux and per-episode aberrations (module docstring).
 
     ``frames`` ``(E, T, ny, nx)`` or ``(E, T, n_det)`` photons per pixel (what the camera gave);
     ``commands_m`` ``(E, T, n_modes)`` metres: the DM's command during each frame;
     ``background_photons``: the background per pixel (its photon noise weighs the fit);
     ``offset_photons``: the background left in the frames (0 if the camera subtracts it).
+    ``dm_gain0`` ``(n_modes,)``, ``flux_scale0``, ``aberration0_m`` ``(E, n_blocks, n_total)``
+    metres: where the fit starts (default 1, 1, 0; a start from an observer's estimates of the
+    aberrations skips the first, gains-held pass). ``frames_per_aberration``: the aberration is
+    one per block of this many consecutive frames of an episode (dynamic NCPA; ``None``: one per
+    episode, ``n_blocks = 1``).
     """
     E, T = frames.shape[:2]
     y = torch.as_tensor(np.asarray(frames, dtype=float).reshape(E * T, -1), dtype=torch.float64, device=model.device)
@@ -83,22 +91,31 @@ def fit_calibration(model: OpticalModel, frames: np.ndarray, commands_m: np.ndar
                          f"{model.n_commanded} modes and {model.n_det} pixels")
     P = model.peak_photons
     w = 1.0 / (float(background_photons) + y.clamp(min=0)).clamp(min=1.0)                         # photons^-2
-    episode = torch.arange(E, device=model.device).repeat_interleave(T)
-    a = torch.zeros((E, model.n_total), dtype=torch.float64, device=model.device, requires_grad=True)
-    log_g = torch.zeros(model.n_commanded, dtype=torch.float64, device=model.device, requires_grad=True)
-    log_s = torch.zeros((), dtype=torch.float64, device=model.device, requires_grad=True)
+    block = T if frames_per_aberration is None else max(1, min(int(frames_per_aberration), T))
+    n_blocks = -(-T // block)
+    episode = (torch.arange(E, device=model.device)[:, None] * n_blocks
+               + torch.arange(T, device=model.device)[None] // block).reshape(-1)               # (E T,) block index
+    dev = dict(dtype=torch.float64, device=model.device)
+    a0 = (torch.zeros((E * n_blocks, model.n_total), **dev) if aberration0_m is None else
+          model.radians(np.asarray(aberration0_m, dtype=float).reshape(E * n_blocks, model.n_total)))
+    a = a0.clone().requires_grad_(True)
+    g0 = np.ones(model.n_commanded) if dm_gain0 is None else np.asarray(dm_gain0, dtype=float)
+    log_g = torch.as_tensor(np.log(g0), **dev).requires_grad_(True)
+    log_s = torch.tensor(float(np.log(flux_scale0)), **dev).requires_grad_(True)
 
     def loss():
         shape = torch.cat([torch.exp(log_g) * c, torch.zeros((E * T, model.n_extra), dtype=c.dtype, device=c.device)], 1)
         model_y = torch.exp(log_s) * P * model.images(a[episode] - shape).double() + float(offset_photons)
         return 0.5 * (w * (y - model_y) ** 2).sum()
 
-    _lbfgs([a], loss, iterations)                      # the aberrations of the nominal model first
+    if aberration0_m is None:
+        _lbfgs([a], loss, iterations)                  # the aberrations of the nominal model first
     _lbfgs([a, log_g, log_s], loss, iterations)         # then everything at once
     with torch.no_grad():
         chi2 = 2.0 * float(loss()) / y.numel()
         return Calibration(dm_gain=torch.exp(log_g).cpu().numpy(), flux_scale=float(torch.exp(log_s)),
-                           aberration_m=a.cpu().numpy() / model.phase_per_m, reduced_chi2=chi2)
+                           aberration_m=a.cpu().numpy().reshape(E, n_blocks, -1) / model.phase_per_m,
+                           reduced_chi2=chi2)
 
 
 @dataclass
