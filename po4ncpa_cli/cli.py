@@ -13,7 +13,8 @@ import sys
 from typing import Callable, Optional, Sequence
 
 from .config.budget import check_memory
-from .config.compose import CONF_MODULE, HYDRA_VERSION_BASE, LOCAL_CONF_ENV, compose, unapplied_site_default, with_local_searchpath
+from .config.compose import (CONF_MODULE, HYDRA_VERSION_BASE, LOCAL_CONF_ENV, agent_config, compose, unapplied_site_default,
+                             with_local_searchpath)
 from .errors import (EXIT_FAILURE, EXIT_INTERRUPT, EXIT_USAGE, INTERRUPTED, ConfigError, UserError, exit_on_error,
                      fail, first_line, os_error_line)
 
@@ -114,6 +115,7 @@ def subcommand_checks(config_name: str) -> list:
 
 
 MODEL_SYSTEM = "agent.model_system."
+OBSERVER = "agent.optical.observer."
 
 
 def _check_added_keys(config_name: str, overrides: list[str], cfg) -> None:
@@ -129,9 +131,14 @@ def _check_added_keys(config_name: str, overrides: list[str], cfg) -> None:
         if not (ov.is_add() or ov.is_force_add()) or key.startswith("hydra") or key in choices:
             continue
         base = compose(config_name, overrides[:i] + overrides[i + 1:])
-        # agent.model_system.<key>: the model system of agent=phase_diversity, whose keys are the system's own
-        model = key.removeprefix(MODEL_SYSTEM) if key.startswith(MODEL_SYSTEM) and "model_system" in base.agent else None
-        if OmegaConf.select(base, model or key, default="__absent__") == "__absent__":
+        target, path = base, key
+        if key.startswith(MODEL_SYSTEM) and "model_system" in base.agent:
+            # agent.model_system.<key>: a controller's model system, whose keys are the system's own
+            path = key.removeprefix(MODEL_SYSTEM)
+        elif key.startswith(OBSERVER) and "optical" in base.agent:
+            # agent.optical.observer.<key>: the optical-model agent's observer, agent=phase_diversity's keys
+            target, path = agent_config("phase_diversity"), key.removeprefix(OBSERVER)
+        if OmegaConf.select(target, path, default="__absent__") == "__absent__":
             raise ConfigError(f"{ov.input_line.split('=')[0]}: {key} is not a config key, so nothing would read it "
                               "(check its spelling; `po4ncpa <subcommand> --cfg job` lists them)")
 

@@ -120,3 +120,32 @@ network:
   # The decoder predicts only the pixels inside the focal-plane mask (the others are zero anyway):
   # the same model at a fraction of the cost of its largest layer.
   masked_output: true
+
+# ---- Dynamics model -------------------------------------------------------------------------------
+# cnn: the ensemble of CNN models above (the paper's); optical: the optical model of the system,
+# its DM gains and flux (and the Lyot stop's registration) calibrated from the agent's own episodes,
+# an observer of the images (the phase-diversity controller's) as the policy's state
+# (po4ncpa_cli/agents/po4ncpa_optical.py; its tuned settings: agent=po4ncpa_optical).
+dynamics: cnn
+# The system the optical model starts from: the simulated system with these keys replaced (what the
+# instrument is believed to be), as agent=phase_diversity's model_system. Only dynamics=optical reads it.
+model_system: {}
+optical:
+  # Estimates the policy reads: the latest (its residual) and the k - 1 changes before it.
+  policy_estimates: 4
+  # Episodes (the most recent) each calibration is fitted on; a member fits a bootstrap resample.
+  calibration_episodes: 4
+  # Fit the calibrations again every this many episodes after the first (at the warm-up's end); 0: once.
+  calibrate_every: 40
+  # L-BFGS iterations of a calibration (per member).
+  calibration_iterations: 100
+  # Frames per aberration block in the calibration's likelihood (the NCPA is one unknown per block):
+  # null: the episode for static NCPA, 4 frames for dynamic.
+  frames_per_aberration: null
+  # Warm-up commands: warmup_std action-scale units per mode, but at least this RMS (nm) per mode: the
+  # calibration's diversity (a weak mode's gain is not identifiable from commands of its own small RMS).
+  warmup_floor_nm: 0.0
+  # Also fit the Lyot stop's rotation and shift, once, at the first calibration (minutes).
+  registration: false
+  # The observer's settings (keys of conf/agent/phase_diversity.yaml; it never predicts or commands).
+  observer: {}

@@ -24,6 +24,10 @@ def make_agent(agent_cfg, spec: AgentSpec, device=None, seed: int = 0) -> Agent:
 
         return PhaseDiversity(spec, agent_cfg, device=device, seed=seed)
     if name == "po4ncpa":
+        if agent_cfg.get("dynamics", "cnn") == "optical":
+            from .po4ncpa_optical import OpticalPo4ncpa
+
+            return OpticalPo4ncpa(spec, agent_cfg, device=device, seed=seed)
         from .po4ncpa import Po4ncpaAgent
 
         return Po4ncpaAgent(spec, agent_cfg, device=device, seed=seed)

@@ -31,6 +31,10 @@ the image depends on the residual ``NCPA - a_{t-1}`` only, so the best increment
 of the images alone, whatever the absolute command is (an absolute-command policy must also learn
 to copy ``a_{t-1}`` through, exactly); PO4AO uses the same form.
 
+``agent.dynamics=optical`` replaces the CNN ensemble and policy by the calibrated optical model
+and a modal linear policy on an observer's estimates (:mod:`.po4ncpa_optical`); the action
+scale, exploration schedule and checkpoint header below are shared (:class:`ScaledAgent`).
+
 Exploration: the first ``warmup_episodes`` training episodes use random absolute commands
 ``s * N(0, warmup_std^2)``; afterwards the policy plus ``s * N(0, sigma_k^2)`` noise on the
 increment, ``sigma_k`` decaying linearly from ``explore_std`` to 0 over ``explore_decay_episodes``.
@@ -44,7 +48,7 @@ from typing import Any, Optional
 
 import numpy as np
 import torch
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 
 from ..config.checks import MAX_EPISODES, MAX_STEPS, is_int
 from .base import Agent, AgentSpec
@@ -54,6 +58,10 @@ from .replay import EpisodeReplay
 
 # The agent's random stream, derived from the one user seed (the others: po4ncpa_cli.ncpa.screens).
 STREAM_AGENT = 102
+
+#: Dynamics models (``agent.dynamics``): the CNN ensemble of this module, or the calibrated optical
+#: model of :mod:`.po4ncpa_optical`.
+DYNAMICS = ("cnn", "optical")
 
 CHECKPOINT_AGENT_VERSION = 1
 
@@ -115,6 +123,22 @@ AGENT_CHECKS = [(f"agent.{key}", _po4(test), allowed) for key, test, allowed in 
     ("network.hidden_layers", *_int_in(0, 64)),
     ("network.masked_output", lambda v, c: isinstance(v, bool), "true or false"),
     ("residual_dynamics", lambda v, c: isinstance(v, bool), "true or false"),
+    ("dynamics", lambda v, c: v in DYNAMICS, "one of " + ", ".join(DYNAMICS)),
+    ("model_system", lambda v, c: isinstance(v, (dict, DictConfig)), "a mapping of system keys (as agent=phase_diversity's)"),
+]]
+
+_optical = lambda test: (lambda v, c: c.agent.name != "po4ncpa" or c.agent.get("dynamics") != "optical" or test(v, c))  # noqa: E731
+#: Range checks of ``agent.optical`` (:mod:`.po4ncpa_optical`), under ``agent.dynamics=optical``.
+AGENT_CHECKS += [(f"agent.optical.{key}", _optical(test), allowed) for key, test, allowed in [
+    ("policy_estimates", *_int_in(1, 16)),
+    ("calibration_episodes", *_int_in(1, 256)),
+    ("calibrate_every", *_int_in(0, MAX_EPISODES)),
+    ("calibration_iterations", *_int_in(1, 10_000)),
+    ("frames_per_aberration", lambda v, c: v is None or (is_int(v) and 1 <= v <= MAX_STEPS),
+     f"null (the episode for static NCPA, 4 frames for dynamic) or an integer in [1, {MAX_STEPS}]"),
+    ("warmup_floor_nm", lambda v, c: 0 <= v <= 1e4, "in [0, 1e4] nm"),
+    ("registration", lambda v, c: isinstance(v, bool), "true or false"),
+    ("observer", lambda v, c: isinstance(v, (dict, DictConfig)), "a mapping of agent=phase_diversity settings"),
 ]]
 
 
@@ -154,7 +178,79 @@ class ObsTransform:
 # ------------------------------------------------------------------------------------------------
 # The agent
 # ------------------------------------------------------------------------------------------------
-class Po4ncpaAgent(Agent):
+class ScaledAgent(Agent):
+    """What both PO4NCPA agents share (:class:`Po4ncpaAgent`, the CNN models;
+    :class:`~.po4ncpa_optical.OpticalPo4ncpa`, the optical model): commands in action-scale
+    units and the exploration schedule of the module docstring. Subclasses set ``n_modes``,
+    ``rng``, ``explore``, ``episodes_seen``, ``action_scale`` and ``scale_set``."""
+
+    # ---- scaling -------------------------------------------------------------------------------
+    def set_action_scale(self, mode_std_m: np.ndarray) -> None:
+        """Per-mode NCPA RMS (metres, ``(n_modes,)``). ``action_scale: uniform`` replaces it by
+        its RMS over the modes (one scale for all, the ablation reported to collapse)."""
+        s = np.asarray(mode_std_m, dtype=float).reshape(self.n_modes)
+        if not np.all(np.isfinite(s)) or np.any(s <= 0):
+            raise ValueError("per-mode action scale must be finite and > 0")
+        if self.cfg.action_scale == "uniform":
+            s = np.full_like(s, np.sqrt(np.mean(s ** 2)))
+        self.action_scale = s
+        self.scale_set = True
+
+    def _to_norm(self, dm_m: np.ndarray) -> np.ndarray:
+        return (np.asarray(dm_m, dtype=np.float64) / self.action_scale).astype(np.float32)
+
+    def _tensor(self, x: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float32, device=self.device)
+
+    # ---- checkpointing ---------------------------------------------------------------------------
+    def _common_state(self) -> dict[str, Any]:
+        """The state both agents checkpoint alike: version, config, shapes, scale, random state, counts."""
+        return {
+            "version": CHECKPOINT_AGENT_VERSION,
+            "agent_config_yaml": OmegaConf.to_yaml(self.cfg, resolve=True),
+            "n_modes": self.n_modes,
+            "image_shape": list(self.spec.image_shape),
+            "action_scale": torch.from_numpy(np.asarray(self.action_scale, dtype=np.float64)),
+            "scale_set": bool(self.scale_set),
+            "rng": self.rng.bit_generator.state,
+            "episodes_seen": int(self.episodes_seen),
+            "counters": dict(self.counters),
+            "n_frames": -1 if self.n_frames is None else int(self.n_frames),
+        }
+
+    def _check_state(self, state: dict[str, Any]) -> None:
+        """ValueError for a state of another version, mode count or image size."""
+        if int(state.get("version", -1)) != CHECKPOINT_AGENT_VERSION:
+            raise ValueError(f"agent state version {state.get('version')!r}; this po4ncpa reads {CHECKPOINT_AGENT_VERSION}")
+        if int(state["n_modes"]) != self.n_modes or tuple(state["image_shape"]) != tuple(self.spec.image_shape):
+            raise ValueError(f"checkpoint is for {state['n_modes']} modes and {tuple(state['image_shape'])} images, "
+                             f"not {self.n_modes} and {tuple(self.spec.image_shape)}")
+
+    def _load_common(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`_common_state` saved (after :meth:`_check_state`)."""
+        self.action_scale = state["action_scale"].numpy().astype(np.float64)
+        self.scale_set = bool(state["scale_set"])
+        self.rng.bit_generator.state = state["rng"]
+        self.episodes_seen = int(state["episodes_seen"])
+        self.counters = {k: int(v) for k, v in state["counters"].items()}
+        self.n_frames = None if int(state["n_frames"]) < 0 else int(state["n_frames"])
+
+    # ---- exploration --------------------------------------------------------------------------------
+    @property
+    def in_warmup(self) -> bool:
+        return self.explore and self.episodes_seen < int(self.cfg.warmup_episodes)
+
+    def exploration_std(self) -> float:
+        """Std of the increment noise (action-scale units) for the next training episode."""
+        if not self.explore:
+            return 0.0
+        k = self.episodes_seen - int(self.cfg.warmup_episodes)
+        decay = int(self.cfg.explore_decay_episodes)
+        frac = 0.0 if decay <= 0 else max(0.0, 1.0 - k / decay)
+        return float(self.cfg.explore_std) * frac
+
+
+class Po4ncpaAgent(ScaledAgent):
     """PO4NCPA behind the common :class:`~.base.Agent` interface (see the module docstring).
 
     ``cfg`` is the ``agent`` config group (``conf/agent/po4ncpa.yaml``). Networks are initialised
@@ -225,38 +321,7 @@ class Po4ncpaAgent(Agent):
         # build on it, so the dither is never integrated.
         self._undithered: Optional[np.ndarray] = None
 
-    # ---- scaling -------------------------------------------------------------------------------
-    def set_action_scale(self, mode_std_m: np.ndarray) -> None:
-        """Per-mode NCPA RMS (metres, ``(n_modes,)``). ``action_scale: uniform`` replaces it by
-        its RMS over the modes (one scale for all, the ablation reported to collapse)."""
-        s = np.asarray(mode_std_m, dtype=float).reshape(self.n_modes)
-        if not np.all(np.isfinite(s)) or np.any(s <= 0):
-            raise ValueError("per-mode action scale must be finite and > 0")
-        if self.cfg.action_scale == "uniform":
-            s = np.full_like(s, np.sqrt(np.mean(s ** 2)))
-        self.action_scale = s
-        self.scale_set = True
-
-    def _to_norm(self, dm_m: np.ndarray) -> np.ndarray:
-        return (np.asarray(dm_m, dtype=np.float64) / self.action_scale).astype(np.float32)
-
-    def _tensor(self, x: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float32, device=self.device)
-
     # ---- acting --------------------------------------------------------------------------------
-    @property
-    def in_warmup(self) -> bool:
-        return self.explore and self.episodes_seen < int(self.cfg.warmup_episodes)
-
-    def exploration_std(self) -> float:
-        """Std of the increment noise (action-scale units) for the next training episode."""
-        if not self.explore:
-            return 0.0
-        k = self.episodes_seen - int(self.cfg.warmup_episodes)
-        decay = int(self.cfg.explore_decay_episodes)
-        frac = 0.0 if decay <= 0 else max(0.0, 1.0 - k / decay)
-        return float(self.cfg.explore_std) * frac
-
     def begin_episode(self, obs: np.ndarray, info: dict) -> None:
         self._prev_obs = self.transform(obs)
         self._prev_dm = np.array(info["dm_coeffs"], dtype=float)
@@ -367,20 +432,7 @@ class Po4ncpaAgent(Agent):
     def state_dict(self, include_replay: bool = True, include_optimizers: bool = True) -> dict[str, Any]:
         """Everything needed to continue training bit-for-bit: tensors, numbers, strings only.
         Without replay buffer and optimisers it is what evaluation needs (a few MB)."""
-        state = {
-            "version": CHECKPOINT_AGENT_VERSION,
-            "agent_config_yaml": OmegaConf.to_yaml(self.cfg, resolve=True),
-            "n_modes": self.n_modes,
-            "image_shape": list(self.spec.image_shape),
-            "action_scale": torch.from_numpy(np.asarray(self.action_scale, dtype=np.float64)),
-            "scale_set": bool(self.scale_set),
-            "dynamics": self.dynamics.state_dict(),
-            "policy": self.policy.state_dict(),
-            "rng": self.rng.bit_generator.state,
-            "episodes_seen": int(self.episodes_seen),
-            "counters": dict(self.counters),
-            "n_frames": -1 if self.n_frames is None else int(self.n_frames),
-        }
+        state = self._common_state() | {"dynamics": self.dynamics.state_dict(), "policy": self.policy.state_dict()}
         if include_optimizers:
             state["dynamics_optimizer"] = self.dyn_opt.state_dict()
             state["policy_optimizer"] = self.pol_opt.state_dict()
@@ -389,22 +441,13 @@ class Po4ncpaAgent(Agent):
         return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        if int(state.get("version", -1)) != CHECKPOINT_AGENT_VERSION:
-            raise ValueError(f"agent state version {state.get('version')!r}; this po4ncpa reads {CHECKPOINT_AGENT_VERSION}")
-        if int(state["n_modes"]) != self.n_modes or tuple(state["image_shape"]) != tuple(self.spec.image_shape):
-            raise ValueError(f"checkpoint is for {state['n_modes']} modes and {tuple(state['image_shape'])} images, "
-                             f"not {self.n_modes} and {tuple(self.spec.image_shape)}")
+        self._check_state(state)
         self.dynamics.load_state_dict(state["dynamics"])
         self.policy.load_state_dict(state["policy"])
         if "dynamics_optimizer" in state:
             self.dyn_opt.load_state_dict(state["dynamics_optimizer"])
             self.pol_opt.load_state_dict(state["policy_optimizer"])
-        self.action_scale = state["action_scale"].numpy().astype(np.float64)
-        self.scale_set = bool(state["scale_set"])
-        self.rng.bit_generator.state = state["rng"]
-        self.episodes_seen = int(state["episodes_seen"])
-        self.counters = {k: int(v) for k, v in state["counters"].items()}
-        self.n_frames = None if int(state["n_frames"]) < 0 else int(state["n_frames"])
+        self._load_common(state)
         if "replay" in state:
             r = state["replay"]
             self.replay = EpisodeReplay(int(self.cfg.replay_capacity), int(r["n_frames"]), tuple(self.spec.image_shape), self.n_modes)

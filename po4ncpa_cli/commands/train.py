@@ -8,6 +8,7 @@ The run directory (Hydra's output directory, ``outputs/train/<coronagraph>_<ncpa
     checkpoints/best.pt       networks of the best validation Strehl so far
     train_log.csv             one row per episode (po4ncpa_cli.io.train_log)
     training_curve.png        Strehl, residual RMS and losses against episode, redrawn as it runs
+    calibration.json          agent.dynamics=optical: every calibration (gains, flux, registration)
     episodes/train_<first>-<last>.h5   training episodes (po4ncpa_cli.io.storage layout); the
                               train.keep_episode_files most recent files are kept
 
@@ -200,6 +201,12 @@ class RunFiles:
 
     def log(self, state: TrainState) -> None:
         write_log(self.run_dir / "train_log.csv", state.log)
+
+    def calibration(self, agent) -> None:
+        """``calibration.json``: every calibration of an optical-model agent (none for the CNN one)."""
+        records = getattr(agent, "calibrations", None)
+        if records:
+            write_json_atomic(self.run_dir / "calibration.json", records)
 
     def curve(self, state: TrainState) -> None:
         figure_training_curve(state.log, self.run_dir / "training_curve.png", self.title)
@@ -445,6 +452,7 @@ def _train(cfg: DictConfig, run_dir: Path, resume: Optional[dict[str, Any]]) -> 
                 row["episode_io_s"] = (time.perf_counter() - t3) / len(ks)
                 row["wall_time_s"] = elapsed()
             files.log(state)
+            files.calibration(agent)
             if state.episode - last_plot >= int(tc.plot_every) or done:
                 files.curve(state)
                 last_plot = state.episode

@@ -112,21 +112,23 @@ def system_difference(recorded: DictConfig, expected: DictConfig) -> Optional[st
 
 
 def load_agent(path: Path | str, spec, device=None, system: Optional[DictConfig] = None):
-    """Rebuild a trained :class:`~po4ncpa_cli.agents.po4ncpa.Po4ncpaAgent` from a checkpoint file
-    (or a run directory: its latest checkpoint) for the system described by ``spec``. The agent
-    comes back in evaluation mode (no exploration).
+    """Rebuild a trained PO4NCPA agent (:func:`po4ncpa_cli.agents.make_agent`: CNN or optical
+    dynamics) from a checkpoint file (or a run directory: its latest checkpoint) for the system
+    described by ``spec``. The agent comes back in evaluation mode (no exploration).
 
     ``system``: a config (a run's own) whose :data:`SYSTEM_SECTIONS` the checkpoint's recorded
     config must match; a :class:`CheckpointError` names the first key that differs.
     """
-    from ..agents.po4ncpa import Po4ncpaAgent
+    from ..agents import make_agent
 
     payload = load_checkpoint(path)
     state = payload["agent"]
     try:
         cfg = recorded_config(payload["config_yaml"])
         agent_cfg = recorded_config(state["agent_config_yaml"])
-        agent = Po4ncpaAgent(spec, agent_cfg, device=device, seed=int(cfg.seed))
+        if agent_cfg.get("name") != "po4ncpa":
+            raise ValueError(f"its agent is {str(agent_cfg.get('name'))[:40]!r}, not po4ncpa")
+        agent = make_agent(agent_cfg, spec, device=device, seed=int(cfg.seed))
     except Exception as exc:  # YAML, OmegaConf and construction errors of a malformed file
         raise CheckpointError(f"{path}: incomplete or malformed po4ncpa checkpoint ({first_line(exc)[:200]})") from None
     try:

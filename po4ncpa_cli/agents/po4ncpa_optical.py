@@ -1,0 +1,392 @@
+"""PO4NCPA whose dynamics model is the optics, calibrated from its own episodes (``agent.dynamics: optical``).
+
+The same three steps as the CNN agent (:mod:`.po4ncpa`): run episodes, fit the dynamics model
+on the replay buffer, optimise the policy by backpropagation through imagined rollouts of that
+model. What differs is the model and the state:
+
+* **Model**: the differentiable optical model of the phase-diversity controller
+  (:class:`~po4ncpa_cli.optics.model.OpticalModel`), built from the *model system* (the
+  simulated system's config with ``agent.model_system`` replaced: what the user believes the
+  instrument to be), with learnt calibration parameters: the DM's gain per mode and the flux
+  (:func:`~.calibration.fit_calibration`, maximum likelihood under photon + background noise,
+  jointly with each episode's aberrations, started from the observer's estimates of them: one
+  expectation-maximisation step per calibration), and with ``optical.registration`` the Lyot
+  stop's rotation and shift (:func:`~.calibration.fit_registration`, once, at the first
+  calibration). The ensemble is ``ensemble_size`` calibrations, each on a bootstrap resample of
+  the last ``optical.calibration_episodes`` episodes; every ``optical.calibrate_every`` episodes
+  after the warm-up they are fitted again (warm-started). Every fitted value is in
+  :attr:`OpticalPo4ncpa.calibrations` (the trainer writes it to ``<run>/calibration.json``).
+* **State**: the observer of the phase-diversity controller (:class:`~.phase_diversity.PhaseDiversity`,
+  its ``optical.observer`` settings, no prediction, on the calibrated model: the members' mean
+  gains and flux) turns each frame and the DM's recent commands into an estimate ``e_t`` of the
+  NCPA's modal coefficients.
+* **Policy** (:class:`EstimatePolicy`): ``a_t = leak a_{t-1} + delta``, ``delta = r_t + W x_t``
+  with ``r_t = e_t / (g s) - a_{t-1}`` the residual estimate in action-scale units (``g`` the
+  calibrated gain, ``s`` the action scale) and ``x_t = [r_t, u_t - u_{t-1}, ..., u_{t-k+2} -
+  u_{t-k+1}]`` (``u = e / (g s)``, ``k = optical.policy_estimates``). ``W = 0, b = 0`` is the
+  phase-diversity controller's own command; what the policy learns is the correction, e.g. the
+  prediction that a one-frame delay asks for in dynamic NCPA.
+* **Imagination** (:meth:`OpticalPo4ncpa.policy_step`): from real states (episode ``e``, frame ``t``
+  of the replay, the command then on the DM), ``H`` steps of the policy; the image of step ``h`` is
+  the calibrated model's image of ``phi(t + h + 1) - g_m a_{t+h+1}`` through member ``m`` (one drawn
+  per step; a second one for the disagreement penalty), ``phi(s)`` the NCPA as the observer
+  estimated it afterwards: for static NCPA the mean of the episode's last five estimates, for
+  dynamic NCPA the estimate whose window is centred on frame ``s`` (``e_{s + lag}``, ``lag`` the
+  window's mean age). The loss is :func:`~.imagination.rollout_loss` of those images in the CNN
+  agent's observation units (``obs_scale (I - I_ref) / P``, masked), with its penalties.
+
+Warm-up (``warmup_episodes``) and exploration noise on the increment are the CNN agent's.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Any, Optional
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+
+from ..config.compose import agent_config
+from ..config.sections import section
+from ..metrics import FIRST_KEPT_FRAME
+from .base import AgentSpec
+from .calibration import fit_calibration, fit_registration
+from .imagination import Rollout, clip_command, rollout_loss
+from .phase_diversity import PhaseDiversity
+from .po4ncpa import STREAM_AGENT, ScaledAgent, focal_mask
+
+#: Observer settings fixed by the agent (the policy commands; the observer only estimates).
+OBSERVER_FIXED = {"prediction": "none", "gain": 1.0, "probe_nm": 0.0}
+
+
+class EstimatePolicy(torch.nn.Module):
+    """``delta_i = r_i + w_i0 r_i + sum_j w_ij d_ij`` per mode ``i`` (module docstring): ``r`` ``(B, n)``
+    the residual estimate and ``d`` ``(B, (k - 1) n)`` the mode's last changes of the estimate
+    (``d_ij``: the ``j``-th, newest first), action-scale units. Per mode and without a bias, a
+    modal linear predictor: ``n k`` weights, starting at zero (the phase-diversity controller's
+    command). (A full ``n k x n`` matrix with a bias learnt to fit the replay's estimation errors
+    and lost 0.7 pp behind the VVC, docs/learning.md.)"""
+
+    def __init__(self, n_modes: int, k: int):
+        super().__init__()
+        self.k = int(k)
+        self.weight = torch.nn.Parameter(torch.zeros(n_modes, self.k))
+
+    def forward(self, residual: torch.Tensor, changes: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([residual[:, None, :], changes.reshape(len(residual), self.k - 1, -1)], dim=1)  # (B, k, n)
+        return residual + torch.einsum("bjn,nj->bn", x, self.weight)
+
+
+def estimate_changes(u: torch.Tensor, k: int) -> torch.Tensor:
+    """``(B, (k - 1) n)``: ``u_t - u_{t-1}, ..., u_{t-k+2} - u_{t-k+1}`` of the last ``k`` estimates
+    ``u`` ``(B, m, n)`` (oldest first; fewer than ``k`` are padded with the oldest, changes 0)."""
+    if k <= 1:
+        return u.new_zeros((u.shape[0], 0))
+    if u.shape[1] < k:
+        u = torch.cat([u[:, :1].expand(-1, k - u.shape[1], -1), u], dim=1)
+    u = u[:, -k:]
+    return (u[:, 1:] - u[:, :-1]).flip(1).reshape(u.shape[0], -1)
+
+
+class OpticalPo4ncpa(ScaledAgent):
+    """PO4NCPA on the calibrated optical model; see the module docstring. ``cfg``: the ``agent``
+    config (``conf/agent/po4ncpa.yaml`` with ``dynamics: optical``); ``spec.system`` is needed."""
+
+    name = "po4ncpa"
+
+    def __init__(self, spec: AgentSpec, cfg, device=None, seed: int = 0, n_frames: Optional[int] = None):
+        super().__init__(spec, cfg)
+        if spec.system is None:
+            raise ValueError("agent.dynamics=optical needs the system's config (AgentSpec.system)")
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.seed = int(seed)
+        self.n_modes = int(spec.n_modes)
+        oc = cfg.optical
+        self.k = int(oc.policy_estimates)
+        self.leak = float(cfg.leak)
+        self.mask = focal_mask(tuple(spec.image_shape), None if cfg.obs_mask_radius is None else float(cfg.obs_mask_radius))
+        self.region = None
+        if spec.reward_mask is not None:
+            region = np.asarray(spec.reward_mask, dtype=np.float32)
+            self.region = torch.as_tensor(region / np.sqrt(region.sum()), device=self.device)
+        self.registration = None  # (rotation_deg, (shift_x, shift_y)) once fitted
+        self._build_observer()
+        members = int(cfg.ensemble_size)
+        #: Calibrated DM gain per member and mode ``(members, n_modes)`` and flux ``(members,)``.
+        self.gains = np.tile(self.nominal_gains, (members, 1))
+        self.flux = np.ones(members)
+        self.policy = EstimatePolicy(self.n_modes, self.k).to(self.device)
+        self.pol_opt = torch.optim.Adam(self.policy.parameters(), lr=float(cfg.policy_lr))
+        self.rng = np.random.default_rng(np.random.SeedSequence([self.seed, STREAM_AGENT]))
+        self.n_frames = n_frames
+        self.action_scale = np.ones(self.n_modes) * float(spec.max_command_m) / 10.0
+        self.scale_set = False
+        self.explore = False
+        self.episodes_seen = 0
+        self.counters = {"dynamics_steps": 0, "policy_steps": 0}
+        self.last_update_s = {"dynamics_s": 0.0, "policy_s": 0.0}
+        #: One record per calibration: episode, reduced chi-square, gains, flux, registration.
+        self.calibrations: list[dict[str, Any]] = []
+        #: Replay: frames ``(N, T + 1, n_det)`` photons, commands ``(N, T + 1, n)`` metres,
+        #: the observer's estimates ``(N, T, n_total)`` radians (frame ``t``'s, for ``t < T``).
+        self.replay: dict[str, np.ndarray] = {}
+        #: The observer's estimate ``(B, n_total)`` of each frame of the episodes being run.
+        self._estimates: list[torch.Tensor] = []
+
+    # ---- the model and its observer ------------------------------------------------------------
+    def _build_observer(self) -> None:
+        pd_cfg = OmegaConf.merge(agent_config("phase_diversity"), self.cfg.optical.observer, OBSERVER_FIXED)
+        model_system = OmegaConf.to_container(OmegaConf.create(self.cfg.get("model_system") or {}), resolve=True)
+        if self.registration is not None:
+            rotation, shift = self.registration
+            model_system.setdefault("coronagraph", {}).setdefault("lyot", {}).update(
+                rotation_deg=float(rotation), shift=[float(v) for v in shift])
+        pd_cfg.model_system = model_system
+        self.observer = PhaseDiversity(self.spec, pd_cfg, device=self.device, seed=self.seed)
+        self.model = self.observer.model
+        self.nominal_gains = np.asarray(self.observer.dm_gains, dtype=float).copy()
+        self.nominal_peak = float(self.model.peak_photons)
+        window = int(pd_cfg.window)
+        self.lag = (window - 1) // 2 if window else 0
+        self.static = section(self.spec.system, "ncpa").mode == "static"
+        with torch.no_grad():
+            self.reference = self.model.images(torch.zeros((1, self.model.n_total), device=self.model.device)).float()
+        self.mask_t = torch.as_tensor(self.mask.reshape(-1), dtype=torch.float32, device=self.model.device)
+
+    def _apply_calibration(self) -> None:
+        """The observer sees through the members' mean calibration."""
+        self.observer.dm_gains = self.gains.mean(0)
+        self.observer.peak = self.nominal_peak * float(self.flux.mean())
+
+    # ---- acting --------------------------------------------------------------------------------
+    def begin_episode(self, obs: np.ndarray, info: dict) -> None:
+        self.observer.begin_episode(obs, info)
+        self._estimates = []
+
+    def _units(self) -> torch.Tensor:
+        """Radians of estimate per action-scale unit of command ``(n_modes,)`` (mean calibration)."""
+        return torch.as_tensor(self.gains.mean(0) * self.action_scale * self.model.phase_per_m, dtype=torch.float32,
+                               device=self.model.device)
+
+    def _delta(self, estimates: torch.Tensor, a_prev: torch.Tensor) -> torch.Tensor:
+        """The policy's increment ``(B, n)`` from the last estimates ``(B, m, n_total)`` radians and
+        the command on the DM ``a_prev`` ``(B, n)`` action-scale units."""
+        u = estimates[..., :self.n_modes].float() / self._units()
+        return self.policy(u[:, -1] - a_prev, estimate_changes(u, self.k))
+
+    def act(self, obs: np.ndarray, info: dict) -> np.ndarray:
+        self.observer.act(obs, info)
+        self._estimates.append(self.observer.c_hat.detach())
+        dm = np.asarray(info["dm_coeffs"], dtype=float)
+        b = len(dm)
+        max_command = float(self.cfg.max_command)
+        if self.in_warmup:
+            # Probes for the calibration: warmup_std action-scale units per mode, at least
+            # optical.warmup_floor_nm (a weak mode's gain is identifiable only from commands well
+            # above the noise), not clipped to max_command (the DM's stroke still holds).
+            floor = float(self.cfg.optical.warmup_floor_nm) * 1e-9 / self.action_scale
+            a_norm = self.rng.normal(0.0, 1.0, (b, self.n_modes)) * np.maximum(float(self.cfg.warmup_std), floor)
+            return np.clip(a_norm * self.action_scale, -self.spec.max_command_m, self.spec.max_command_m)
+        a_prev = self._to_norm(dm).astype(np.float64)
+        recent = torch.stack(self._estimates[-self.k:], 1)
+        with torch.no_grad():
+            delta = self._delta(recent, torch.as_tensor(a_prev, dtype=torch.float32, device=self.model.device))
+        delta = delta.cpu().numpy().astype(np.float64)
+        sigma = self.exploration_std()
+        if sigma > 0:
+            delta = delta + self.rng.normal(0.0, sigma, delta.shape)
+        a_norm = self.leak * a_prev + delta
+        a_norm = np.clip(a_norm, -max_command, max_command)
+        return np.clip(a_norm * self.action_scale, -self.spec.max_command_m, self.spec.max_command_m)
+
+    # ---- learning ------------------------------------------------------------------------------
+    def add_episodes(self, images: np.ndarray, dm_coeffs: np.ndarray) -> None:
+        """Store episodes (``images`` ``(N, T + 1, ny, nx)`` photons as observed, ``dm_coeffs``
+        ``(N, T + 1, n_modes)`` metres, the commands) with the observer's estimates of the episodes
+        just run (:meth:`act` recorded them)."""
+        images, commands = np.asarray(images, dtype=np.float32), np.asarray(dm_coeffs, dtype=float)
+        n, frames = images.shape[:2]
+        if len(self._estimates) != frames - 1 or self._estimates[0].shape[0] < n:
+            raise ValueError(f"add_episodes: {n} episodes of {frames} frames, but the observer estimated "
+                             f"{len(self._estimates)} frames of {self._estimates[0].shape[0] if self._estimates else 0} "
+                             "episodes: add the episodes this agent has just run")
+        new = {"frames": images.reshape(n, frames, -1), "commands": commands,
+               "estimates": torch.stack(self._estimates, 1)[:n].cpu().numpy().astype(np.float32)}
+        if self.n_frames is None:
+            self.n_frames = frames
+        cap = int(self.cfg.replay_capacity)
+        for key, value in new.items():
+            held = self.replay.get(key)
+            self.replay[key] = (value if held is None else np.concatenate([held, value]))[-cap:]
+        self.episodes_seen += n
+
+    def calibrate(self) -> float:
+        """Fit the ensemble's calibrations (and, the first time with ``optical.registration``, the
+        Lyot stop's registration) on the last ``optical.calibration_episodes`` episodes; returns the
+        members' mean reduced chi-square."""
+        oc = self.cfg.optical
+        L = int(oc.calibration_episodes)
+        frames, commands = self.replay["frames"][-L:], self.replay["commands"][-L:]
+        estimates = self.replay["estimates"][-L:]
+        camera = self.observer
+        background, offset = camera.background, camera.offset
+        iterations = int(oc.calibration_iterations)
+        if bool(oc.registration) and self.registration is None:
+            reg = fit_registration(self.model.optics, frames, commands, background, offset, n_extra=self.model.n_extra,
+                                   iterations=iterations, device=self.model.device)
+            self.registration = (reg.rotation_deg, reg.shift)
+            self._build_observer()
+        block = oc.frames_per_aberration
+        if block is None and not self.static:
+            block = 4
+        T1 = frames.shape[1]
+        size = T1 if block is None else int(block)
+        n_blocks = -(-T1 // size)
+        # Each block's aberration starts at the observer's estimate nearest its centre (frame t's
+        # estimate exists for t < T), or for one block per episode the mean of the last five.
+        if n_blocks == 1:
+            start = estimates[:, -5:].mean(1, keepdims=True)
+        else:
+            centre = np.minimum(np.arange(n_blocks) * size + size // 2 + self.lag, estimates.shape[1] - 1)
+            start = estimates[:, centre]
+        start_m = start / self.model.phase_per_m
+        chi2 = []
+        for m in range(len(self.gains)):
+            pick = np.arange(len(frames)) if len(self.gains) == 1 else self.rng.integers(0, len(frames), len(frames))
+            cal = fit_calibration(self.model, frames[pick], commands[pick], background, offset, iterations,
+                                  dm_gain0=self.gains[m], flux_scale0=float(self.flux[m]), aberration0_m=start_m[pick],
+                                  frames_per_aberration=block)
+            self.gains[m], self.flux[m] = cal.dm_gain, cal.flux_scale
+            chi2.append(cal.reduced_chi2)
+        self._apply_calibration()
+        record = {"episode": int(self.episodes_seen), "reduced_chi2": [float(x) for x in chi2],
+                  "flux_scale": [float(x) for x in self.flux], "dm_gain_mean": [float(x) for x in self.gains.mean(1)],
+                  "dm_gain": self.gains.mean(0).tolist(), "dm_gain_member_std": self.gains.std(0).tolist()}
+        if self.registration is not None:
+            record |= {"lyot_rotation_deg": float(self.registration[0]),
+                       "lyot_shift": [float(v) for v in self.registration[1]]}
+        self.calibrations.append(record)
+        self.counters["dynamics_steps"] += 1
+        return float(np.mean(chi2))
+
+    def _images(self, residual: torch.Tensor, member: int) -> torch.Tensor:
+        """Member ``member``'s observation ``(B, ny, nx)`` of residuals ``(B, n_total)`` radians."""
+        flux = float(self.flux[member])
+        img = flux * (self.model.images(residual).float() - self.reference)
+        o = float(self.cfg.obs_scale) * img * self.mask_t
+        return o.reshape((-1,) + tuple(self.spec.image_shape))
+
+    def _truth(self, est: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        """The NCPA at frames ``s`` ``(B,)`` of episodes whose estimates are ``est`` ``(B, T, n_total)``
+        (module docstring: the late mean for static NCPA, ``e_{s + lag}`` for dynamic)."""
+        if self.static:
+            return est[:, -5:].mean(1)
+        idx = torch.clamp(s + self.lag, max=est.shape[1] - 1)
+        return est[torch.arange(len(est)), idx]
+
+    def policy_step(self) -> tuple[float, Rollout]:
+        """One Adam step of the policy through imagined rollouts of the calibrated model."""
+        cfg = self.cfg
+        horizon = int(self.rng.integers(int(cfg.h_min), int(cfg.h_max) + 1))
+        est_all, cmd_all = self.replay["estimates"], self.replay["commands"]
+        T = est_all.shape[1]
+        B = int(cfg.minibatch)
+        ep = self.rng.integers(0, len(est_all), B)
+        # Starts after the first frames' transient (the frames the metrics leave out, and the
+        # policy's history of estimates inside them), early enough for the rollout's truth.
+        first = min(FIRST_KEPT_FRAME + self.k - 1, max(T - horizon - self.lag - 1, 0))
+        t0 = self.rng.integers(first, max(T - horizon - self.lag, first + 1), B)
+        dev = self.model.device
+        est = torch.as_tensor(est_all[ep], device=dev)                                    # (B, T, n_total)
+        a = torch.as_tensor(self._to_norm(cmd_all[ep, t0]), device=dev)                    # command during frame t
+        steps = torch.as_tensor(t0, device=dev)
+        members = len(self.gains)
+        gains = torch.as_tensor(self.gains * self.action_scale * self.model.phase_per_m, dtype=torch.float32, device=dev)
+        out = Rollout()
+        max_command = float(cfg.max_command)
+        straight = cfg.get("clip_gradient", "zero") == "straight_through"
+        for h in range(horizon):
+            now = steps + h
+            window = torch.stack([est[torch.arange(B), torch.clamp(now - j, min=0)] for j in range(self.k - 1, -1, -1)], 1)
+            delta = self._delta(window, a)
+            a = clip_command(self.leak * a + delta, max_command, straight)
+            phi = self._truth(est, now + 1)
+            member = int(self.rng.integers(members))
+            extra = torch.zeros((B, self.model.n_extra), device=dev)
+            shape = lambda g: torch.cat([a * g, extra], dim=1)  # noqa: E731
+            o = self._images(phi - shape(gains[member]), member)
+            if float(cfg.disagreement_penalty) > 0 and members > 1:
+                other = int(self.rng.integers(members - 1))
+                other += other >= member
+                o2 = self._images(phi - shape(gains[other]), other)
+                out.disagreements.append(torch.sqrt(0.5 * ((o - o2) ** 2).sum(dim=(-2, -1)) + 1e-12))
+            out.predictions.append(o)
+            out.increments.append(delta)
+            out.commands.append(a)
+            out.members.append(member)
+        loss = rollout_loss(out, float(cfg.action_penalty), str(cfg.policy_objective), float(cfg.command_penalty),
+                            float(cfg.disagreement_penalty) if out.disagreements else 0.0, region=self.region)
+        self.pol_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip:
+            torch.nn.utils.clip_grad_norm_(self.policy.parameters(), float(cfg.grad_clip))
+        self.pol_opt.step()
+        self.counters["policy_steps"] += 1
+        return float(loss.detach()) / horizon, out
+
+    def update(self, n_episodes: int = 1) -> dict[str, float]:
+        """After ``n_episodes`` new episodes: the calibration (at the end of the warm-up, then every
+        ``optical.calibrate_every`` episodes), then ``policy_iters`` policy steps per episode.
+        ``dynamics_loss``: the last calibration's mean reduced chi-square (NaN before the first)."""
+        if not self.replay:
+            raise RuntimeError("update() before any episode was added")
+        warm = int(self.cfg.warmup_episodes)
+        every = int(self.cfg.optical.calibrate_every)
+        t0 = time.perf_counter()
+        seen, before = self.episodes_seen, self.episodes_seen - n_episodes
+        due = seen >= warm and (not self.calibrations or (every > 0 and seen // every > before // every))
+        if due:
+            self.calibrate()
+        t1 = time.perf_counter()
+        pol = [self.policy_step()[0] for _ in range(int(self.cfg.policy_iters) * n_episodes)]
+        self.last_update_s = {"dynamics_s": t1 - t0, "policy_s": time.perf_counter() - t1}
+        chi2 = float(np.mean(self.calibrations[-1]["reduced_chi2"])) if self.calibrations else float("nan")
+        return {"dynamics_loss": chi2, "policy_loss": float(np.mean(pol)) if pol else float("nan")}
+
+    # ---- checkpointing -------------------------------------------------------------------------
+    def state_dict(self, include_replay: bool = True, include_optimizers: bool = True) -> dict[str, Any]:
+        dynamics = {"gains": torch.from_numpy(self.gains.copy()), "flux": torch.from_numpy(self.flux.copy()),
+                    "registration": torch.tensor([] if self.registration is None else
+                                                 [self.registration[0], *self.registration[1]], dtype=torch.float64)}
+        state = self._common_state() | {"dynamics": dynamics, "policy": self.policy.state_dict(),
+                                        "calibrations_json": json.dumps(self.calibrations)}
+        if include_optimizers:
+            state["policy_optimizer"] = self.pol_opt.state_dict()
+        if include_replay and self.replay:
+            state["replay"] = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in self.replay.items()}
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self._check_state(state)
+        dyn = state["dynamics"]
+        gains, flux = dyn["gains"].numpy().astype(float), dyn["flux"].numpy().astype(float)
+        if gains.shape != self.gains.shape or flux.shape != self.flux.shape:
+            raise ValueError(f"checkpoint has {len(gains)} calibrations of {gains.shape[1:]} gains, this agent "
+                             f"{len(self.gains)} of {self.gains.shape[1:]} (agent.ensemble_size must match)")
+        reg = dyn["registration"].numpy().astype(float)
+        registration = None if reg.size == 0 else (float(reg[0]), (float(reg[1]), float(reg[2])))
+        if registration != self.registration:
+            self.registration = registration
+            self._build_observer()
+        self.gains, self.flux = gains, flux
+        self.policy.load_state_dict(state["policy"])
+        if "policy_optimizer" in state:
+            self.pol_opt.load_state_dict(state["policy_optimizer"])
+        self._load_common(state)
+        self.calibrations = json.loads(state.get("calibrations_json", "[]"))
+        if "replay" in state:
+            self.replay = {k: v.numpy() for k, v in state["replay"].items()}
+        self._apply_calibration()
+
