@@ -57,6 +57,9 @@ from .imagination import Rollout, clip_command, rollout_loss
 from .phase_diversity import PhaseDiversity
 from .po4ncpa import STREAM_AGENT, ScaledAgent, focal_mask
 
+#: Static NCPA: the mean of an episode's last this many estimates is taken as its NCPA.
+LATE_ESTIMATES = 5
+
 #: Observer settings fixed by the agent (the policy commands; the observer only estimates).
 OBSERVER_FIXED = {"prediction": "none", "gain": 1.0, "probe_nm": 0.0}
 
@@ -230,8 +233,7 @@ class OpticalPo4ncpa(ScaledAgent):
         L = int(oc.calibration_episodes)
         frames, commands = self.replay["frames"][-L:], self.replay["commands"][-L:]
         estimates = self.replay["estimates"][-L:]
-        camera = self.observer
-        background, offset = camera.background, camera.offset
+        background, offset = self.observer.background, self.observer.offset
         iterations = int(oc.calibration_iterations)
         if bool(oc.registration) and self.registration is None:
             reg = fit_registration(self.model.optics, frames, commands, background, offset, n_extra=self.model.n_extra,
@@ -245,9 +247,9 @@ class OpticalPo4ncpa(ScaledAgent):
         size = T1 if block is None else int(block)
         n_blocks = -(-T1 // size)
         # Each block's aberration starts at the observer's estimate nearest its centre (frame t's
-        # estimate exists for t < T), or for one block per episode the mean of the last five.
+        # estimate exists for t < T), or for one block per episode the mean of the late ones.
         if n_blocks == 1:
-            start = estimates[:, -5:].mean(1, keepdims=True)
+            start = estimates[:, -LATE_ESTIMATES:].mean(1, keepdims=True)
         else:
             centre = np.minimum(np.arange(n_blocks) * size + size // 2 + self.lag, estimates.shape[1] - 1)
             start = estimates[:, centre]
@@ -282,7 +284,7 @@ class OpticalPo4ncpa(ScaledAgent):
         """The NCPA at frames ``s`` ``(B,)`` of episodes whose estimates are ``est`` ``(B, T, n_total)``
         (module docstring: the late mean for static NCPA, ``e_{s + lag}`` for dynamic)."""
         if self.static:
-            return est[:, -5:].mean(1)
+            return est[:, -LATE_ESTIMATES:].mean(1)
         idx = torch.clamp(s + self.lag, max=est.shape[1] - 1)
         return est[torch.arange(len(est)), idx]
 
