@@ -25,3 +25,8 @@ def test_the_version_is_written_once_and_the_citation_file_repeats_it():
 def test_licence_and_type_marker_are_there():
     assert (REPO / "LICENSE").read_text().startswith("MIT License")
     assert (Path(po4ncpa_cli.__file__).parent / "py.typed").is_file()
+
+
+def test_the_changelog_has_a_section_for_the_current_version():
+    headings = [line for line in (REPO / "CHANGELOG.md").read_text().splitlines() if line.startswith("## ")]
+    assert headings and headings[0].startswith(f"## {po4ncpa_cli.__version__} ")
