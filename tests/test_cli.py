@@ -81,6 +81,8 @@ def test_help_lists_the_subcommands_groups_and_each_keys_yaml_comment(sub, capsy
     # Only the groups the subcommand reads: eval/ belongs to evaluate.
     assert ("  eval          paper, quick*" in out) == (sub == "evaluate")
     assert ("  train.episodes = 300" in out) == (sub == "train")
+    # A comment above a defaults-list item (the Lyot stop's group) belongs to it, not to the next key.
+    assert "  coronagraph.type = svc\n      The Lyot stop" not in out and "  coronagraph.type = svc\n" in out
 
 
 def test_version_is_the_installed_distributions(capsys):

@@ -37,9 +37,8 @@ def yaml_key_docs(text: str, prefix: str = "") -> dict[str, str]:
             comment.append(body)
             continue
         match = _KEY.match(line)
-        if not match:
-            if not stripped:
-                comment = []
+        if not match:  # a blank line, or what the comment was about (a defaults-list item): not the next key's
+            comment = []
             continue
         indent, key = len(match.group(1)), match.group(2)
         while stack and stack[-1][0] >= indent:
