@@ -1,7 +1,8 @@
 """The ``po4ncpa`` console script: ``po4ncpa <subcommand> [hydra overrides and flags]``.
 
 Each subcommand is its own Hydra application (config ``conf/<subcommand>.yaml``), so ``--help``,
-``--cfg job``, ``-m`` (multirun) and shell completion work per subcommand. The overrides are
+``--cfg job`` and ``-m`` (multirun) work per subcommand (Hydra's shell completion does not: one
+line says so). The overrides are
 checked before Hydra starts, so a mistake gives one line naming the key and what is allowed,
 exit status 2, and no traceback.
 """
@@ -39,19 +40,28 @@ def usage() -> str:
 
 # Hydra flags after which the next argument is a value, not an override.
 _FLAGS_WITH_VALUE = {"--config-path", "-cp", "--config-name", "-cn", "--config-dir", "-cd",
-                     "--cfg", "-c", "--package", "-p", "--info", "-i", "--shell-completion", "-sc",
-                     "--experimental-rerun"}
+                     "--cfg", "-c", "--package", "-p", "--info", "-i", "--experimental-rerun"}
 # Hydra flags that swap the config source or read a file (--experimental-rerun unpickles one): the
 # configs come from the package and the site directories only.
 _REFUSED_FLAGS = {"--config-path", "-cp", "--config-name", "-cn", "--config-dir", "-cd", "--experimental-rerun"}
 # Flags for which no job runs, so nothing needs validating.
-_NO_JOB_FLAGS = {"--help", "-h", "--hydra-help", "--version", "--shell-completion", "-sc", "--info", "-i"}
+_NO_JOB_FLAGS = {"--help", "-h", "--hydra-help", "--version", "--info", "-i"}
+
+
+#: Hydra's shell completion completes one application and installs itself for ``po4ncpa <one
+#: subcommand>``, which bash cannot complete: po4ncpa has one application per subcommand.
+_COMPLETION_FLAGS = ("--shell-completion", "-sc")
+COMPLETION_REFUSED = ("shell completion is not offered: Hydra's completes one application and po4ncpa has one per "
+                      "subcommand; `po4ncpa <subcommand> --help` lists its groups and keys")
 
 
 def check_flags(args: Sequence[str]) -> None:
-    """:class:`UserError` for a Hydra flag of :data:`_REFUSED_FLAGS` (also as ``--flag=value``)."""
+    """:class:`UserError` for a Hydra flag of :data:`_REFUSED_FLAGS` (also as ``--flag=value``) or
+    shell completion."""
     for arg in args:
         name = arg.split("=", 1)[0]
+        if name in _COMPLETION_FLAGS:
+            raise UserError(COMPLETION_REFUSED)
         if name in _REFUSED_FLAGS:
             raise UserError(f"{name} is not accepted: po4ncpa reads its configs from the package and from site "
                             "configs (local=<name> in conf/local/ or $PO4NCPA_CONF_DIR/local/); choose a subcommand's "
@@ -367,6 +377,8 @@ def _main(argv: Optional[Sequence[str]] = None) -> None:
 
             print(f"po4ncpa {version('po4ncpa')}")
             sys.exit(0)
+        if args and args[0] in _COMPLETION_FLAGS:
+            fail(COMPLETION_REFUSED)
         if args:
             print(f"po4ncpa: error: unknown subcommand {args[0]!r}; choose one of: {', '.join(SUBCOMMANDS)}", file=sys.stderr)
         print(usage(), file=sys.stderr)

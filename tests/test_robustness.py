@@ -820,6 +820,14 @@ CASES: list[Case] = [
          "po4ncpa: error: agent.action_history=True is not allowed: must be 1 or 2"),
     Case("bool-for-seed", "a boolean for the seed", ["train", "seed=true"],
          "po4ncpa: error: seed=True is not allowed: must be a non-negative integer below 2**63"),
+    Case("shell-completion", "Hydra's shell completion, which cannot complete a console script of several applications",
+         ["train", "-sc", "install=bash"],
+         "po4ncpa: error: shell completion is not offered: Hydra's completes one application and po4ncpa has one per "
+         "subcommand; `po4ncpa <subcommand> --help` lists its groups and keys"),
+    Case("shell-completion-query", "the query a completion script would send, before any subcommand",
+         ["-sc", "query=bash"],
+         "po4ncpa: error: shell completion is not offered: Hydra's completes one application and po4ncpa has one per "
+         "subcommand; `po4ncpa <subcommand> --help` lists its groups and keys"),
     Case("optical-agent-range", "an optical-model agent's count out of range",
          ["train", "agent=po4ncpa_optical", "agent.optical.policy_estimates=0"],
          "po4ncpa: error: agent.optical.policy_estimates=0 is not allowed: must be an integer in [1, 16]"),
