@@ -14,8 +14,8 @@ import sys
 from typing import Callable, Optional, Sequence
 
 from .config.budget import check_memory
-from .config.compose import (CONF_MODULE, HYDRA_VERSION_BASE, LOCAL_CONF_ENV, agent_config, compose, unapplied_site_default,
-                             with_local_searchpath)
+from .config.compose import (CONF_MODULE, HYDRA_VERSION_BASE, LOCAL_CONF_ENV, agent_config, close_key, compose,
+                             unapplied_site_default, with_local_searchpath)
 from .errors import (EXIT_FAILURE, EXIT_INTERRUPT, EXIT_USAGE, INTERRUPTED, ConfigError, UserError, exit_on_error,
                      fail, first_line, os_error_line)
 
@@ -149,8 +149,10 @@ def _check_added_keys(config_name: str, overrides: list[str], cfg) -> None:
             # agent.optical.observer.<key>: the optical-model agent's observer, agent=phase_diversity's keys
             target, path = agent_config("phase_diversity"), key.removeprefix(OBSERVER)
         if OmegaConf.select(target, path, default="__absent__") == "__absent__":
+            guess = close_key(key, base) if target is base and path == key else None
+            hint = f"did you mean {guess}? " if guess else ""
             raise ConfigError(f"{ov.input_line.split('=')[0]}: {key} is not a config key, so nothing would read it "
-                              "(check its spelling; `po4ncpa <subcommand> --cfg job` lists them)")
+                              f"({hint}check its spelling; `po4ncpa <subcommand> --cfg job` lists them)")
 
 
 def check_overrides(config_name: str, overrides: list[str], multirun: bool):

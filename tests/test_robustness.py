@@ -729,8 +729,9 @@ CASES: list[Case] = [
          "configs (local=<name> in conf/local/ or $PO4NCPA_CONF_DIR/local/); choose a subcommand's config with "
          "`po4ncpa <subcommand>`"),
     Case("unknown-key", "misspelt key", ["inspect", "telescope.pupil_pixel=64"],
-         f"po4ncpa: error: telescope.pupil_pixel {NOT_KEY}"),
-    Case("unknown-top-key", "unknown top-level key", ["train", "episodes=3"], f"po4ncpa: error: episodes {NOT_KEY}"),
+         f"po4ncpa: error: telescope.pupil_pixel {NOT_KEY.replace('(check', '(did you mean telescope.pupil_pixels? check')}"),
+    Case("unknown-top-key", "unknown top-level key", ["train", "episodes=3"],
+         f"po4ncpa: error: episodes {NOT_KEY.replace('(check', '(did you mean train.episodes? check')}"),
     Case("unknown-option", "unknown option of a config group", ["inspect", "coronagraph=foo"],
          "po4ncpa: error: coronagraph=foo is not an option; choose one of: none, svc, vvc"),
     Case("unknown-sweep-value", "one bad value in a multirun sweep", ["inspect", "-m", "coronagraph=svc,bogus"],
@@ -840,11 +841,11 @@ CASES: list[Case] = [
          ["evaluate", "-m", "run={tmp}/nowhere", "eval.static.episodes=1,0", "hydra.sweep.dir={tmp}/sweep"],
          "po4ncpa: error: eval.static.episodes=0 is not allowed: must be an integer in [1, 10000000]", check=no_sweep_dir),
     Case("plus-misspelt-key", "a misspelt key added with `+`", ["train", "+agent.hmin=3"],
-         "po4ncpa: error: +agent.hmin: agent.hmin is not a config key, so nothing would read it (check its spelling; "
-         "`po4ncpa <subcommand> --cfg job` lists them)"),
+         "po4ncpa: error: +agent.hmin: agent.hmin is not a config key, so nothing would read it (did you mean agent.h_min? "
+         "check its spelling; `po4ncpa <subcommand> --cfg job` lists them)"),
     Case("force-add-misspelt-key", "a misspelt key forced in with `++`", ["train", "++agent.hmin=3"],
-         "po4ncpa: error: ++agent.hmin: agent.hmin is not a config key, so nothing would read it (check its spelling; "
-         "`po4ncpa <subcommand> --cfg job` lists them)"),
+         "po4ncpa: error: ++agent.hmin: agent.hmin is not a config key, so nothing would read it (did you mean "
+         "agent.h_min? check its spelling; `po4ncpa <subcommand> --cfg job` lists them)"),
     Case("range-episodes", "zero training episodes", ["train", "train.episodes=0"],
          "po4ncpa: error: train.episodes=0 is not allowed: must be an integer in [1, 10000000]"),
     Case("range-budget", "negative time budget", ["train", "train.max_minutes=-5"],

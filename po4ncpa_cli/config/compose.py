@@ -256,6 +256,34 @@ def _is_config_key(tree: dict, key: str) -> bool:
     return True
 
 
+def close_key(key: str, cfg: DictConfig) -> Optional[str]:
+    """The key of ``cfg`` a misspelt ``key`` most likely meant: one ending in ``.key`` (a section
+    left out), else the closest dotted path (:func:`difflib.get_close_matches`, ratio >= 0.8); None."""
+    import difflib
+
+    paths = leaf_paths(OmegaConf.to_container(cfg, resolve=False))
+    paths += sorted({p.rsplit(".", 1)[0] for p in paths if "." in p})
+    suffix = [p for p in paths if p.endswith("." + key)]
+    if len(suffix) == 1:
+        return suffix[0]
+    close = difflib.get_close_matches(key, paths, n=1, cutoff=0.8)
+    return close[0] if close else None
+
+
+def _with_suggestion(error: ConfigError, config_name: str, overrides: Sequence[str]) -> ConfigError:
+    """``error`` with "did you mean <key>?" when it names a key that is not in the config and the
+    config without that override has a close one."""
+    m = re.match(r"(\S+) is not a config key \(", str(error))
+    if not m:
+        return error
+    rest = [o for o in overrides if o.split("=", 1)[0].lstrip("+~") != m.group(1)]
+    try:
+        guess = close_key(m.group(1), _hydra_compose(config_name, rest))
+    except ConfigError:
+        return error
+    return ConfigError(str(error).replace(" (check", f" (did you mean {guess}? check", 1)) if guess else error
+
+
 def _hydra_compose(config_name: str, overrides: Sequence[str], return_hydra_config: bool = False) -> DictConfig:
     """Hydra's compose of ``conf/<config_name>.yaml`` with ``overrides`` as given (no site-config
     search, no checks); :class:`ConfigError` with one line for Hydra's errors."""
@@ -269,9 +297,10 @@ def _hydra_compose(config_name: str, overrides: Sequence[str], return_hydra_conf
             return hydra_compose(config_name=config_name, overrides=list(overrides),
                                  return_hydra_config=return_hydra_config)
     except Exception as exc:  # Hydra raises several types; all are user mistakes here.
-        raise _translate_hydra_error(exc) from None
+        error = _translate_hydra_error(exc)
     finally:
         GlobalHydra.instance().clear()
+    raise _with_suggestion(error, config_name, overrides) from None
 
 
 def compose(config_name: str = "system", overrides: Sequence[str] = (), return_hydra_config: bool = False,
