@@ -155,6 +155,30 @@ def _check_added_keys(config_name: str, overrides: list[str], cfg) -> None:
                               f"({hint}check its spelling; `po4ncpa <subcommand> --cfg job` lists them)")
 
 
+def _asks_job_config(args: Sequence[str]) -> bool:
+    """``--cfg job`` (``-c job``, ``--cfg=job``) among the arguments."""
+    return any(a in ("--cfg", "-c") and b == "job" for a, b in zip(args, args[1:])) or "--cfg=job" in args
+
+
+def _print_evaluation_config(overrides: list[str]) -> None:
+    """``po4ncpa evaluate run=<run> --cfg job``: the config the evaluation will use (the run's
+    system and agent with the evaluation's keys), not the defaults Hydra would print; exits."""
+    from omegaconf import OmegaConf
+
+    from .commands.evaluate import evaluation_job
+    from .io.resume import resolve_latest
+
+    try:
+        composed = compose("evaluate", overrides, extra_checks=subcommand_checks("evaluate"))
+        run = resolve_latest(OmegaConf.select(composed, "run", throw_on_missing=False), "checkpoints/latest.pt",
+                             "train run")
+        cfg = evaluation_job(run, overrides)[0]
+    except (ConfigError, UserError) as exc:
+        fail(str(exc))
+    print(OmegaConf.to_yaml(cfg), end="")
+    sys.exit(0)
+
+
 def check_overrides(config_name: str, overrides: list[str], multirun: bool):
     """Compose and validate as the job will, the subcommand's own range checks included, every
     job of a sweep before the first starts; raises :class:`ConfigError` with one line. Returns
@@ -401,6 +425,8 @@ def _main(argv: Optional[Sequence[str]] = None) -> None:
             fail(str(exc))
         sys.exit(0)
     overrides, multirun, runs_job = split_overrides(rest)
+    if sub == "evaluate" and not multirun and _asks_job_config(rest):
+        _print_evaluation_config(overrides)
     if sub == "train":
         try:
             rest = expand_resume(rest, overrides, multirun)

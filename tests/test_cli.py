@@ -66,6 +66,22 @@ def test_cfg_job_prints_composed_config():
     assert "type: vvc" in res.stdout and "mode: dynamic" in res.stdout and "pupil_pixels: 128" in res.stdout
 
 
+def test_evaluate_cfg_job_prints_the_runs_own_config(tmp_path):
+    """``po4ncpa evaluate run=<run> --cfg job``: the run's telescope, coronagraph and DM, not the
+    defaults; the evaluation's overrides on top."""
+    from po4ncpa_cli.config import compose
+    from po4ncpa_cli.config.compose import to_yaml
+
+    run = tmp_path / "run"
+    (run / ".hydra").mkdir(parents=True)
+    (run / ".hydra" / "config.yaml").write_text(to_yaml(compose("train", ["telescope=tiny", "coronagraph=vvc",
+                                                                          "dm.gain=0.9"])))
+    res = po4ncpa("evaluate", f"run={run}", "eval.static.episodes=7", "--cfg", "job")
+    assert res.returncode == 0, res.stderr
+    assert "pupil_pixels: 48" in res.stdout and "type: vvc" in res.stdout and "gain: 0.9" in res.stdout
+    assert "episodes: 7" in res.stdout and f"run: {run}" in res.stdout
+
+
 @pytest.mark.parametrize("sub", ["train", "evaluate"])
 def test_help_lists_the_subcommands_groups_and_each_keys_yaml_comment(sub, capsys):
     from po4ncpa_cli.cli import main

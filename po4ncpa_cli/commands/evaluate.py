@@ -194,15 +194,13 @@ def terminate_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
-def evaluate_run(run_dir, overrides: Sequence[str] = (), composed: Optional[DictConfig] = None,
-                 log=print) -> tuple[Path, dict[str, Any]]:
-    """``po4ncpa evaluate run=<run_dir> <overrides>`` from Python: ``(eval_dir, summary)``.
-
-    ``composed``: the composed ``evaluate`` config when the caller has it (the CLI); otherwise it
-    is composed here from ``overrides`` exactly as the CLI does. Writes the report unless
-    ``evaluate.report=false``. An interrupt (Ctrl-C, SIGTERM) keeps the finished batches for a
-    resume; an eval directory still empty is removed.
-    """
+def evaluation_job(run_dir, overrides: Sequence[str] = (), composed: Optional[DictConfig] = None
+                   ) -> tuple[DictConfig, DictConfig, Path, bool]:
+    """What ``po4ncpa evaluate run=<run_dir> <overrides>`` will use: ``(config, run config, run
+    directory, no run)``, the config being the run's own system and agent (the run config) with
+    the evaluation's keys and the overrides (``run=none``: the composed system; the run directory
+    is then where its evaluations go). ``composed``: the composed ``evaluate`` config, if the
+    caller has it."""
     no_run = is_no_run(run_dir)
     if composed is None:
         composed = compose("evaluate", [o for o in overrides if not o.startswith("run=")]
@@ -214,12 +212,23 @@ def evaluate_run(run_dir, overrides: Sequence[str] = (), composed: Optional[Dict
                                     if k not in EVAL_KEYS})
         cfg = evaluation_config(run_cfg, composed, overrides)
         cfg.run = None
-        run_dir = Path("outputs") / "evaluate" / f"{cfg.coronagraph.type}_{cfg.ncpa.mode}"
-    else:
-        run_cfg = load_run_config(run_dir)
-        cfg = evaluation_config(run_cfg, composed, overrides)
-        run_dir = Path(str(run_dir))
-        cfg.run = str(run_dir.resolve())  # the run itself, not `latest` (which may later name another run)
+        return cfg, run_cfg, Path("outputs") / "evaluate" / f"{cfg.coronagraph.type}_{cfg.ncpa.mode}", True
+    run_cfg = load_run_config(run_dir)
+    cfg = evaluation_config(run_cfg, composed, overrides)
+    cfg.run = str(Path(str(run_dir)).resolve())  # the run itself, not `latest` (which may later name another run)
+    return cfg, run_cfg, Path(str(run_dir)), False
+
+
+def evaluate_run(run_dir, overrides: Sequence[str] = (), composed: Optional[DictConfig] = None,
+                 log=print) -> tuple[Path, dict[str, Any]]:
+    """``po4ncpa evaluate run=<run_dir> <overrides>`` from Python: ``(eval_dir, summary)``.
+
+    ``composed``: the composed ``evaluate`` config when the caller has it (the CLI); otherwise it
+    is composed here from ``overrides`` exactly as the CLI does. Writes the report unless
+    ``evaluate.report=false``. An interrupt (Ctrl-C, SIGTERM) keeps the finished batches for a
+    resume; an eval directory still empty is removed.
+    """
+    cfg, run_cfg, run_dir, no_run = evaluation_job(run_dir, overrides, composed)
     check_memory(cfg, len(controller_labels(cfg)) * batch_episodes(cfg, Protocol.from_config(cfg)),
                  "evaluate.batch_episodes (times the controllers)")
     out_dir = cfg.evaluate.get("out_dir")
