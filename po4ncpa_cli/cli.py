@@ -172,7 +172,7 @@ def _print_evaluation_config(overrides: list[str]) -> None:
         composed = compose("evaluate", overrides, extra_checks=subcommand_checks("evaluate"))
         run = resolve_latest(OmegaConf.select(composed, "run", throw_on_missing=False), "checkpoints/latest.pt",
                              "train run")
-        cfg = evaluation_job(run, overrides)[0]
+        cfg = evaluation_job(run, overrides, composed)[0]
     except (ConfigError, UserError) as exc:
         fail(str(exc))
     print(OmegaConf.to_yaml(cfg), end="")
