@@ -165,14 +165,11 @@ def _print_evaluation_config(overrides: list[str]) -> None:
     system and agent with the evaluation's keys), not the defaults Hydra would print; exits."""
     from omegaconf import OmegaConf
 
-    from .commands.evaluate import evaluation_job
-    from .io.resume import resolve_latest
+    from .commands.evaluate import evaluation_job, run_target
 
     try:
         composed = compose("evaluate", overrides, extra_checks=subcommand_checks("evaluate"))
-        run = resolve_latest(OmegaConf.select(composed, "run", throw_on_missing=False), "checkpoints/latest.pt",
-                             "train run")
-        cfg = evaluation_job(run, overrides, composed)[0]
+        cfg = evaluation_job(run_target(composed), overrides, composed)[0]
     except (ConfigError, UserError) as exc:
         fail(str(exc))
     print(OmegaConf.to_yaml(cfg), end="")

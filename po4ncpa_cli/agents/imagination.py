@@ -68,6 +68,20 @@ def clip_command(a: torch.Tensor, max_command: float, straight_through: bool) ->
     return a + (clipped - a).detach() if straight_through else clipped
 
 
+def other_member(rng: np.random.Generator, n_members: int, member: int) -> int:
+    """A second ensemble member, drawn uniformly among those other than ``member`` (``member = -1``,
+    the ensemble mean, is treated as member 0)."""
+    other = int(rng.integers(n_members - 1))
+    return other + (other >= max(member, 0))
+
+
+def member_disagreement(o: torch.Tensor, o_other: torch.Tensor) -> torch.Tensor:
+    """``(B,)`` ``||o - o'|| / sqrt(2)`` of two members' predictions ``(B, ny, nx)``: half their
+    squared difference is an unbiased estimate of the members' variance, at the cost of one
+    member, not all."""
+    return torch.sqrt(0.5 * ((o - o_other) ** 2).sum(dim=(-2, -1)) + 1e-12)
+
+
 def imagine(policy: Policy, dynamics: DynamicsEnsemble, state: dict[str, torch.Tensor], horizon: int,
             history: int, relative: bool, leak: float, model: str, rng: np.random.Generator,
             max_command: float = math.inf, straight_through: bool = False, disagreement: bool = False) -> Rollout:
@@ -95,12 +109,9 @@ def imagine(policy: Policy, dynamics: DynamicsEnsemble, state: dict[str, torch.T
             member = int(rng.integers(dynamics.n_members))
             o_next = dynamics(o_t, o_tm1, context, command, member=member)
         if disagreement:
-            # A second member, drawn among the others: half the squared difference of two members
-            # is an unbiased estimate of their variance, at the cost of one member, not all.
-            other = int(rng.integers(dynamics.n_members - 1))
-            other += other >= max(member, 0)
+            other = other_member(rng, dynamics.n_members, member)
             o_other = dynamics(o_t, o_tm1, context, command, member=other)
-            out.disagreements.append(torch.sqrt(0.5 * ((o_next - o_other) ** 2).sum(dim=(-2, -1)) + 1e-12))
+            out.disagreements.append(member_disagreement(o_next, o_other))
         out.predictions.append(o_next)
         out.increments.append(delta)
         out.commands.append(a_t)

@@ -157,6 +157,15 @@ def focal_mask(image_shape: tuple[int, int], radius: Optional[float]) -> np.ndar
     return r <= float(radius) * min(nx, ny) / 2
 
 
+def reward_region(spec: AgentSpec, device) -> Optional[torch.Tensor]:
+    """The dark-hole reward's region as loss weights ``(ny, nx)`` (mask / sqrt(pixels)), or None
+    under the sharpening reward."""
+    if spec.reward_mask is None:
+        return None
+    region = np.asarray(spec.reward_mask, dtype=np.float32)
+    return torch.as_tensor(region / np.sqrt(region.sum()), device=device)
+
+
 class ObsTransform:
     """The agent's observation (module docstring): photons ``(..., ny, nx)`` -> float32."""
 
@@ -280,14 +289,10 @@ class Po4ncpaAgent(ScaledAgent):
         self.dither_std = float(cfg.get("dither_std", 0.0))
         self.mask = focal_mask(tuple(spec.image_shape), None if cfg.obs_mask_radius is None else float(cfg.obs_mask_radius))
         self.transform = ObsTransform(spec, str(cfg.obs_transform), float(cfg.obs_scale), self.mask)
-        #: The dark-hole reward's region as loss weights (mask / sqrt(pixels)), or None (sharpening).
-        self.region = None
-        if spec.reward_mask is not None:
-            if str(cfg.obs_transform) != "linear":
-                raise ValueError(f"reward=dark_hole needs agent.obs_transform=linear (not {cfg.obs_transform}): its "
-                                 "loss is linear in the predicted intensity")
-            region = np.asarray(spec.reward_mask, dtype=np.float32)
-            self.region = torch.as_tensor(region / np.sqrt(region.sum()), device=self.device)
+        if spec.reward_mask is not None and str(cfg.obs_transform) != "linear":
+            raise ValueError(f"reward=dark_hole needs agent.obs_transform=linear (not {cfg.obs_transform}): its "
+                             "loss is linear in the predicted intensity")
+        self.region = reward_region(spec, self.device)
         net = cfg.network
         conditioning = str(net.get("conditioning", "additive"))  # absent from runs recorded before FiLM
         with torch.random.fork_rng(devices=[]):

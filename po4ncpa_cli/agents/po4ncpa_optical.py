@@ -53,9 +53,9 @@ from ..config.sections import section
 from ..metrics import FIRST_KEPT_FRAME
 from .base import AgentSpec
 from .calibration import fit_calibration, fit_registration
-from .imagination import Rollout, clip_command, rollout_loss
+from .imagination import Rollout, clip_command, member_disagreement, other_member, rollout_loss
 from .phase_diversity import PhaseDiversity
-from .po4ncpa import STREAM_AGENT, ScaledAgent, focal_mask
+from .po4ncpa import STREAM_AGENT, ScaledAgent, focal_mask, reward_region
 
 #: Static NCPA: the mean of an episode's last this many estimates is taken as its NCPA.
 LATE_ESTIMATES = 5
@@ -110,10 +110,7 @@ class OpticalPo4ncpa(ScaledAgent):
         self.k = int(oc.policy_estimates)
         self.leak = float(cfg.leak)
         self.mask = focal_mask(tuple(spec.image_shape), None if cfg.obs_mask_radius is None else float(cfg.obs_mask_radius))
-        self.region = None
-        if spec.reward_mask is not None:
-            region = np.asarray(spec.reward_mask, dtype=np.float32)
-            self.region = torch.as_tensor(region / np.sqrt(region.sum()), device=self.device)
+        self.region = reward_region(spec, self.device)
         self.registration = None  # (rotation_deg, (shift_x, shift_y)) once fitted
         self._build_observer()
         members = int(cfg.ensemble_size)
@@ -320,10 +317,8 @@ class OpticalPo4ncpa(ScaledAgent):
             shape = lambda g: torch.cat([a * g, extra], dim=1)  # noqa: E731
             o = self._images(phi - shape(gains[member]), member)
             if float(cfg.disagreement_penalty) > 0 and members > 1:
-                other = int(self.rng.integers(members - 1))
-                other += other >= member
-                o2 = self._images(phi - shape(gains[other]), other)
-                out.disagreements.append(torch.sqrt(0.5 * ((o - o2) ** 2).sum(dim=(-2, -1)) + 1e-12))
+                other = other_member(self.rng, members, member)
+                out.disagreements.append(member_disagreement(o, self._images(phi - shape(gains[other]), other)))
             out.predictions.append(o)
             out.increments.append(delta)
             out.commands.append(a)

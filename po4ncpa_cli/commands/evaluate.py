@@ -194,6 +194,11 @@ def terminate_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
+def run_target(cfg: DictConfig) -> str:
+    """The ``run=`` of a composed ``evaluate`` config, ``latest`` resolved to the newest train run."""
+    return resolve_latest(OmegaConf.select(cfg, "run", throw_on_missing=False), "checkpoints/latest.pt", "train run")
+
+
 def evaluation_job(run_dir, overrides: Sequence[str] = (), composed: Optional[DictConfig] = None
                    ) -> tuple[DictConfig, DictConfig, Path, bool]:
     """What ``po4ncpa evaluate run=<run_dir> <overrides>`` will use: ``(config, run config, run
@@ -291,8 +296,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     """Entry point of ``po4ncpa evaluate`` (a Hydra task): user mistakes exit 2 with one line."""
     from hydra.core.hydra_config import HydraConfig
 
-    run_value = resolve_latest(OmegaConf.select(cfg, "run", throw_on_missing=False), "checkpoints/latest.pt",
-                               "train run")
+    run_value = run_target(cfg)
     if not is_no_run(run_value):
         load_run_config(run_value)  # one-line errors before anything else
     overrides = list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else []
