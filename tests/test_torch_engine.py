@@ -363,3 +363,40 @@ def test_engine_options_come_from_the_config():
                              "sim.torch_rank_rtol=1e-4"])
     engine = make_engine(cfg, cached_optics("telescope=tiny"))
     assert (engine.method, engine.rank_rtol) == ("transforms", 1e-4)
+
+
+def flow_shift_px(before: np.ndarray, after: np.ndarray) -> np.ndarray:
+    """The translation ``(x, y)`` in pixels that best maps ``before`` onto ``after`` (both
+    ``(N, N)``, HCIPy's shaped order ``(y, x)``): ``after(x) ~ before(x - s)``, searched in
+    quarter pixels by cubic interpolation on the inner half (the piston each screen had removed
+    left out)."""
+    from scipy.ndimage import shift as nd_shift
+
+    N = before.shape[0]
+    inner = slice(N // 4, N - N // 4)
+    best = (np.inf, None)
+    for sx in np.arange(-6, 6.01, 0.25):
+        for sy in np.arange(-6, 6.01, 0.25):
+            d = (after - nd_shift(before, (sy, sx), order=3))[inner, inner]
+            rms = float(np.sqrt(np.mean((d - d.mean()) ** 2)))
+            if rms < best[0]:
+                best = (rms, np.array([sx, sy]))
+    return best[1]
+
+
+@pytest.mark.parametrize("direction_deg", [0.0, 90.0])
+def test_frozen_flow_moves_towards_the_wind_direction_on_both_engines(direction_deg):
+    # 10 m/s at 10 Hz on the tiny telescope's grid: v dt / dx pixels per frame towards
+    # wind_direction_deg (0: +x, 90: +y). The two engines draw different screens but must move
+    # them the same way: a model of the NCPA's motion learnt on one holds on the other.
+    optics, ncpa, _ = frozen_flow(10.0, direction_deg, n=1)
+    N, dx = ncpa.N, float(optics.pupil_grid.delta[0])
+    angle = np.radians(direction_deg)
+    expected = 10.0 * 0.1 / dx * np.array([np.cos(angle), np.sin(angle)])
+    torch_frames = [ncpa._window(np.arange(1), t).double().numpy()[0] for t in (0, 1)]
+    ref = NcpaScreen(optics, ncpa_spec("ncpa=dynamic", f"ncpa.wind_direction_deg={direction_deg}"), 0.1)
+    ref.reset(episode_seed(0, 0, STREAM_NCPA))
+    hcipy_frames = [ref.opd.reshape(N, N), ref.next_opd.reshape(N, N)]
+    for frames in (torch_frames, hcipy_frames):
+        # quarter-pixel search: within 0.25 px of the truth on each axis
+        np.testing.assert_allclose(flow_shift_px(*frames), expected, atol=0.25)

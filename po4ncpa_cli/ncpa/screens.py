@@ -4,7 +4,8 @@
   (HCIPy ``FiniteAtmosphericLayer``, oversampling ``ncpa.oversampling`` to keep the low orders of
   L0 = 500 m).
 * ``dynamic``: one frozen-flow layer (HCIPy ``InfiniteAtmosphericLayer``) moving at
-  ``ncpa.wind_speed_m_s``, sampled every frame (``1 / camera.frame_rate_hz`` seconds).
+  ``ncpa.wind_speed_m_s`` towards ``ncpa.wind_direction_deg`` (0: +x, 90: +y), sampled every
+  frame (``1 / camera.frame_rate_hz`` seconds).
 
 Every screen is piston-removed (aperture-weighted) and, if ``ncpa.target_rms_nm`` is set, rescaled
 to that RMS. A screen is a pure function of its seed: episode ``k`` of base seed ``s`` uses
@@ -31,6 +32,8 @@ STREAM_AO = 5
 STREAM_ACTION_SCALE = 101
 #: Screens of the per-mode NCPA statistics of the phase-diversity controller's prior.
 STREAM_PRIOR = 102
+#: Sequences of the phase-diversity controller's model of the NCPA's motion (estimate_motion).
+STREAM_MOTION = 103
 
 
 def episode_seed(seed: int, episode: int, stream: int) -> np.random.SeedSequence:
@@ -77,7 +80,10 @@ class NcpaScreen:
         if self.dynamic:
             angle = np.radians(float(self.spec.wind_direction_deg))
             velocity = float(self.spec.wind_speed_m_s) * np.array([np.cos(angle), np.sin(angle)])
-            self._layer = hcipy.InfiniteAtmosphericLayer(grid, cn2, L0, velocity, seed=rng)
+            # HCIPy's layer velocity is that of the pupil over the screen: the screen, seen from
+            # the pupil, moves the other way. The NCPA flows towards wind_direction_deg (as on the
+            # torch engine), so the layer is given -velocity.
+            self._layer = hcipy.InfiniteAtmosphericLayer(grid, cn2, L0, -velocity, seed=rng)
         else:
             self._layer = hcipy.FiniteAtmosphericLayer(grid, cn2, L0, oversampling=int(self.spec.oversampling), seed=rng)
         self.frame = 0
