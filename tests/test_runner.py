@@ -24,14 +24,16 @@ from .test_evaluate import make_dummy_run
 #: into a whole photon. Tolerance 1e-8 relative: float64 arithmetic summed in another order by
 #: one BLAS thread instead of two (make test's workers) moves them by up to 3.7e-9 (measured: the
 #: median RMSE of fitting + delay on the frozen-flow screen; the float32 frames' sum 1.0e-9),
-#: the figures are pinned to catch a changed computation, not a changed rounding.
+#: the figures are pinned to catch a changed computation, not a changed rounding. Pinned again
+#: (2026-12-18) when the HCIPy engine's frozen flow was turned to move towards
+#: ncpa.wind_direction_deg, as the torch engine's does (it had moved the other way).
 PINNED = {
-    "open_loop": {"strehl_percent": 87.59404377863085, "median_rmse_nm": 612.7964848914421,
-                  "images_sum": 8403877695.34977, "mean_psf_sum": 10570448473.69039},
-    "fitting": {"strehl_percent": 98.73580718547305, "median_rmse_nm": 0.0,
-                "images_sum": 4554104210.031992, "mean_psf_sum": 10560240156.018356},
-    "fitting_delay": {"strehl_percent": 98.70002773089546, "median_rmse_nm": 34.12248586529591,
-                      "images_sum": 4566385224.418705, "mean_psf_sum": 10560232639.688522},
+    "open_loop": {"strehl_percent": 86.8644352779887, "median_rmse_nm": 633.0578574619639,
+                  "images_sum": 8729648954.498947, "mean_psf_sum": 10569791303.229607},
+    "fitting": {"strehl_percent": 98.46356634128082, "median_rmse_nm": 0.0,
+                "images_sum": 4606110351.1654625, "mean_psf_sum": 10560335419.69495},
+    "fitting_delay": {"strehl_percent": 98.4372283999172, "median_rmse_nm": 25.66932046918309,
+                      "images_sum": 4619704485.846794, "mean_psf_sum": 10560264427.814919},
 }
 
 
