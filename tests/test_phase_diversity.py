@@ -161,3 +161,60 @@ def test_evaluate_without_a_run(tmp_outputs):
                                  log=lambda *a: None)
     assert summary["controller_order"][0] == "phase_diversity"
     assert summary["config"]["agent"]["model_system"] == {"dm": {"gain": 1.0}}
+
+
+def test_motion_model_predicts_the_next_frame_on_the_torch_engine():
+    """The NCPA's motion model (ncpa/statistics.estimate_motion), fitted on HCIPy frozen-flow
+    sequences of its own stream, predicts the torch engine's next frame (other screens, the
+    simulator's NCPA with the DM flat) to a fraction of the one-frame change, and its backward
+    map the previous frame: a frozen-flow screen moves by a known shift, so its modal coefficients
+    follow a linear map. The full-size system measures 13 nm against a 58 nm change (0.23); the
+    tiny one's pupil is coarser. A map of the wrong direction gives ~2 times the change."""
+    from po4ncpa_cli.config.sections import section
+    from po4ncpa_cli.ncpa.screens import STREAM_MOTION
+    from po4ncpa_cli.ncpa.statistics import estimate_motion
+
+    cfg = compose("train", [*TINY, "coronagraph=vvc", "ncpa=dynamic", "sim.engine=torch", "device=cpu",
+                            "sim.episode_steps=40"])
+    sim = Simulator(cfg, num_envs=2)
+    forward, backward, process = estimate_motion(sim.optics, section(cfg, "ncpa"), sim.optics.modes, 0,
+                                                 STREAM_MOTION, 4, 100, 1)
+    spec = AgentSpec.from_simulator(sim)
+    res = run_controllers(sim, {"open_loop": make_agent(agent_config("open_loop"), spec)}, 5, [0, 1], 30,
+                          keep_images=False)
+    phi = res["open_loop"]["ncpa_coeffs"].transpose(1, 0, 2)                     # (T, B, n) metres
+    rms = lambda e: float(np.sqrt(np.mean(np.sum(e ** 2, axis=-1))))  # noqa: E731
+    change = rms(phi[1:] - phi[:-1])
+    assert rms(phi[1:] - phi[:-1] @ forward.T) < 0.5 * change
+    assert rms(phi[:-1] - phi[1:] @ backward[1].T) < 0.5 * change
+    # the process covariance is the forward map's one-frame error on its own sequences: below the change
+    assert np.sqrt(np.trace(process)) < 0.5 * change
+
+
+def test_the_motion_model_follows_frozen_flow():
+    """Closed loop on dynamic NCPA (tiny VVC, the default noise, 30 frames, the last 15 kept): with
+    the motion model (`prediction: auto` -> `motion`, `history: auto` -> true) the residual is
+    within 30 % of fitting + delay's (an oracle one frame late), where the window's frames fitted
+    as one NCPA with no prediction leave twice as much as the motion model does (measured 62, 178
+    and 53 nm). (On the full system the motion model beats fitting + delay, 30.9 against 53.0 nm
+    behind the VVC, docs/phase-diversity.md; on the tiny pupil, 48 pixels across, with 10 nuisance
+    modes, less of the shift is captured.)"""
+    def residual(agent=()):
+        steps = 30
+        cfg = compose("train", [*SYMMETRIC, "coronagraph=vvc", "ncpa=dynamic", "sim.engine=torch", "device=cpu",
+                                f"sim.episode_steps={steps}"])
+        sim = Simulator(cfg, num_envs=4)
+        acfg = agent_config("phase_diversity")
+        acfg.extra_modes, acfg.prior_screens = 10, 16
+        for key, value in agent:
+            acfg[key] = value
+        spec = AgentSpec.from_simulator(sim)
+        ctrls = {"pd": make_agent(acfg, spec, seed=0), "fitting_delay": make_agent(agent_config("fitting_delay"), spec)}
+        res = run_controllers(sim, ctrls, 7, [0, 1], steps, keep_images=False)
+        return {name: float(np.sqrt(np.mean(np.sum((r["ncpa_coeffs"] - r["dm_coeffs"])[:, -15:] ** 2, axis=-1))))
+                for name, r in res.items()}
+
+    motion = residual()
+    static_window = residual([("prediction", "none"), ("history", False)])
+    assert motion["pd"] < 1.3 * motion["fitting_delay"]
+    assert static_window["pd"] > 2 * motion["pd"]

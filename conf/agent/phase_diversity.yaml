@@ -15,9 +15,11 @@ frame_decay: 1.0
 # What the frames that left the window leave behind: false, nothing (each fit's prior is the
 # NCPA's own statistics); true, their information linearised at the estimate when they left (a
 # Gaussian prior, the window's sliding-window filter), moved one frame per frame by the NCPA's
-# motion for dynamic NCPA (an AR(1) per mode whose one-frame change is the RMS change over the
-# prior's screens; its variance times process_noise_scale). Needs window >= 1.
-history: false
+# motion for dynamic NCPA (with `prediction: motion` by its motion model, whose one-frame error
+# covariance times process_noise_scale is the process noise: a Kalman filter; otherwise an AR(1)
+# per mode whose one-frame change is the RMS change over the prior's screens, its variance times
+# process_noise_scale); auto: true with `prediction: motion`, else false. Needs window >= 1.
+history: auto
 process_noise_scale: 1.0
 # Nuisance modes estimated beside the DM's (the next Noll indices, never commanded): the part of
 # the aberration above the DM's modes otherwise biases the fit.
@@ -54,9 +56,15 @@ probe_nm: 0.0
 gain: 1.0
 # Prediction against the one-frame delay: none | linear (the estimate plus the least-squares slope
 # of the last `prediction_frames` estimates times the lead: one frame plus the window's mean age) |
-# auto (linear for dynamic NCPA, none for static).
+# motion (dynamic NCPA: a model of the NCPA's motion, linear maps of its modal coefficients
+# fitted on `motion_sequences` frozen-flow sequences of `motion_frames` frames of the model
+# system, a seed stream of their own: each frame of the window is fitted as that motion of the
+# newest frame's NCPA, and the command is its one-frame prediction) |
+# auto (motion for dynamic NCPA, linear if window is 0; none for static).
 prediction: auto
 prediction_frames: 8
+motion_sequences: 4
+motion_frames: 400
 # The controller's model system: the simulated system with these keys replaced, so that a model
 # can be wrong on purpose, e.g. `+agent.model_system.dm.gain=1.0` on a system with dm.gain=0.9.
 # Sections: telescope, coronagraph, dm, camera, ncpa (the prior's statistics).

@@ -27,11 +27,19 @@ an episode's first frame ``first_starts`` starts (zero and draws of the even par
 prior); later the previous estimate and, with ``flip_restart``, the same with its even part
 flipped; the start of lowest cost wins. A fit whose reduced chi-square exceeds ``restart_chi2``
 gets the first frame's starts again. With ``history``, the frames that left the window stay as
-their linearised information (a Gaussian prior, moved frame by frame by an AR(1) per mode for
-dynamic NCPA) instead of the NCPA's own statistics. Command: the estimate of the commanded modes
-(divided by the model's DM gain); with ``prediction: linear`` (dynamic NCPA) plus the
+their linearised information (a Gaussian prior) instead of the NCPA's own statistics. Command:
+the estimate of the commanded modes (divided by the model's DM gain); plus ``probe_nm`` of a
+known alternating probe on the even modes, if set.
+
+Dynamic NCPA, ``prediction: motion`` (the default; :func:`~po4ncpa_cli.ncpa.statistics.estimate_motion`):
+frozen flow moves the screen by a known shift per frame, so its modal coefficients follow linear
+maps, fitted on the model system's own sequences: ``phi_{t+1} ~ F phi_t`` (error covariance
+``Q``) and ``phi_{t-j} ~ B_j phi_t``. Frame ``s`` of the window is fitted as ``B_{t-s} phi_t`` (the
+unknown is the newest frame's NCPA), ``history`` (``auto``: on) moves the old frames' prior by
+``F`` and ``Q`` (a Kalman filter), the next fit starts from ``F phi_t`` and the command is
+``F phi_t``: the next frame's NCPA, predicted. ``prediction: linear`` instead adds the
 least-squares slope of the last ``prediction_frames`` estimates times the lead (one frame plus
-the window's mean age); plus ``probe_nm`` of a known alternating probe on the even modes, if set.
+the window's mean age), with ``history`` an AR(1) per mode.
 """
 
 from __future__ import annotations
@@ -48,7 +56,7 @@ from ..errors import ConfigError
 from ..metrics import mode_classes
 from .base import Agent, AgentSpec
 
-PREDICTIONS = ("auto", "none", "linear")
+PREDICTIONS = ("auto", "none", "linear", "motion")
 
 
 #: The sections of the system a controller's model may change (``agent.model_system``).
@@ -103,8 +111,18 @@ class PhaseDiversity(Agent):
         m = self.model
         ncpa = section(model_cfg, "ncpa")
         prediction = str(cfg.prediction)
-        self.prediction = ("linear" if ncpa.mode == "dynamic" else "none") if prediction == "auto" else prediction
+        if prediction not in PREDICTIONS:
+            raise ConfigError(f"agent.prediction={prediction} is not allowed: choose one of {', '.join(PREDICTIONS)}")
+        if str(cfg.history) not in ("auto", "True", "False"):
+            raise ConfigError(f"agent.history={cfg.history} is not allowed: choose one of true, false, auto")
+        # auto: the motion model for dynamic NCPA (it needs a window), else the linear extrapolation
+        auto = ("motion" if self.window >= 1 else "linear") if ncpa.mode == "dynamic" else "none"
+        self.prediction = auto if prediction == "auto" else prediction
         self.prediction_frames = int(cfg.prediction_frames)
+        #: ``prediction: motion``: the NCPA's motion model (forward ``(n, n)``, backward ``(window, n, n)``).
+        self.forward = self.backward = None
+        if self.prediction == "motion":
+            self._build_motion(optics, ncpa, cfg, seed)
         self.frame_decay = float(cfg.frame_decay)
         self.restart_chi2 = float(cfg.restart_chi2)
         camera = optics.camera
@@ -116,9 +134,10 @@ class PhaseDiversity(Agent):
         self.prior_std = torch.as_tensor(std * m.phase_per_m * float(cfg.prior_scale), dtype=torch.float64,
                                          device=m.device).clamp(min=1e-12)
         #: ``history``: frames that left the window are kept as linearised information (else forgotten).
-        self.history = bool(cfg.history)
+        history = cfg.history
+        self.history = self.prediction == "motion" if str(history) == "auto" else bool(history)
         self.change_var = self.rho = None
-        if self.history and ncpa.mode == "dynamic":
+        if self.history and ncpa.mode == "dynamic" and self.forward is None:  # else the motion model moves it
             change = estimate_mode_std(optics, ncpa, int(cfg.prior_screens), int(seed), modes=m.modes,
                                        stream=STREAM_PRIOR, one_frame_change=True)
             delta2 = torch.as_tensor((change * m.phase_per_m) ** 2 * float(cfg.process_noise_scale),
@@ -140,6 +159,29 @@ class PhaseDiversity(Agent):
         #: Lost estimates replaced by a restart (since the controller was built).
         self.restarts = 0
         self.begin_episode(None, None)
+
+    def _build_motion(self, optics, ncpa, cfg, seed: int) -> None:
+        """The NCPA's motion as modal linear maps fitted on the model system's own frozen-flow
+        sequences (:func:`~po4ncpa_cli.ncpa.statistics.estimate_motion`, a stream of their own)."""
+        from ..ncpa.screens import STREAM_MOTION
+        from ..ncpa.statistics import estimate_motion
+
+        if ncpa.mode != "dynamic":
+            raise ConfigError("agent.prediction=motion needs dynamic NCPA (ncpa=dynamic); static NCPA does not move")
+        if self.window < 1:
+            raise ConfigError(f"agent.prediction=motion needs agent.window >= 1 (got {self.window}): the motion "
+                              "model maps each frame of the window to the newest")
+        m = self.model
+        # The maps act on radians: the same linear maps (the coefficients' units cancel).
+        forward, backward, process = estimate_motion(optics, ncpa, m.modes, int(seed), STREAM_MOTION,
+                                                     int(cfg.motion_sequences), int(cfg.motion_frames),
+                                                     self.window - 1)
+        self.forward = torch.as_tensor(forward, dtype=torch.float64, device=m.device)
+        #: Covariance ``(n, n)`` radians^2 of the motion model's one-frame error (``history``'s process noise).
+        self.process = torch.as_tensor(process * m.phase_per_m ** 2 * float(cfg.process_noise_scale),
+                                       dtype=torch.float64, device=m.device)
+        #: Oldest first, as the window's frames: ``phi_s = backward_[k] phi_t`` for frame ``k`` of ``K``.
+        self.backward = torch.as_tensor(backward[::-1].copy(), dtype=torch.float64, device=m.device)
 
     # ---- episode state -----------------------------------------------------------------------
     def begin_episode(self, obs, info):
@@ -181,14 +223,19 @@ class PhaseDiversity(Agent):
         M, K, P = y.shape
         n = c.shape[1]
         m = self.model
+        # prediction: motion: frame k's NCPA is Bk[k] c (c: the newest frame's); else all are c.
+        Bk = None if self.backward is None else self.backward[-K:]                    # (K, n, n)
         wf = w.reshape(M * K, 1, P)
         s = self.prior_std
         cost = H_frames = g_frames = None
         lam = torch.full((M,), 1e-3, dtype=torch.float64, device=c.device)  # carried across outer iterations
         for _ in range(outer):
             c0 = c
-            f0 = m.fields((c0[:, None, :] - D).reshape(M * K, n))                       # (M K, n_c, P)
+            phi0 = c0[:, None, :] if Bk is None else torch.einsum("kij,mj->mki", Bk, c0)
+            f0 = m.fields((phi0 - D).reshape(M * K, n))                                 # (M K, n_c, P)
             J = m.jacobian_frozen(f0)                                                    # (M K, n, P)
+            if Bk is not None:  # d image_k / d c = Bk[k]^T d image_k / d phi_k
+                J = torch.einsum("kji,mkjp->mkip", Bk.to(J.dtype), J.reshape(M, K, n, P)).reshape(M * K, n, P)
             H_frames = torch.bmm(J * wf, J.transpose(1, 2)).reshape(M, K, n, n)
             H = H_frames.sum(1).double() + Lam
             # Levenberg damping in prior-whitened coordinates x = c / sigma: H_x = S H S, and
@@ -198,13 +245,17 @@ class PhaseDiversity(Agent):
             def local(c):
                 """Cost ``(M,)``, gradient ``(M, n)`` and per-frame data gradients ``(M, K, n)`` of the
                 local model at ``c``."""
-                delta = (c - c0).to(m.dtype).repeat_interleave(K, dim=0)                # (M K, n)
+                dc = c - c0
+                delta = (dc.repeat_interleave(K, dim=0) if Bk is None else
+                         torch.einsum("kij,mj->mki", Bk, dc).reshape(M * K, n)).to(m.dtype)  # (M K, n)
                 f = f0 + torch.einsum("bk,kcp->bcp", delta, m.G)
                 res = y - m.images(None, fields=f).reshape(M, K, P)
                 wr = (w * res).reshape(M * K, 1, P)
                 # d cost / dc = -2 J^T W res, with J^T v = 2 mean_l Re(G_l conj(f_l) v): no Jacobian needed
                 jt = torch.einsum("kcp,bcp->bk", m.G, f.conj() * wr).real * (2.0 / f.shape[1])
                 gk = -2 * jt.reshape(M, K, n).double()
+                if Bk is not None:
+                    gk = torch.einsum("kji,mkj->mki", Bk, gk)
                 dev = (c - mu)[..., None]
                 prior = torch.bmm(Lam, dev)[..., 0]
                 cost = (w * res * res).sum(dim=(1, 2)).double() + (dev[..., 0] * prior).sum(dim=1)
@@ -252,6 +303,12 @@ class PhaseDiversity(Agent):
         """One frame of the NCPA's motion on the prior of the frames before the window: an AR(1)
         per mode, ``phi' = rho phi + w``, ``rho = 1 - delta^2 / (2 sigma^2)``, ``var w = delta^2``
         (``delta``: the RMS one-frame change; none for static NCPA)."""
+        if self.forward is not None:  # the motion model: phi' = F phi + w, cov w = Q
+            mu, Lam = self.old
+            F = self.forward
+            cov = F @ torch.linalg.inv(Lam) @ F.T + self.process
+            self.old = (mu @ F.T, torch.linalg.inv(cov))
+            return
         if self.change_var is None:
             return
         mu, Lam = self.old
@@ -298,9 +355,11 @@ class PhaseDiversity(Agent):
             c_hat, cost, H0, g0 = self._best(self._first_starts(episodes), Y, W, Ds, mu, Lam,
                                              self.first_outer_iterations, self.first_iterations)
         else:
-            starts = [self.c_hat]
+            # the previous estimate, moved one frame by the motion model if there is one
+            start = self.c_hat if self.forward is None else self.c_hat @ self.forward.T
+            starts = [start]
             if self.flip_restart:
-                starts.append(torch.where(self.even[None], -self.c_hat, self.c_hat))
+                starts.append(torch.where(self.even[None], -start, start))
             c_hat, cost, H0, g0 = self._best(starts, Y, W, Ds, mu, Lam, self.outer_iterations, self.iterations)
             # A lost estimate (reduced chi-square of the fit above restart_chi2): the first frame's
             # starts again, on the same frames and the NCPA's own prior, for those episodes.
@@ -326,6 +385,8 @@ class PhaseDiversity(Agent):
         self.estimates.append(self.c_hat)
         del self.estimates[:-max(self.prediction_frames, 1)]
         target = self.c_hat[:, :m.n_commanded]
+        if self.forward is not None:  # the estimate is of this frame's NCPA; the command meets the next
+            target = (self.c_hat @ self.forward.T)[:, :m.n_commanded]
         slope = self._slope()
         if slope is not None:
             # The estimate is of the NCPA about `age` frames ago (the window's weighted mean age);

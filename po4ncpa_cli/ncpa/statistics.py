@@ -59,3 +59,48 @@ def estimate_mode_std(optics: OpticalSystem, ncpa: NcpaSpec, n_screens: int, see
         opd = screen.next_opd - screen.opd if one_frame_change else screen.opd
         coeffs.append((opd * optics.pupil_weights) @ basis.T)
     return np.sqrt(np.mean(np.square(coeffs), axis=0))
+
+
+def estimate_motion(optics: OpticalSystem, ncpa: NcpaSpec, modes: np.ndarray, seed: int, stream: int,
+                    sequences: int, frames: int, max_lag: int,
+                    ridge: float = 1e-2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The NCPA's motion as linear maps of its modal coefficients in the basis ``modes`` ``(n, npix)``
+    (orthonormal under the aperture weights), fitted by least squares on ``sequences`` dynamic
+    sequences of ``frames`` frames of ``ncpa`` drawn from the seed stream ``stream`` (never a
+    training or evaluation screen). Returns ``forward`` ``(n, n)``, the best linear prediction of
+    the next frame's coefficients from this frame's (``phi_{t+1} ~ forward phi_t``), ``backward``
+    ``(max_lag + 1, n, n)``, of frame ``t - j``'s from frame ``t``'s (``phi_{t-j} ~ backward[j]
+    phi_t``, ``backward[0] = I``), and ``process`` ``(n, n)``, the covariance of ``forward``'s
+    one-frame error (metres squared). Frozen flow moves a screen across the pupil, so the maps mix
+    modes (a shifted defocus has tilt). ``ridge``: Tikhonov term on the change (``L - I``) with
+    the inputs whitened by their RMS per mode: the maps are applied to estimates, not to exact
+    coefficients, and shrink towards persistence (no motion) where the data do not ask for more."""
+    if ncpa.mode != "dynamic":
+        raise ValueError("estimate_motion needs dynamic NCPA")
+    screen = NcpaScreen(optics, ncpa, frame_time_s(optics.camera))
+    basis = np.asarray(modes)
+    seq = []
+    for k in range(int(sequences)):
+        screen.reset(np.random.SeedSequence([int(seed), int(stream), k]))
+        one = []
+        for _ in range(int(frames)):
+            one.append((screen.opd * optics.pupil_weights) @ basis.T)
+            screen.advance()
+        seq.append(one)
+    phi = np.asarray(seq)                                                    # (S, T, n) metres
+    n = phi.shape[2]
+    std = phi.reshape(-1, n).std(0).clip(min=1e-30)
+
+    def regress(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """``L = I + W`` ``(n, n)``, ``W`` minimising ``mean |y - x - W x|^2 + ridge |W diag(std)|^2``
+        (rows of ``x``, ``y`` are samples)."""
+        xs = x / std
+        gram = xs.T @ xs / len(xs) + float(ridge) * np.eye(n)
+        return np.eye(n) + (np.linalg.solve(gram, xs.T @ (y - x) / len(xs)) / std[:, None]).T
+
+    flat = lambda a: a.reshape(-1, n)  # noqa: E731
+    x, y = flat(phi[:, :-1]), flat(phi[:, 1:])
+    forward = regress(x, y)
+    err = y - x @ forward.T
+    backward = [np.eye(n)] + [regress(flat(phi[:, j:]), flat(phi[:, :-j])) for j in range(1, int(max_lag) + 1)]
+    return forward, np.asarray(backward), err.T @ err / len(err)
