@@ -88,8 +88,10 @@ def test_the_policy_learns_to_predict_a_moving_aberration():
     starts as the integrator on the estimate, ``(1 + lag) = 2`` frames of motion behind the NCPA
     of the frame its command acts on; through the optical model it learns to lead by them (the
     weights of a mode sum to 2: median within 0.15, each in 1.5..3) and the imagined loss falls
-    by more than half."""
-    _, _, agent = build(["ncpa=dynamic", "agent.h_min=1", "agent.h_max=1"])
+    by more than half. (The observer without its motion model, whose estimates are the window's
+    mean: the motion model's own estimates and prediction are tested in test_phase_diversity.)"""
+    _, _, agent = build(["ncpa=dynamic", "agent.h_min=1", "agent.h_max=1", "+agent.optical.observer.prediction=none"])
+    assert agent.forward is None and agent.lag == 1
     m = agent.model
     E, T = 8, 20
     rng = np.random.default_rng(0)

@@ -140,7 +140,8 @@ optical:
   # L-BFGS iterations of a calibration (per member).
   calibration_iterations: 100
   # Frames per aberration block in the calibration's likelihood (the NCPA is one unknown per block):
-  # null: the episode for static NCPA, 4 frames for dynamic.
+  # null: the episode for static NCPA; for dynamic, 1 frame where the observer has its motion model
+  # (each frame's NCPA estimated), else 4.
   frames_per_aberration: null
   # Warm-up commands: warmup_std action-scale units per mode, but at least this RMS (nm) per mode: the
   # calibration's diversity (a weak mode's gain is not identifiable from commands of its own small RMS).

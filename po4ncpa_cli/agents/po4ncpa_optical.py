@@ -17,22 +17,24 @@ model. What differs is the model and the state:
   after the warm-up they are fitted again (warm-started). Every fitted value is in
   :attr:`OpticalPo4ncpa.calibrations` (the trainer writes it to ``<run>/calibration.json``).
 * **State**: the observer of the phase-diversity controller (:class:`~.phase_diversity.PhaseDiversity`,
-  its ``optical.observer`` settings, no prediction, on the calibrated model: the members' mean
-  gains and flux) turns each frame and the DM's recent commands into an estimate ``e_t`` of the
-  NCPA's modal coefficients.
+  its ``optical.observer`` settings, on the calibrated model: the members' mean gains and flux)
+  turns each frame and the DM's recent commands into an estimate ``e_t`` of the NCPA's modal
+  coefficients; for dynamic NCPA with its motion model (``prediction: motion``, the default) a
+  Kalman filter's estimate of the newest frame's NCPA, moved one frame ahead by that model
+  (``F e_t``: the NCPA the command will meet), else ``e_t`` itself.
 * **Policy** (:class:`EstimatePolicy`): ``a_t = leak a_{t-1} + delta``, ``delta = r_t + W x_t``
-  with ``r_t = e_t / (g s) - a_{t-1}`` the residual estimate in action-scale units (``g`` the
-  calibrated gain, ``s`` the action scale) and ``x_t = [r_t, u_t - u_{t-1}, ..., u_{t-k+2} -
-  u_{t-k+1}]`` (``u = e / (g s)``, ``k = optical.policy_estimates``). ``W = 0, b = 0`` is the
-  phase-diversity controller's own command; what the policy learns is the correction, e.g. the
-  prediction that a one-frame delay asks for in dynamic NCPA.
+  with ``r_t = u_t - a_{t-1}`` the residual estimate in action-scale units, ``u = e / (g s)``
+  (``e`` moved ahead as above, ``g`` the calibrated gain, ``s`` the action scale) and
+  ``x_t = [r_t, u_t - u_{t-1}, ..., u_{t-k+2} - u_{t-k+1}]`` (``k = optical.policy_estimates``).
+  ``W = 0`` is the phase-diversity controller's own command; what the policy learns is the
+  correction (e.g. the prediction that a one-frame delay asks for, where no motion model gives it).
 * **Imagination** (:meth:`OpticalPo4ncpa.policy_step`): from real states (episode ``e``, frame ``t``
   of the replay, the command then on the DM), ``H`` steps of the policy; the image of step ``h`` is
   the calibrated model's image of ``phi(t + h + 1) - g_m a_{t+h+1}`` through member ``m`` (one drawn
   per step; a second one for the disagreement penalty), ``phi(s)`` the NCPA as the observer
   estimated it afterwards: for static NCPA the mean of the episode's last five estimates, for
-  dynamic NCPA the estimate whose window is centred on frame ``s`` (``e_{s + lag}``, ``lag`` the
-  window's mean age). The loss is :func:`~.imagination.rollout_loss` of those images in the CNN
+  dynamic NCPA the estimate of frame ``s`` (``e_{s + lag}``, ``lag`` 0 with the motion model, else
+  the window's mean age). The loss is :func:`~.imagination.rollout_loss` of those images in the CNN
   agent's observation units (``obs_scale (I - I_ref) / P``, masked), with its penalties.
 
 Warm-up (``warmup_episodes``) and exploration noise on the increment are the CNN agent's.
@@ -61,7 +63,7 @@ from .po4ncpa import STREAM_AGENT, ScaledAgent, focal_mask, reward_region
 LATE_ESTIMATES = 5
 
 #: Observer settings fixed by the agent (the policy commands; the observer only estimates).
-OBSERVER_FIXED = {"prediction": "none", "gain": 1.0, "probe_nm": 0.0}
+OBSERVER_FIXED = {"gain": 1.0, "probe_nm": 0.0}
 
 
 class EstimatePolicy(torch.nn.Module):
@@ -149,7 +151,11 @@ class OpticalPo4ncpa(ScaledAgent):
         self.nominal_gains = np.asarray(self.observer.dm_gains, dtype=float).copy()
         self.nominal_peak = float(self.model.peak_photons)
         window = int(pd_cfg.window)
-        self.lag = (window - 1) // 2 if window else 0
+        #: The observer's motion model (``prediction: motion``, dynamic NCPA) or None.
+        self.forward = None if self.observer.forward is None else self.observer.forward.float()
+        # Frames between the newest frame and the NCPA an estimate is of: 0 with the motion model
+        # (the estimate is of the newest frame's), else the window's mean age.
+        self.lag = 0 if self.forward is not None or not window else (window - 1) // 2
         self.static = section(self.spec.system, "ncpa").mode == "static"
         with torch.no_grad():
             self.reference = self.model.images(torch.zeros((1, self.model.n_total), device=self.model.device)).float()
@@ -173,7 +179,8 @@ class OpticalPo4ncpa(ScaledAgent):
     def _delta(self, estimates: torch.Tensor, a_prev: torch.Tensor) -> torch.Tensor:
         """The policy's increment ``(B, n)`` from the last estimates ``(B, m, n_total)`` radians and
         the command on the DM ``a_prev`` ``(B, n)`` action-scale units."""
-        u = estimates[..., :self.n_modes].float() / self._units()
+        ahead = estimates.float() if self.forward is None else estimates.float() @ self.forward.T
+        u = ahead[..., :self.n_modes] / self._units()
         return self.policy(u[:, -1] - a_prev, estimate_changes(u, self.k))
 
     def act(self, obs: np.ndarray, info: dict) -> np.ndarray:
@@ -239,7 +246,9 @@ class OpticalPo4ncpa(ScaledAgent):
             self._build_observer()
         block = oc.frames_per_aberration
         if block is None and not self.static:
-            block = 4
+            # a moving NCPA: one unknown per frame where the observer estimates each frame's own
+            # (its motion model), else per 4 frames around the estimate of their centre
+            block = 1 if self.forward is not None else 4
         T1 = frames.shape[1]
         size = T1 if block is None else int(block)
         n_blocks = -(-T1 // size)
