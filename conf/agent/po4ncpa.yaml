@@ -140,13 +140,14 @@ optical:
   # L-BFGS iterations of a calibration (per member).
   calibration_iterations: 100
   # Frames per aberration block in the calibration's likelihood (the NCPA is one unknown per block):
-  # null: the episode for static NCPA; for dynamic, 1 frame where the observer has its motion model
-  # (each frame's NCPA estimated), else 4.
+  # null: the episode for static NCPA, 4 frames for dynamic. At least 2: one aberration per frame
+  # absorbs any DM gain (a - g c = (a + d c) - (g + d) c), so the gains would not be fitted.
   frames_per_aberration: null
   # Warm-up commands: warmup_std action-scale units per mode, but at least this RMS (nm) per mode: the
   # calibration's diversity (a weak mode's gain is not identifiable from commands of its own small RMS).
   warmup_floor_nm: 0.0
   # Also fit the Lyot stop's rotation and shift, once, at the first calibration (minutes).
   registration: false
-  # The observer's settings (keys of conf/agent/phase_diversity.yaml; it never predicts or commands).
+  # The observer's settings (keys of conf/agent/phase_diversity.yaml; it never commands: the policy
+  # does; for dynamic NCPA its motion model predicts the NCPA the command will meet).
   observer: {}

@@ -171,6 +171,9 @@ class PhaseDiversity(Agent):
         if self.window < 1:
             raise ConfigError(f"agent.prediction=motion needs agent.window >= 1 (got {self.window}): the motion "
                               "model maps each frame of the window to the newest")
+        if int(cfg.motion_sequences) < 1 or int(cfg.motion_frames) <= self.window:
+            raise ConfigError(f"agent.motion_sequences={cfg.motion_sequences}, agent.motion_frames={cfg.motion_frames} "
+                              f"are not allowed: at least 1 sequence of more than agent.window={self.window} frames")
         m = self.model
         # The maps act on radians: the same linear maps (the coefficients' units cancel).
         forward, backward, process = estimate_motion(optics, ncpa, m.modes, int(seed), STREAM_MOTION,
@@ -214,7 +217,9 @@ class PhaseDiversity(Agent):
         ``(M, K, n_det)`` and DM shapes ``D`` ``(M, K, n)``, with the Gaussian prior of mean ``mu``
         ``(M, n)`` and precision ``Lam`` ``(M, n, n)``: ``(estimate, cost, H_0, g_0)``, the last two
         the Gauss-Newton matrix and the data gradient of the window's oldest frame at the estimate
-        (what :meth:`_fold` keeps of it once it leaves the window).
+        (what :meth:`_fold` keeps of it once it leaves the window). With the motion model ``c`` is
+        the newest frame's NCPA (frame ``k``'s is ``Bk[k] c``) and ``H_0``, ``g_0`` are with respect
+        to it; otherwise the one NCPA of all the window's frames.
 
         ``outer`` times: the model's fields at the current estimate (the expensive part, ``K``
         propagations per start), the frozen-response Jacobian and the Gauss-Newton matrix there;
@@ -300,9 +305,10 @@ class PhaseDiversity(Agent):
         self.old = (torch.linalg.solve(new, rhs[..., None])[..., 0], new)
 
     def _propagate(self) -> None:
-        """One frame of the NCPA's motion on the prior of the frames before the window: an AR(1)
-        per mode, ``phi' = rho phi + w``, ``rho = 1 - delta^2 / (2 sigma^2)``, ``var w = delta^2``
-        (``delta``: the RMS one-frame change; none for static NCPA)."""
+        """One frame of the NCPA's motion on the prior of the frames before the window: with the
+        motion model ``phi' = F phi + w``, ``cov w = Q`` (a Kalman filter's prediction step); else an
+        AR(1) per mode, ``phi' = rho phi + w``, ``rho = 1 - delta^2 / (2 sigma^2)``, ``var w = delta^2``
+        (``delta``: the RMS one-frame change); none for static NCPA."""
         if self.forward is not None:  # the motion model: phi' = F phi + w, cov w = Q
             mu, Lam = self.old
             F = self.forward

@@ -134,8 +134,9 @@ AGENT_CHECKS += [(f"agent.optical.{key}", _optical(test), allowed) for key, test
     ("calibration_episodes", *_int_in(1, 256)),
     ("calibrate_every", *_int_in(0, MAX_EPISODES)),
     ("calibration_iterations", *_int_in(1, 10_000)),
-    ("frames_per_aberration", lambda v, c: v is None or (is_int(v) and 1 <= v <= MAX_STEPS),
-     f"null (the episode for static NCPA, 4 frames for dynamic) or an integer in [1, {MAX_STEPS}]"),
+    ("frames_per_aberration", lambda v, c: v is None or (is_int(v) and 2 <= v <= MAX_STEPS),
+     f"null (the episode for static NCPA, 4 frames for dynamic) or an integer in [2, {MAX_STEPS}] (one "
+     "aberration per frame absorbs any DM gain: the gains would not be fitted)"),
     ("warmup_floor_nm", lambda v, c: 0 <= v <= 1e4, "in [0, 1e4] nm"),
     ("registration", lambda v, c: isinstance(v, bool), "true or false"),
     ("observer", lambda v, c: isinstance(v, (dict, DictConfig)), "a mapping of agent=phase_diversity settings"),

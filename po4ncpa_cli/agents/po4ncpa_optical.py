@@ -246,9 +246,9 @@ class OpticalPo4ncpa(ScaledAgent):
             self._build_observer()
         block = oc.frames_per_aberration
         if block is None and not self.static:
-            # a moving NCPA: one unknown per frame where the observer estimates each frame's own
-            # (its motion model), else per 4 frames around the estimate of their centre
-            block = 1 if self.forward is not None else 4
+            # a moving NCPA: one unknown per 4 frames, started at the estimate of their centre (not
+            # one per frame: an aberration per frame absorbs any DM gain, a - g c = (a + d c) - (g + d) c)
+            block = 4
         T1 = frames.shape[1]
         size = T1 if block is None else int(block)
         n_blocks = -(-T1 // size)
