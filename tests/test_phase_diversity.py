@@ -218,3 +218,36 @@ def test_the_motion_model_follows_frozen_flow():
     static_window = residual([("prediction", "none"), ("history", False)])
     assert motion["pd"] < 1.3 * motion["fitting_delay"]
     assert static_window["pd"] > 2 * motion["pd"]
+
+
+def test_motion_model_maps_are_ordered_as_the_window_and_move_the_prior():
+    """The window's maps are oldest first (``backward[k]`` maps the newest frame's NCPA to frame
+    ``k`` of ``K``: the newest is the identity) and one frame of history is the Kalman filter's
+    prediction step, computed here by hand: mean ``F mu``, covariance ``F Lam^-1 F^T + Q``."""
+    from po4ncpa_cli.config.sections import section
+    from po4ncpa_cli.ncpa.screens import STREAM_MOTION
+    from po4ncpa_cli.ncpa.statistics import estimate_motion
+
+    cfg = compose("train", [*TINY, "coronagraph=vvc", "ncpa=dynamic", "sim.engine=torch", "device=cpu"])
+    sim = Simulator(cfg, num_envs=1)
+    acfg = agent_config("phase_diversity")
+    acfg.extra_modes, acfg.prior_screens, acfg.motion_frames = 4, 8, 50
+    pd = make_agent(acfg, AgentSpec.from_simulator(sim), seed=3)
+    assert pd.prediction == "motion" and pd.history
+    forward, backward, process = estimate_motion(sim.optics, section(cfg, "ncpa"), pd.model.modes, 3, STREAM_MOTION,
+                                                 int(acfg.motion_sequences), 50, pd.window - 1)
+    np.testing.assert_allclose(pd.backward[-1].numpy(), np.eye(pd.model.n_total))
+    np.testing.assert_allclose(pd.backward[0].numpy(), backward[pd.window - 1])
+    np.testing.assert_allclose(pd.forward.numpy(), forward)
+    rng = np.random.default_rng(0)
+    n = pd.model.n_total
+    mu = torch.as_tensor(rng.standard_normal((1, n)), dtype=torch.float64)
+    a = rng.standard_normal((n, n))
+    Lam = torch.as_tensor(a @ a.T + n * np.eye(n), dtype=torch.float64)[None]
+    pd.old = (mu, Lam)
+    pd._propagate()
+    F = forward
+    Q = process * pd.model.phase_per_m ** 2
+    cov = F @ np.linalg.inv(Lam[0].numpy()) @ F.T + Q
+    np.testing.assert_allclose(pd.old[0][0].numpy(), F @ mu[0].numpy(), rtol=1e-10)
+    np.testing.assert_allclose(np.linalg.inv(pd.old[1][0].numpy()), cov, rtol=1e-6, atol=1e-12 * np.abs(cov).max())
