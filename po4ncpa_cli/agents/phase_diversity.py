@@ -230,14 +230,18 @@ class PhaseDiversity(Agent):
         m = self.model
         # prediction: motion: frame k's NCPA is Bk[k] c (c: the newest frame's); else all are c.
         Bk = None if self.backward is None else self.backward[-K:]                    # (K, n, n)
+
+        def per_frame(x):
+            """``(M, K, n)``: each frame's NCPA (or change of it) for ``x`` ``(M, n)`` of the newest frame's."""
+            return x[:, None, :].expand(M, K, n) if Bk is None else torch.einsum("kij,mj->mki", Bk, x)
+
         wf = w.reshape(M * K, 1, P)
         s = self.prior_std
         cost = H_frames = g_frames = None
         lam = torch.full((M,), 1e-3, dtype=torch.float64, device=c.device)  # carried across outer iterations
         for _ in range(outer):
             c0 = c
-            phi0 = c0[:, None, :] if Bk is None else torch.einsum("kij,mj->mki", Bk, c0)
-            f0 = m.fields((phi0 - D).reshape(M * K, n))                                 # (M K, n_c, P)
+            f0 = m.fields((per_frame(c0) - D).reshape(M * K, n))                        # (M K, n_c, P)
             J = m.jacobian_frozen(f0)                                                    # (M K, n, P)
             if Bk is not None:  # d image_k / d c = Bk[k]^T d image_k / d phi_k
                 J = torch.einsum("kji,mkjp->mkip", Bk.to(J.dtype), J.reshape(M, K, n, P)).reshape(M * K, n, P)
@@ -250,9 +254,7 @@ class PhaseDiversity(Agent):
             def local(c):
                 """Cost ``(M,)``, gradient ``(M, n)`` and per-frame data gradients ``(M, K, n)`` of the
                 local model at ``c``."""
-                dc = c - c0
-                delta = (dc.repeat_interleave(K, dim=0) if Bk is None else
-                         torch.einsum("kij,mj->mki", Bk, dc).reshape(M * K, n)).to(m.dtype)  # (M K, n)
+                delta = per_frame(c - c0).reshape(M * K, n).to(m.dtype)                 # (M K, n)
                 f = f0 + torch.einsum("bk,kcp->bcp", delta, m.G)
                 res = y - m.images(None, fields=f).reshape(M, K, P)
                 wr = (w * res).reshape(M * K, 1, P)
