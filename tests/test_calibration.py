@@ -107,3 +107,40 @@ def test_calibrate_tool_prints_the_fit_beside_the_truth(capsys):
     median = float(out.split("DM gain error |fit - true|: median ")[1].split(",")[0])
     assert median < 0.005, out
     assert main(["--nominal", "telescope=nowhere"]) == 2
+
+
+def test_a_moving_aberration_needs_the_motion_maps_to_give_the_gains():
+    """An aberration that rotates in two pairs of modes by 0.3 rad per frame (a known linear motion
+    ``phi_{t+1} = R phi_t``), frames of the model itself under photon + background noise: with the
+    motion maps ``R^-j`` (each frame of a 4-frame block its block's last aberration moved back) the
+    gains come within 0.01 of the truth and the fit reaches the noise (measured: median error 0.0005,
+    reduced chi-square 1.02); with one constant aberration per block the motion is read as gain
+    errors (0.06) and the reduced chi-square stays far above 1 (5.3)."""
+    cfg = compose("system", NOMINAL)
+    model = OpticalModel(OpticalSystem.from_config(cfg), dtype=torch.complex128)
+    background = float(section(cfg, "camera").background_photons)
+    rng = np.random.default_rng(3)
+    E, T, n, theta = 2, 16, 5, 0.3
+    R = np.eye(n)
+    for i in (0, 2):
+        R[i:i + 2, i:i + 2] = [[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]]
+    gains = 0.9 + rng.normal(0.0, 0.05, n)
+    phi = np.empty((E, T, n))
+    phi[:, 0] = rng.normal(0.0, 80e-9, (E, n))
+    for t in range(1, T):
+        phi[:, t] = phi[:, t - 1] @ R.T
+    commands = rng.normal(0.0, 100e-9, (E, T, n))
+    commands[:, 0] = 0.0
+    with torch.no_grad():
+        clean = model.peak_photons * model.images(model.radians((phi - gains * commands).reshape(E * T, n)))
+    frames = (rng.poisson(clean.cpu().numpy() + background) - background).reshape(E, T, -1)
+    maps = np.stack([np.linalg.matrix_power(R.T, 3 - p) for p in range(4)])   # R^-j = R^T^j, oldest first
+    fit = lambda **kw: fit_calibration(model, frames, commands, background, iterations=60, frames_per_aberration=4, **kw)  # noqa: E731
+    moved, constant = fit(frame_maps=maps), fit()
+    np.testing.assert_allclose(moved.dm_gain, gains, atol=0.01)
+    assert abs(moved.reduced_chi2 - 1.0) < 0.1
+    error = lambda cal: float(np.median(np.abs(cal.dm_gain - gains)))  # noqa: E731
+    assert error(constant) > 3 * error(moved), (error(constant), error(moved))
+    assert constant.reduced_chi2 > 3.0, constant.reduced_chi2
+    with pytest.raises(ValueError, match="do not fit blocks of 4 frames"):
+        fit(frame_maps=maps[:3])

@@ -141,7 +141,9 @@ optical:
   calibration_iterations: 100
   # Frames per aberration block in the calibration's likelihood (the NCPA is one unknown per block):
   # null: the episode for static NCPA, 4 frames for dynamic. At least 2: one aberration per frame
-  # absorbs any DM gain (a - g c = (a + d c) - (g + d) c), so the gains would not be fitted.
+  # absorbs any DM gain (a - g c = (a + d c) - (g + d) c), so the gains would not be fitted. With
+  # the observer's motion model (dynamic NCPA) each frame of a block sees the block's last frame's
+  # aberration moved back by that model.
   frames_per_aberration: null
   # Warm-up commands: warmup_std action-scale units per mode, but at least this RMS (nm) per mode: the
   # calibration's diversity (a weak mode's gain is not identifiable from commands of its own small RMS).

@@ -14,7 +14,9 @@ background noise (the weighted least squares of the phase-diversity controller),
 
 Model of frame ``t`` of episode ``e``: ``y = s P I(a_e - g * c_t) + offset`` with ``I`` the model's
 raw-contrast image, ``P`` its off-axis peak in photons, ``c_t`` the DM command during the frame and
-``offset`` the background the camera leaves in (0 when it subtracts it). Weights ``1 / (b +
+``offset`` the background the camera leaves in (0 when it subtracts it). For a moving NCPA ``a_e``
+is one unknown per block of frames, and with a motion model's maps ``M_p`` frame ``p`` of a block
+sees ``M_p a_b`` (``a_b`` the block's last frame's aberration) instead of ``a_b`` itself. Weights ``1 / (b +
 max(y, 0))`` photons^-2 from the data (held fixed). The commands are the diversity: a gain is
 identifiable only from frames whose commands differ. Minimised with L-BFGS on the exact
 (autograd) derivative, every unknown at once, from ``g = 1``, ``s = 1``, ``a = 0`` and an
@@ -70,7 +72,8 @@ def _lbfgs(params, loss_fn, iterations: int) -> None:
 def fit_calibration(model: OpticalModel, frames: np.ndarray, commands_m: np.ndarray, background_photons: float,
                     offset_photons: float = 0.0, iterations: int = 200, dm_gain0: Optional[np.ndarray] = None,
                     flux_scale0: float = 1.0, aberration0_m: Optional[np.ndarray] = None,
-                    frames_per_aberration: Optional[int] = None) -> Calibration:
+                    frames_per_aberration: Optional[int] = None,
+                    frame_maps: Optional[np.ndarray] = None) -> Calibration:
     """Maximum-likelihood DM gains, flux and per-episode aberrations (module docstring).
 
     ``frames`` ``(E, T, ny, nx)`` or ``(E, T, n_det)`` photons per pixel (what the camera gave);
@@ -81,7 +84,10 @@ def fit_calibration(model: OpticalModel, frames: np.ndarray, commands_m: np.ndar
     metres: where the fit starts (default 1, 1, 0; a start from an observer's estimates of the
     aberrations skips the first, gains-held pass). ``frames_per_aberration``: the aberration is
     one per block of this many consecutive frames of an episode (dynamic NCPA; ``None``: one per
-    episode, ``n_blocks = 1``).
+    episode, ``n_blocks = 1``). ``frame_maps`` ``(frames_per_aberration, n_total, n_total)``,
+    oldest first, the last the identity (a motion model's backward maps): frame ``p`` of a block
+    sees ``frame_maps[p] a``, ``a`` the aberration of the block's last frame (``None``: every
+    frame of a block sees the same ``a``).
     """
     E, T = frames.shape[:2]
     y = torch.as_tensor(np.asarray(frames, dtype=float).reshape(E * T, -1), dtype=torch.float64, device=model.device)
@@ -96,6 +102,13 @@ def fit_calibration(model: OpticalModel, frames: np.ndarray, commands_m: np.ndar
     episode = (torch.arange(E, device=model.device)[:, None] * n_blocks
                + torch.arange(T, device=model.device)[None] // block).reshape(-1)               # (E T,) block index
     dev = dict(dtype=torch.float64, device=model.device)
+    maps = None
+    if frame_maps is not None:
+        maps = torch.as_tensor(np.asarray(frame_maps, dtype=float), **dev)
+        if frames_per_aberration is None or maps.shape != (block, model.n_total, model.n_total):
+            raise ValueError(f"frame_maps {tuple(maps.shape)} do not fit blocks of {frames_per_aberration} frames of "
+                             f"{model.n_total} modes")
+        maps = maps[torch.arange(T, device=model.device) % block].repeat(E, 1, 1)                # (E T, n, n)
     a0 = (torch.zeros((E * n_blocks, model.n_total), **dev) if aberration0_m is None else
           model.radians(np.asarray(aberration0_m, dtype=float).reshape(E * n_blocks, model.n_total)))
     a = a0.clone().requires_grad_(True)
@@ -105,7 +118,8 @@ def fit_calibration(model: OpticalModel, frames: np.ndarray, commands_m: np.ndar
 
     def loss():
         shape = torch.cat([torch.exp(log_g) * c, torch.zeros((E * T, model.n_extra), dtype=c.dtype, device=c.device)], 1)
-        model_y = torch.exp(log_s) * P * model.images(a[episode] - shape).double() + float(offset_photons)
+        seen = a[episode] if maps is None else torch.einsum("fij,fj->fi", maps, a[episode])
+        model_y = torch.exp(log_s) * P * model.images(seen - shape).double() + float(offset_photons)
         return 0.5 * (w * (y - model_y) ** 2).sum()
 
     if aberration0_m is None:

@@ -246,26 +246,29 @@ class OpticalPo4ncpa(ScaledAgent):
             self._build_observer()
         block = oc.frames_per_aberration
         if block is None and not self.static:
-            # a moving NCPA: one unknown per 4 frames, started at the estimate of their centre (not
-            # one per frame: an aberration per frame absorbs any DM gain, a - g c = (a + d c) - (g + d) c)
+            # a moving NCPA: one unknown per 4 frames (not one per frame: an aberration per frame
+            # absorbs any DM gain, a - g c = (a + d c) - (g + d) c)
             block = 4
         T1 = frames.shape[1]
         size = T1 if block is None else int(block)
         n_blocks = -(-T1 // size)
-        # Each block's aberration starts at the observer's estimate nearest its centre (frame t's
-        # estimate exists for t < T), or for one block per episode the mean of the late ones.
+        # With the motion model each frame of a block sees the block's last frame's aberration moved
+        # back by the model, which starts at the observer's estimate of that frame; without it the
+        # block's one aberration starts at the estimate nearest its centre (frame t's estimate exists
+        # for t < T); one block per episode starts at the mean of the late estimates.
+        maps = None if self.forward is None or n_blocks == 1 else self._block_maps(size)
         if n_blocks == 1:
             start = estimates[:, -LATE_ESTIMATES:].mean(1, keepdims=True)
         else:
-            centre = np.minimum(np.arange(n_blocks) * size + size // 2 + self.lag, estimates.shape[1] - 1)
-            start = estimates[:, centre]
+            at = np.arange(n_blocks) * size + (size - 1 if maps is not None else size // 2 + self.lag)
+            start = estimates[:, np.minimum(at, estimates.shape[1] - 1)]
         start_m = start / self.model.phase_per_m
         chi2 = []
         for m in range(len(self.gains)):
             pick = np.arange(len(frames)) if len(self.gains) == 1 else self.rng.integers(0, len(frames), len(frames))
             cal = fit_calibration(self.model, frames[pick], commands[pick], background, offset, iterations,
                                   dm_gain0=self.gains[m], flux_scale0=float(self.flux[m]), aberration0_m=start_m[pick],
-                                  frames_per_aberration=block)
+                                  frames_per_aberration=block, frame_maps=maps)
             self.gains[m], self.flux[m] = cal.dm_gain, cal.flux_scale
             chi2.append(cal.reduced_chi2)
         self._apply_calibration()
@@ -278,6 +281,17 @@ class OpticalPo4ncpa(ScaledAgent):
         self.calibrations.append(record)
         self.counters["dynamics_steps"] += 1
         return float(np.mean(chi2))
+
+    def _block_maps(self, size: int) -> np.ndarray:
+        """The motion model's maps ``(size, n_total, n_total)`` from the NCPA of a block's last frame to
+        each of its ``size`` frames, oldest first (the last the identity): the observer's backward
+        map ``B_j`` for a frame ``j`` frames older, and beyond its window of ``K`` frames
+        ``B_{K-1} B_1^{j-K+1}`` (``B_1 = F^-1`` for a window of one)."""
+        backward = self.observer.backward.cpu().numpy()[::-1]                               # B_0 = I, B_1, ..., B_{K-1}
+        K = len(backward)
+        one = backward[1] if K > 1 else np.linalg.inv(self.observer.forward.cpu().numpy())
+        lag = [backward[j] if j < K else backward[K - 1] @ np.linalg.matrix_power(one, j - K + 1) for j in range(size)]
+        return np.stack(lag[::-1])
 
     def _images(self, residual: torch.Tensor, member: int) -> torch.Tensor:
         """Member ``member``'s observation ``(B, ny, nx)`` of residuals ``(B, n_total)`` radians."""
