@@ -836,7 +836,16 @@ CASES: list[Case] = [
          "po4ncpa: error: agent.dynamics='gp' is not allowed: must be one of cnn, optical"),
     Case("unknown-prediction", "a phase-diversity prediction that does not exist",
          ["evaluate", "run=none", *TINY, "agent=phase_diversity", "agent.prediction=kalman", "evaluate.out_dir={tmp}/run"],
-         "po4ncpa: error: agent.prediction=kalman is not allowed: choose one of auto, none, linear, motion"),
+         "po4ncpa: error: agent.prediction='kalman' is not allowed: must be one of auto, none, linear, motion"),
+    Case("phase-diversity-window", "a negative phase-diversity window",
+         ["evaluate", "run=none", *TINY, "agent=phase_diversity", "agent.window=-1", "evaluate.out_dir={tmp}/run"],
+         "po4ncpa: error: agent.window=-1 is not allowed: must be an integer in [0, 64]"),
+    Case("observer-misspelt", "a misspelt setting of the optical agent's observer",
+         ["train", *TINY, "agent=po4ncpa_optical", "+agent.optical.observer.windw=2", "train.run_dir={tmp}/run"],
+         "po4ncpa: error: agent.optical.observer.windw is not a setting of agent=phase_diversity (did you mean window? "
+         "the settings: window, frame_decay, history, process_noise_scale, extra_modes, field_model, outer_iterations, "
+         "iterations, first_outer_iterations, first_iterations, first_starts, flip_restart, restart_chi2, prior_screens, "
+         "prior_scale, probe_nm, gain, prediction, prediction_frames, motion_sequences, motion_frames, model_system)"),
     Case("agent-range-in-sweep", "an agent value out of range in the second job of a sweep",
          ["train", "-m", "agent.h_min=2,0", "hydra.sweep.dir={tmp}/sweep"],
          "po4ncpa: error: agent.h_min=0 is not allowed: must be an integer in [1, 100000]", check=no_sweep_dir),

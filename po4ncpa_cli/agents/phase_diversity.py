@@ -50,13 +50,70 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from ..config.compose import leaf_paths
+from ..config.checks import MAX_STEPS, is_int
+from ..config.compose import close_key, leaf_paths
 from ..config.sections import section
 from ..errors import ConfigError
 from ..metrics import mode_classes
+from ..optics.model import FIELD_MODELS
 from .base import Agent, AgentSpec
 
 PREDICTIONS = ("auto", "none", "linear", "motion")
+
+
+def _int_in(lo: int, hi: int) -> tuple:
+    return (lambda v: is_int(v) and lo <= v <= hi), f"an integer in [{lo}, {hi}]"
+
+
+def _number_in(lo: float, hi: float, open_low: bool = False) -> tuple:
+    ok = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and (lo < v if open_low else lo <= v) and v <= hi  # noqa: E731
+    return ok, f"a number in {'(' if open_low else '['}{lo:g}, {hi:g}]"
+
+
+#: Every setting of ``conf/agent/phase_diversity.yaml`` (but ``name``) and what it may be:
+#: ``{key: (test(value), allowed)}``, read by :func:`settings_checks`.
+SETTINGS = {
+    "window": _int_in(0, 64),
+    "frame_decay": _number_in(0.0, 1.0, open_low=True),
+    "history": ((lambda v: isinstance(v, bool) or v == "auto"), "true, false or auto"),
+    "process_noise_scale": _number_in(0.0, 1e6),
+    "extra_modes": _int_in(0, 1000),
+    "field_model": ((lambda v: v in FIELD_MODELS), f"one of {', '.join(FIELD_MODELS)}"),
+    "outer_iterations": _int_in(1, 1000),
+    "iterations": _int_in(0, 1000),
+    "first_outer_iterations": _int_in(1, 1000),
+    "first_iterations": _int_in(0, 1000),
+    "first_starts": _int_in(1, 256),
+    "flip_restart": ((lambda v: isinstance(v, bool)), "true or false"),
+    "restart_chi2": _number_in(0.0, 1e12),
+    "prior_screens": _int_in(1, 100_000),
+    "prior_scale": _number_in(0.0, 1e6, open_low=True),
+    "probe_nm": _number_in(0.0, 1e4),
+    "gain": _number_in(0.0, 2.0, open_low=True),
+    "prediction": ((lambda v: v in PREDICTIONS), f"one of {', '.join(PREDICTIONS)}"),
+    "prediction_frames": _int_in(2, MAX_STEPS),
+    "motion_sequences": _int_in(1, 1000),
+    "motion_frames": _int_in(2, MAX_STEPS),
+    "model_system": ((lambda v: isinstance(v, (dict, DictConfig))), "a mapping of system keys, e.g. {dm: {gain: 1.0}}"),
+}
+
+
+def settings_checks(prefix: str, applies) -> list[tuple[str, object, str]]:
+    """Rows for :func:`po4ncpa_cli.config.checks.validate` of the phase-diversity settings under
+    ``prefix`` (``agent`` or ``agent.optical.observer``) when ``applies(cfg)``: one per setting, and
+    one for the mapping itself (its keys those of :data:`SETTINGS`, each misspelling named)."""
+    def known(mapping) -> bool:
+        unknown = [k for k in mapping if k not in SETTINGS and k != "name"]
+        if unknown:
+            guess = close_key(unknown[0], OmegaConf.create(dict.fromkeys(SETTINGS, 0)))
+            raise ConfigError(f"{prefix}.{unknown[0]} is not a setting of agent=phase_diversity ("
+                              + (f"did you mean {guess}? " if guess else "") + f"the settings: {', '.join(SETTINGS)})")
+        return True
+
+    rows = [(prefix, lambda v, c: not applies(c) or (isinstance(v, (dict, DictConfig)) and known(v)),
+             "a mapping of agent=phase_diversity settings")]
+    return rows + [(f"{prefix}.{key}", (lambda t: lambda v, c: not applies(c) or t(v))(test), allowed)
+                   for key, (test, allowed) in SETTINGS.items()]
 
 
 #: The sections of the system a controller's model may change (``agent.model_system``).
@@ -111,10 +168,6 @@ class PhaseDiversity(Agent):
         m = self.model
         ncpa = section(model_cfg, "ncpa")
         prediction = str(cfg.prediction)
-        if prediction not in PREDICTIONS:
-            raise ConfigError(f"agent.prediction={prediction} is not allowed: choose one of {', '.join(PREDICTIONS)}")
-        if str(cfg.history) not in ("auto", "True", "False"):
-            raise ConfigError(f"agent.history={cfg.history} is not allowed: choose one of true, false, auto")
         # auto: the motion model for dynamic NCPA (it needs a window), else the linear extrapolation
         auto = ("motion" if self.window >= 1 else "linear") if ncpa.mode == "dynamic" else "none"
         self.prediction = auto if prediction == "auto" else prediction

@@ -54,6 +54,7 @@ from ..config.checks import MAX_EPISODES, MAX_STEPS, is_int
 from .base import Agent, AgentSpec
 from .imagination import POLICY_OBJECTIVES, Rollout, dynamics_inputs, imagine, policy_inputs, rollout_loss
 from .models import CONDITIONINGS, DynamicsEnsemble, Policy, per_member_clip_
+from .phase_diversity import settings_checks
 from .replay import EpisodeReplay
 
 # The agent's random stream, derived from the one user seed (the others: po4ncpa_cli.ncpa.screens).
@@ -139,8 +140,8 @@ AGENT_CHECKS += [(f"agent.optical.{key}", _optical(test), allowed) for key, test
      "aberration per frame absorbs any DM gain: the gains would not be fitted)"),
     ("warmup_floor_nm", lambda v, c: 0 <= v <= 1e4, "in [0, 1e4] nm"),
     ("registration", lambda v, c: isinstance(v, bool), "true or false"),
-    ("observer", lambda v, c: isinstance(v, (dict, DictConfig)), "a mapping of agent=phase_diversity settings"),
 ]]
+AGENT_CHECKS += settings_checks("agent.optical.observer", lambda c: c.agent.name == "po4ncpa" and c.agent.get("dynamics") == "optical")
 
 
 # ------------------------------------------------------------------------------------------------

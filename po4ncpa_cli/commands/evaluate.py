@@ -38,6 +38,7 @@ from typing import Any, Iterator, Optional, Sequence
 from omegaconf import DictConfig, OmegaConf
 
 from ..agents import UNTRAINED
+from ..agents.phase_diversity import settings_checks
 from ..config import compose, recorded_config, validate
 from ..config.budget import check_memory
 from ..config.checks import MAX_BATCH, MAX_EPISODES, MAX_SEED, MAX_STEPS, is_int
@@ -97,7 +98,7 @@ EXTRA_CHECKS = [
     ("evaluate.controllers", lambda v, c: len(v) >= 1 and len(set(v)) == len(v)
      and all(x in ("agent", *UNTRAINED) for x in v),
      f"a non-empty list of distinct names from: agent, {', '.join(UNTRAINED)}"),
-]
+] + settings_checks("agent", lambda c: c.agent.name == "phase_diversity")
 
 
 def load_run_config(run_dir) -> DictConfig:
