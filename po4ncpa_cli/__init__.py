@@ -22,15 +22,36 @@ ENV_IDS: dict[str, tuple[str, ...]] = {
 }
 
 
+def _default_episode_steps() -> int:
+    """``sim.episode_steps`` of ``conf/system.yaml`` (read as YAML: nothing of the simulation is imported)."""
+    from importlib.resources import files
+
+    import yaml
+
+    return int(yaml.safe_load(files("po4ncpa_cli.conf").joinpath("system.yaml").read_text())["sim"]["episode_steps"])
+
+
+#: Steps per episode of every id of :data:`ENV_IDS` unless ``max_episode_steps`` says otherwise:
+#: ``sim.episode_steps`` of ``conf/system.yaml``, which no preset changes (tests/test_gym_api.py checks it).
+#: The registered specs' ``max_episode_steps``: ``gymnasium.make`` wraps its ``TimeLimit`` with it.
+ENV_EPISODE_STEPS: int = _default_episode_steps()
+
+
 def _register_envs() -> None:
-    """Register :data:`ENV_IDS` with Gymnasium (entry points by name: nothing heavy is imported)."""
+    """Register :data:`ENV_IDS` with Gymnasium (entry points by name: nothing heavy is imported).
+
+    ``max_episode_steps`` means the episode length in both ``gymnasium.make`` (its ``TimeLimit``
+    wrapper ends the episode; the environment does not end it itself) and ``gymnasium.make_vec``
+    (the vector entry point sets ``sim.episode_steps`` from it); the registered value is
+    :data:`ENV_EPISODE_STEPS`. See :func:`po4ncpa_cli.sim.env.make_from_kwargs`.
+    """
     import gymnasium
 
     for env_id, preset in ENV_IDS.items():
         if env_id not in gymnasium.registry:
             gymnasium.register(id=env_id, entry_point="po4ncpa_cli.sim.env:make_from_kwargs",
                                vector_entry_point="po4ncpa_cli.sim.env:make_vector_from_kwargs",
-                               kwargs={"preset": preset})
+                               max_episode_steps=ENV_EPISODE_STEPS, kwargs={"preset": preset})
 
 
 _register_envs()

@@ -17,8 +17,8 @@ import pytest
 from omegaconf import OmegaConf
 
 from po4ncpa_cli.commands import evaluate as ev
-from po4ncpa_cli.config import compose, to_yaml
-from po4ncpa_cli.io.storage import read_episodes
+from po4ncpa_cli.config import compose, recorded_config, to_yaml
+from po4ncpa_cli.io.storage import read_attrs, read_episodes
 
 #: A tiny system: 48-pixel pupil, 6 modes; fast enough for the default test run.
 TINY = ("telescope=tiny", "dm.n_modes=6")
@@ -456,12 +456,31 @@ def test_minari_export_reads_back_as_the_episode_file(static_eval, tmp_path, mon
     dataset = minari.load_dataset("po4ncpa/tiny/fitting-v0")
     episodes, _ = read_episodes(path)
     assert dataset.total_episodes == 3 and dataset.total_steps == 3 * 7
+    # The dataset's environment is the files' system, its spaces' dtypes the dataset's.
+    env = dataset.recover_environment()
+    assert env.action_space.dtype == np.float32 and dataset.action_space == env.action_space
+    assert dataset.observation_space == env.observation_space and env.spec.max_episode_steps == 7
+    recorded = read_attrs(path)["config_yaml"]
+    assert env.unwrapped.cfg.coronagraph == recorded_config(recorded).coronagraph
     for got, ep in zip(dataset.iterate_episodes(), episodes):
         np.testing.assert_array_equal(got.observations, ep["images"])          # (8, 33, 33) photons
-        np.testing.assert_array_equal(got.actions, ep["dm_coeffs"][1:])         # (7, 6) metres
+        assert got.actions.dtype == np.float32                                  # the action space's dtype
+        np.testing.assert_array_equal(got.actions, ep["dm_coeffs"][1:].astype(np.float32))  # (7, 6) metres
         np.testing.assert_array_equal(got.rewards, ep["reward"][1:])
         assert got.truncations[-1] and not got.truncations[:-1].any() and not got.terminations.any()
         np.testing.assert_array_equal(got.infos["strehl"], ep["strehl"])
+    # It steps, through the dataset's own episode: replayed, it sees the recorded frames.
+    ep, got = episodes[0], next(dataset.iterate_episodes())
+    obs, _ = env.reset(seed=int(ep["seed"]), options={"episode": int(ep["episode"])})
+    np.testing.assert_allclose(obs, got.observations[0], rtol=1e-5)
+    steps = 0
+    for t, action in enumerate(got.actions):
+        obs, reward, terminated, truncated, _ = env.step(action)
+        steps += 1
+        np.testing.assert_allclose(obs, got.observations[t + 1], rtol=1e-4, atol=1e-3)
+        if terminated or truncated:
+            break
+    assert steps == 7 and truncated
     assert main([str(path), "--dataset-id", "po4ncpa/tiny/fitting-v0"]) == 2  # exists: one line, refused
 
 

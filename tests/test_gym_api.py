@@ -31,8 +31,8 @@ def test_every_documented_id_makes_its_system():
     env = gym.make("po4ncpa/VvcDynamic-v0", overrides=TINY)
     assert env.unwrapped.cfg.coronagraph.type == "vvc" and env.unwrapped.cfg.ncpa.mode == "dynamic"
     # Keyword arguments are overrides too; booleans become true/false.
-    env = gym.make("po4ncpa/Ncpa-v0", telescope="tiny", **{"camera.noise": False, "sim.episode_steps": 4})
-    assert env.unwrapped.cfg.camera.noise is False and env.unwrapped.episode_steps == 4
+    env = gym.make("po4ncpa/Ncpa-v0", telescope="tiny", **{"camera.noise": False, "dm.n_modes": 6})
+    assert env.unwrapped.cfg.camera.noise is False and env.action_space.shape == (6,)
     venv = gym.make_vec("po4ncpa/SvcStatic-v0", num_envs=3, overrides=TINY)
     assert venv.num_envs == 3 and venv.observation_space.shape == (3, 33, 33)
 
@@ -54,7 +54,7 @@ def test_normalised_action_and_observation_follow_their_definition():
     obs2, _, _, _, info = env.step(a)
     np.testing.assert_allclose(info["dm_coeffs"][4], c[4], rtol=1e-6)
     np.testing.assert_allclose(info["dm_coeffs"][7], min(scale[7], 2e-6), rtol=1e-6)
-    np.testing.assert_allclose(obs2["commands"][-1], info["dm_coeffs"] / scale, rtol=1e-5)
+    np.testing.assert_allclose(obs2["commands"], info["dm_coeffs"] / scale, rtol=1e-5)  # K = 1: (54,)
     np.testing.assert_array_equal(obs2["image"][0], obs["image"][1])  # oldest first
     # Mode 4 corrected exactly, mode 7 over-commanded: the image is (frame - reference) / peak * 100.
     ref = env.reference_obs.astype(float)
@@ -119,10 +119,87 @@ def test_rgb_render_is_the_log_scaled_frame():
 def test_sb3_ppo_trains_inside_record_episode_statistics():
     from stable_baselines3 import PPO
 
-    env = gym.make("po4ncpa/SvcStatic-v0", overrides=["telescope=tiny", "sim.episode_steps=16"], **NORMALISED)
+    env = gym.make("po4ncpa/SvcStatic-v0", max_episode_steps=16, overrides=["telescope=tiny"], **NORMALISED)
     env = gym.wrappers.RecordEpisodeStatistics(env)
     model = PPO("MlpPolicy", env, n_steps=64, batch_size=32, n_epochs=1, seed=0, device="cpu")
     model.learn(total_timesteps=128)
     # 128 steps of 16-step episodes: 8 episodes logged by the wrapper, as SB3's {"r", "l", "t"}.
     episodes = list(model.ep_info_buffer)
     assert len(episodes) == 8 and all(e["l"] == 16 and e["r"] < 0 for e in episodes)
+
+
+def _episode_length(env, action) -> int:
+    """Steps from ``reset`` to the first ``truncated`` (or ``terminated``)."""
+    env.reset(seed=0)
+    for n in range(1, 1000):
+        _, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            return n
+    raise AssertionError("no episode end in 1000 steps")
+
+
+def test_max_episode_steps_is_the_episode_length_in_make_and_make_vec():
+    from po4ncpa_cli import ENV_EPISODE_STEPS
+    from po4ncpa_cli.config import compose
+
+    # The registered specs state the presets' own length.
+    for env_id, preset in ENV_IDS.items():
+        assert gym.spec(env_id).max_episode_steps == ENV_EPISODE_STEPS == compose("system", preset).sim.episode_steps
+    zero = np.zeros(54, np.float32)
+    env = gym.make("po4ncpa/SvcStatic-v0", overrides=["telescope=tiny"])
+    assert env.spec.max_episode_steps == ENV_EPISODE_STEPS and _episode_length(env, zero) == ENV_EPISODE_STEPS
+    env = gym.make("po4ncpa/SvcStatic-v0", max_episode_steps=30, overrides=["telescope=tiny"])
+    assert env.spec.max_episode_steps == 30 and _episode_length(env, zero) == 30
+    # make_vec: the vector entry point's sub-environments truncate at max_episode_steps, and its spec says so.
+    venv = gym.make_vec("po4ncpa/SvcStatic-v0", num_envs=2, max_episode_steps=7, overrides=["telescope=tiny"])
+    assert venv.spec.max_episode_steps == 7
+    venv.reset(seed=0)
+    ends = [bool(venv.step(np.zeros((2, 54)))[3].all()) for _ in range(7)]
+    assert ends == [False] * 6 + [True]
+    venv = gym.make_vec("po4ncpa/SvcStatic-v0", num_envs=2, overrides=["telescope=tiny"])
+    assert venv.spec.max_episode_steps == venv.unwrapped.episode_steps == ENV_EPISODE_STEPS
+
+
+def test_the_episode_length_has_one_name_at_the_registry():
+    from po4ncpa_cli.errors import ConfigError
+
+    for make in (lambda **kw: gym.make("po4ncpa/SvcStatic-v0", **kw),
+                 lambda **kw: gym.make_vec("po4ncpa/SvcStatic-v0", num_envs=2, **kw)):
+        with pytest.raises(ConfigError, match=r"sim.episode_steps=16 is refused by gymnasium.make(_vec)?, .*pass "
+                                              r"max_episode_steps=16 instead"):
+            make(overrides=["telescope=tiny", "sim.episode_steps=16"])
+        with pytest.raises(ConfigError, match="sim.episode_steps=5 is refused"):
+            make(telescope="tiny", **{"sim.episode_steps": 5})
+    with pytest.raises(ConfigError, match=r"max_episode_steps=-1 is not allowed: must be an integer in \[1, 100000\]"):
+        gym.make_vec("po4ncpa/SvcStatic-v0", num_envs=2, max_episode_steps=-1, overrides=["telescope=tiny"])
+    # The torch engine draws a frozen-flow screen for the registered length: a longer episode is
+    # refused at the step it would leave that screen, never continued on another.
+    env = gym.make("po4ncpa/SvcDynamic-v0", max_episode_steps=25, overrides=TINY)
+    env.reset(seed=0)
+    for _ in range(20):
+        env.step(np.zeros(54, np.float32))
+    with pytest.raises(gym.error.Error, match="step 21: with sim.engine=torch the frozen-flow NCPA screen is drawn "
+                                              "for 20 steps; .*max_episode_steps=N"):
+        env.step(np.zeros(54, np.float32))
+
+
+def test_sb3_check_env_has_no_warning_about_the_commands():
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    env = gym.make("po4ncpa/SvcStatic-v0", overrides=TINY, **NORMALISED, **{"env.frames": 2, "env.commands": 3})
+    assert env.observation_space["commands"].shape == (3 * 54,)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        sb3_check_env(env.unwrapped)
+    about_commands = [str(w.message) for w in caught if "commands" in str(w.message) or "unconventional" in str(w.message)]
+    assert not about_commands, about_commands
+    # Flat, oldest first: the last n_modes entries are the command on the DM during the newest frame.
+    obs, _ = env.reset(seed=0)
+    assert not obs["commands"].any()
+    scale = env.unwrapped.spaces.action_scale_m
+    history = []
+    for k in range(4):
+        a = np.full(54, 0.1 * (k + 1), np.float32)
+        obs, *_, info = env.step(a)
+        history.append(info["dm_coeffs"] / scale)
+    np.testing.assert_allclose(obs["commands"].reshape(3, 54), np.array(history[-3:]), rtol=1e-5)

@@ -16,8 +16,15 @@ fresh entropy (so ``SyncVectorEnv([make_env] * N)`` runs N different streams); t
 ``reset(options={"ncpa_coeffs": c})`` makes the NCPA exactly the modal sum ``c`` (shape
 ``(n_modes,)``, metres), static, for that episode.
 
-Episodes are ``sim.episode_steps`` steps long: the last step returns ``truncated=True`` (nothing
-terminates), and a step after it raises ``gymnasium.error.ResetNeeded``.
+Episode length. ``make_env`` and :class:`NcpaEnv`: ``sim.episode_steps`` steps; the last returns
+``truncated=True`` (nothing terminates), and a step after it raises ``gymnasium.error.ResetNeeded``.
+Through Gymnasium's registry the length has one name, ``max_episode_steps``, in both makers: the
+registered specs carry :data:`po4ncpa_cli.ENV_EPISODE_STEPS` (``sim.episode_steps`` of
+``conf/system.yaml``); ``gymnasium.make(id, max_episode_steps=N)`` runs N steps (Gymnasium's
+``TimeLimit`` ends the episode, the environment does not end it itself; ``-1``: no limit) and
+``gymnasium.make_vec(id, max_episode_steps=N)`` builds sub-environments of ``sim.episode_steps=N``.
+Setting ``sim.episode_steps`` through either's keyword arguments, ``overrides`` or a site config
+is refused in one line naming ``max_episode_steps`` (the ``TimeLimit`` would silently cut it).
 
 Spaces: physical (default) or normalised, by ``env.spaces`` (:mod:`po4ncpa_cli.sim.spaces`).
 
@@ -42,6 +49,8 @@ import numpy as np
 from omegaconf import DictConfig
 
 from ..config import compose
+from ..config.checks import MAX_STEPS
+from ..errors import ConfigError
 from .simulator import Simulator
 from .spaces import SpaceMap, env_spec, take
 
@@ -81,13 +90,20 @@ class NcpaEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(self, cfg: DictConfig, simulator: Optional[Simulator] = None, render_mode: Optional[str] = None):
+    def __init__(self, cfg: DictConfig, simulator: Optional[Simulator] = None, render_mode: Optional[str] = None,
+                 time_limit: bool = True):
         check_render_mode(render_mode)
         self.cfg = cfg
         self.render_mode = render_mode
         self.sim = simulator if simulator is not None else Simulator(cfg, num_envs=1)
         self.optics = self.sim.optics
-        self.episode_steps = int(cfg.sim.episode_steps)
+        #: Steps after which the environment truncates the episode itself (``sim.episode_steps``), or
+        #: None (``time_limit=False``, ``gymnasium.make``'s environments) when Gymnasium's ``TimeLimit`` does.
+        self.episode_steps: Optional[int] = int(cfg.sim.episode_steps) if time_limit else None
+        #: Steps the torch engine's frozen-flow screen was drawn for, where a longer episode would
+        #: jump to a new screen (``sim.engine=torch``, dynamic NCPA, no limit of its own); else None.
+        self._screen_steps = int(cfg.sim.episode_steps) \
+            if not time_limit and self.sim.batched and self.sim.ncpa_spec.mode == "dynamic" else None
         self.metadata = {**self.metadata, "render_fps": float(cfg.camera.frame_rate_hz)}
         self.spaces = SpaceMap(env_spec(cfg), self.sim, int(cfg.seed))
         self.observation_space = self.spaces.observation_space
@@ -125,15 +141,19 @@ class NcpaEnv(gym.Env):
                              "per mode")
         if not self.sim.has_episode(0):
             raise gym.error.ResetNeeded("call reset() before step()")
-        if self._steps >= self.episode_steps:
+        if self.episode_steps is not None and self._steps >= self.episode_steps:
             raise gym.error.ResetNeeded(f"the episode ended (truncated after sim.episode_steps={self.episode_steps} "
                                         "steps): call reset() before step()")
+        if self._screen_steps is not None and self._steps >= self._screen_steps:
+            raise gym.error.Error(f"step {self._steps + 1}: with sim.engine=torch the frozen-flow NCPA screen is drawn "
+                                  f"for {self._screen_steps} steps; for longer episodes use gymnasium.make_vec(id, "
+                                  "num_envs=1, max_episode_steps=N) or sim.engine=hcipy")
         self.sim.step_dm(self.spaces.command_m(action[None]))
         self._steps += 1
         frames, reward, info = self.sim.observe()
         self._last_frame = frames[0]
         self.spaces.push(np.array([0]), frames[:1], self.sim.dm[:1])
-        truncated = self._steps >= self.episode_steps
+        truncated = self.episode_steps is not None and self._steps >= self.episode_steps
         return take(self.spaces.observation(frames), 0), float(reward[0]), False, truncated, _unbatch(info)
 
     def render(self):
@@ -171,25 +191,91 @@ def kwargs_overrides(preset: tuple[str, ...], overrides=(), **kwargs) -> list[st
     return out
 
 
+def _refuse_episode_steps(cfg: DictConfig, maker: str) -> None:
+    """One-line :class:`ConfigError` if ``cfg`` (composed from a ``maker``'s keyword arguments, its
+    ``overrides`` and any site config) changes ``sim.episode_steps``: through Gymnasium's registry the
+    episode length is ``max_episode_steps`` alone."""
+    import po4ncpa_cli  # the package's registration of the ids, where the registered length is read
+
+    registered = po4ncpa_cli.ENV_EPISODE_STEPS
+    steps = int(cfg.sim.episode_steps)
+    if steps != registered:
+        raise ConfigError(f"sim.episode_steps={steps} is refused by {maker}, whose episode length is "
+                          f"max_episode_steps (registered: {registered}): pass max_episode_steps={steps} instead")
+
+
 def make_from_kwargs(preset: tuple[str, ...] = (), overrides=(), render_mode: Optional[str] = None, **kwargs) -> NcpaEnv:
-    """``gymnasium.make``'s entry point (see :func:`kwargs_overrides`)."""
-    return make_env(*kwargs_overrides(preset, overrides, **kwargs), render_mode=render_mode)
+    """``gymnasium.make``'s entry point (see :func:`kwargs_overrides`): an :class:`NcpaEnv` that does not
+    end its episodes itself; ``gymnasium.make``'s ``TimeLimit`` does, after ``max_episode_steps``
+    steps (the registered :data:`po4ncpa_cli.ENV_EPISODE_STEPS` unless given). ``sim.episode_steps``
+    is refused (:func:`_refuse_episode_steps`)."""
+    cfg = compose("system", kwargs_overrides(preset, overrides, **kwargs))
+    _refuse_episode_steps(cfg, "gymnasium.make")
+    return NcpaEnv(cfg, render_mode=render_mode, time_limit=False)
+
+
+#: The id of the specs that rebuild a recorded system (:func:`recorded_spec`; not registered).
+RECORDED_ID = "po4ncpa/Recorded-v0"
+
+
+def make_recorded(config_yaml: str, render_mode: Optional[str] = None) -> NcpaEnv:
+    """``gymnasium.make``'s entry point of :func:`recorded_spec`: the :class:`NcpaEnv` of a recorded
+    config (YAML text, e.g. an episode file's ``config_yaml``), its episodes ended by the spec's
+    ``TimeLimit``."""
+    from ..config import recorded_config, validate
+
+    cfg = recorded_config(config_yaml)
+    validate(cfg)
+    return NcpaEnv(cfg, render_mode=render_mode, time_limit=False)
+
+
+make_recorded.metadata = NcpaEnv.metadata
+
+
+def recorded_spec(config_yaml: str, episode_steps: int, spaces: str = "physical") -> gym.envs.registration.EnvSpec:
+    """A ``gymnasium.EnvSpec`` (JSON-serialisable, as Minari stores it) that ``gymnasium.make``
+    turns into the system of the recorded config ``config_yaml`` with episodes of ``episode_steps``
+    steps (``max_episode_steps``; ``sim.episode_steps`` set to it too, the torch engine's frozen-flow
+    horizon) and ``env.spaces=spaces``."""
+    from omegaconf import OmegaConf
+
+    from ..config import recorded_config, to_yaml
+
+    cfg = recorded_config(config_yaml)
+    OmegaConf.update(cfg, "sim.episode_steps", int(episode_steps), force_add=True)
+    if "env" in cfg:  # a config recorded before the env section existed has physical spaces
+        OmegaConf.update(cfg, "env.spaces", spaces)
+    return gym.envs.registration.EnvSpec(id=RECORDED_ID, entry_point="po4ncpa_cli.sim.env:make_recorded",
+                                         max_episode_steps=int(episode_steps), kwargs={"config_yaml": to_yaml(cfg)})
+
+
+def episode_steps_override(max_episode_steps) -> str:
+    """``sim.episode_steps=N`` for ``gymnasium.make_vec``'s ``max_episode_steps`` N (an integer in
+    ``[1, MAX_STEPS]``; a vector environment's episodes have a length: no ``-1``)."""
+    ok = isinstance(max_episode_steps, (int, np.integer)) and not isinstance(max_episode_steps, bool) \
+        and 1 <= max_episode_steps <= MAX_STEPS
+    if not ok:
+        raise ConfigError(f"max_episode_steps={max_episode_steps!r} is not allowed: must be an integer in "
+                          f"[1, {MAX_STEPS}] (the episode length of each sub-environment)")
+    return f"sim.episode_steps={int(max_episode_steps)}"
 
 
 def make_vector_from_kwargs(num_envs: int = 1, preset: tuple[str, ...] = (), overrides=(),
-                            render_mode: Optional[str] = None, **kwargs):
+                            render_mode: Optional[str] = None, max_episode_steps: Optional[int] = None, **kwargs):
     """``gymnasium.make_vec``'s vector entry point: one :class:`~po4ncpa_cli.sim.vector_env.NcpaVectorEnv`
     of ``num_envs`` sub-environments (``sim.engine=torch`` batches them); ``autoreset_mode`` is
-    the vector env's, ``max_episode_steps`` sets ``sim.episode_steps``."""
+    the vector env's; ``max_episode_steps`` (Gymnasium passes the registered one when the caller
+    gives none) is ``sim.episode_steps``, which is refused as an override (:func:`_refuse_episode_steps`)."""
     from gymnasium.vector import AutoresetMode
 
     from .vector_env import NcpaVectorEnv
 
     autoreset_mode = kwargs.pop("autoreset_mode", AutoresetMode.NEXT_STEP)
-    steps = kwargs.pop("max_episode_steps", None)  # Gymnasium's name for the episode length
-    if steps is not None:
-        kwargs["sim.episode_steps"] = steps
-    cfg = compose("system", kwargs_overrides(preset, overrides, **kwargs))
+    overrides = kwargs_overrides(preset, overrides, **kwargs)
+    cfg = compose("system", overrides)
+    _refuse_episode_steps(cfg, "gymnasium.make_vec")
+    if max_episode_steps is not None and int(cfg.sim.episode_steps) != max_episode_steps:
+        cfg = compose("system", overrides + [episode_steps_override(max_episode_steps)])
     return NcpaVectorEnv(cfg, num_envs=int(num_envs), render_mode=render_mode, autoreset_mode=autoreset_mode)
 
 

@@ -14,9 +14,12 @@
   ``env.obs_scale * (frame - reference) / peak`` within ``+-2 env.obs_scale`` (``reference`` the unaberrated noise-free frame,
   ``peak`` the off-axis PSF peak in photons), oldest first; the first frame of an episode is
   repeated before it (as Gymnasium's ``FrameStackObservation``). With ``env.commands = K > 0`` the
-  observation is a ``Dict`` ``{"image": (frames, ny, nx), "commands": (K, n_modes)}``: the last
-  ``K`` DM commands in action units (``dm / s``, in ``[-1, 1]``), oldest first, the last row the command on the DM
-  during the newest frame; zero before the episode's first command (the DM starts flat).
+  observation is a ``Dict`` ``{"image": (frames, ny, nx), "commands": (K * n_modes,)}``: the last
+  ``K`` DM commands in action units (``dm / s``, in ``[-1, 1]``), flat, oldest first:
+  ``commands[k * n_modes:(k + 1) * n_modes]`` is the ``k``-th oldest, the last ``n_modes`` entries the
+  command on the DM during the newest frame (``commands.reshape(K, n_modes)`` gives one row per
+  command); zero before the episode's first command (the DM starts flat). Flat, as vector
+  observations are for RL libraries (SB3's ``check_env`` warns about a 2-D non-image Box).
 
 :class:`SpaceMap` holds the spaces and, for ``B`` sub-environments, the history buffers.
 """
@@ -78,10 +81,11 @@ class SpaceMap:
         if spec.commands:
             self.observation_space = gym.spaces.Dict({
                 "image": image,
-                "commands": gym.spaces.Box(-1.0, 1.0, (spec.commands, n), np.float32)})
+                "commands": gym.spaces.Box(-1.0, 1.0, (spec.commands * n,), np.float32)})
         else:
             self.observation_space = image
         self._frames = np.zeros((self.num_envs, spec.frames, ny, nx), np.float32)
+        #: The last ``K`` commands ``(B, K, n_modes)`` in action units, oldest first (flattened in :meth:`observation`).
         self._commands = np.zeros((self.num_envs, spec.commands, n), np.float32)
 
     def command_m(self, actions: np.ndarray) -> np.ndarray:
@@ -124,7 +128,7 @@ class SpaceMap:
         image = self._frames[envs].copy()
         if not self.spec.commands:
             return image
-        return {"image": image, "commands": self._commands[envs].copy()}
+        return {"image": image, "commands": self._commands[envs].reshape(len(envs), -1)}  # (b, K * n_modes), a copy
 
 
 def take(obs: Observation, b: int) -> Observation:

@@ -17,7 +17,8 @@ seeds; ``None`` entries draw fresh entropy) gives sub-environment ``b`` its own 
 whose episodes ``0, 1, 2, ...`` it plays, as a ``NcpaEnv`` reset with ``seed=s_b`` would. A first
 ``reset()`` without a seed draws the base seed from fresh entropy. Episodes are
 ``sim.episode_steps`` steps long (truncation; nothing terminates), so all sub-environments stay
-in step.
+in step; ``gymnasium.make_vec(id, max_episode_steps=N)`` sets it to N, and the ``spec`` it gives
+the environment states that length (:func:`po4ncpa_cli.sim.env.make_vector_from_kwargs`).
 
 Autoreset follows Gymnasium's ``metadata["autoreset_mode"]`` (constructor ``autoreset_mode``):
 ``NEXT_STEP`` (default, Gymnasium's own default: the step after a truncation resets that
@@ -41,6 +42,7 @@ simulator's batch arrays (``ncpa_coeffs``, ``dm_coeffs``, ``residual_rms``, ``st
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, Optional
 
 import gymnasium as gym
@@ -91,6 +93,18 @@ class NcpaVectorEnv(gym.vector.VectorEnv):
         self._steps = np.zeros(self.num_envs, dtype=np.int64)
         self._needs_reset = np.zeros(self.num_envs, dtype=bool)  # NEXT_STEP: reset on the next step
         self._frames = np.zeros((self.num_envs,) + self.optics.image_shape, np.float32)
+
+    _spec = None
+
+    @property
+    def spec(self):
+        """Gymnasium's ``EnvSpec`` (``gymnasium.make_vec`` sets it; None otherwise), its
+        ``max_episode_steps`` the episode length these sub-environments truncate at."""
+        return self._spec
+
+    @spec.setter
+    def spec(self, value) -> None:
+        self._spec = None if value is None else dataclasses.replace(value, max_episode_steps=self.episode_steps)
 
     @property
     def reference_obs(self) -> np.ndarray:

@@ -5,13 +5,15 @@
         --dataset-id po4ncpa/svc-static/open-loop-v0
 
 The dataset goes where Minari keeps its datasets (``MINARI_DATASETS_PATH``, default
-``~/.minari/datasets``); ``minari.load_dataset(<id>)`` reads it back. Each episode of ``T`` frames
-becomes a Minari episode of ``T - 1`` steps, in the physical units of the environment's default
-spaces (``env.spaces=physical``):
+``~/.minari/datasets``); ``minari.load_dataset(<id>)`` reads it back, and its
+``recover_environment()`` rebuilds the system the episodes ran on (the dataset's ``env_spec``:
+:func:`po4ncpa_cli.sim.env.recorded_spec`, the files' config with physical spaces and episodes of
+the files' length; needs po4ncpa installed). Each episode of ``T`` frames becomes a Minari episode
+of ``T - 1`` steps, in the units and dtypes of that environment's spaces (``env.spaces=physical``):
 
 * ``observations`` ``(T, ny, nx)`` float32 photons per pixel: the frames ``images``;
-* ``actions`` ``(T - 1, n_modes)`` float64 metres: the file's ``actions`` (``actions[t]`` is computed
-  from frame ``t`` and on the DM during frame ``t + 1``);
+* ``actions`` ``(T - 1, n_modes)`` float32 metres (the action space's dtype; the files hold float64):
+  the file's ``actions`` (``actions[t]`` is computed from frame ``t`` and on the DM during frame ``t + 1``);
 * ``rewards`` ``(T - 1,)``: ``reward[1:]`` (frame ``t + 1``'s reward is what ``actions[t]`` earned);
 * ``terminations`` all false, ``truncations`` true at the last step (episodes end by time only);
 * ``infos`` ``(T, ...)``: ``strehl``, ``residual_rms`` (metres), ``ncpa_coeffs`` and ``dm_coeffs``
@@ -19,31 +21,35 @@ spaces (``env.spaces=physical``):
 
 Each Minari episode's ``seed`` is the base seed of the file (an episode ``k`` is replayed by
 ``NcpaEnv.reset(seed=s, options={"episode": k})``, not by ``reset(seed=s)`` alone); its Minari id is
-its position in the export. All files must hold the same system (one config); the dataset's
-description holds that config (``config_yaml``) so the system can be rebuilt.
+its position in the export. All files must hold the same system (one config) and episodes of one
+length; the dataset's description holds that config (``config_yaml``) too.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
 import gymnasium as gym
 import numpy as np
-from ..config import recorded_config
+from ..config import recorded_config, validate
 from ..errors import UserError
 from ..io.storage import read_attrs, read_episodes
+from ..sim.env import recorded_spec
 
 INFO_KEYS = ("strehl", "residual_rms", "ncpa_coeffs", "dm_coeffs")
 
 
 def episode_buffers(paths: Sequence[Path | str]):
-    """``(buffers, observation_space, action_space, config_yaml)`` of the episode files ``paths``."""
+    """``(buffers, env_spec, config_yaml)`` of the episode files ``paths``: Minari episode buffers in
+    the dtypes of the spaces of ``env_spec`` (:func:`po4ncpa_cli.sim.env.recorded_spec`), which
+    ``gymnasium.make`` turns into the files' system."""
     from minari.data_collector import EpisodeBuffer
 
-    buffers, config, shape, n_modes = [], None, None, None
+    buffers, config, shape, n_modes, steps_per_episode = [], None, None, None, None
     for path in paths:
         episodes, attrs = read_episodes(path)
         if "config_yaml" not in attrs:
@@ -63,6 +69,10 @@ def episode_buffers(paths: Sequence[Path | str]):
                                  f"modes, the first had {shape} and {n_modes}")
             shape, n_modes = images.shape[1:], actions.shape[1]
             steps = len(actions)
+            if steps_per_episode is not None and steps != steps_per_episode:
+                raise ValueError(f"{path}: episode {ep['episode']} has {steps} steps, the first had {steps_per_episode}: "
+                                 "export episodes of one length per dataset (its environment's max_episode_steps)")
+            steps_per_episode = steps
             buffers.append(EpisodeBuffer(
                 id=len(buffers), seed=int(ep["seed"]), observations=images, actions=actions,
                 rewards=np.asarray(ep["reward"], dtype=np.float64)[1:],
@@ -71,12 +81,21 @@ def episode_buffers(paths: Sequence[Path | str]):
     if not buffers:
         raise ValueError("no episodes in the given files")
     try:
-        max_command = float(recorded_config(config).dm.max_command_m)
-    except Exception as exc:  # YAML errors come in several types; a config without dm.max_command_m
+        validate(recorded_config(config))
+    except Exception as exc:  # YAML errors come in several types; ConfigError for a config that is not po4ncpa's
         raise ValueError(f"{paths[0]}: its config_yaml is not a po4ncpa config ({str(exc).splitlines()[0]})") from None
-    observation_space = gym.spaces.Box(-np.inf, np.inf, shape, np.float32)
-    action_space = gym.spaces.Box(-max_command, max_command, (n_modes,), np.float64)
-    return buffers, observation_space, action_space, config
+    return buffers, recorded_spec(config, steps_per_episode), config
+
+
+def _in_space_dtypes(buffers, observation_space: gym.spaces.Box, action_space: gym.spaces.Box):
+    """``buffers`` with observations and actions cast to the spaces' dtypes; refused if their shapes differ."""
+    first = buffers[0]
+    if first.observations.shape[1:] != observation_space.shape or first.actions.shape[1:] != action_space.shape:
+        raise ValueError(f"the episodes' frames {first.observations.shape[1:]} and commands {first.actions.shape[1:]} "
+                         f"are not the shapes of their environment's spaces {observation_space.shape} and "
+                         f"{action_space.shape}")
+    return [dataclasses.replace(b, observations=b.observations.astype(observation_space.dtype),
+                                actions=b.actions.astype(action_space.dtype)) for b in buffers]
 
 
 def export(paths: Sequence[Path | str], dataset_id: str, author: Optional[str] = None):
@@ -86,10 +105,14 @@ def export(paths: Sequence[Path | str], dataset_id: str, author: Optional[str] =
     except ImportError:
         raise UserError("minari is not installed: pip install -e \".[minari]\"") from None
 
-    buffers, obs_space, act_space, config = episode_buffers(paths)
+    buffers, spec, config = episode_buffers(paths)
+    env = gym.make(spec)  # the system the episodes ran on: its spaces are the dataset's
+    obs_space, act_space = env.observation_space, env.action_space
+    env.close()
     return minari.create_dataset_from_buffers(
-        dataset_id, buffers, observation_space=obs_space, action_space=act_space, author=author,
-        algorithm_name="po4ncpa", description="NCPA correction behind a vortex coronagraph (po4ncpa). Config of the episodes:\n" + config)
+        dataset_id, _in_space_dtypes(buffers, obs_space, act_space), env=spec, observation_space=obs_space,
+        action_space=act_space, author=author, algorithm_name="po4ncpa",
+        description="NCPA correction behind a vortex coronagraph (po4ncpa). Config of the episodes:\n" + config)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
