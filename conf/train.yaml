@@ -42,6 +42,9 @@ train:
   # progress_every episodes, for logs), none.
   progress: auto
   progress_every: 10
+  # Also write the columns of train_log.csv as TensorBoard scalars into <run dir>/tensorboard/
+  # (needs the tensorboard package: pip install -e ".[tensorboard]").
+  tensorboard: false
   # Run directory outside Hydra (tests, scripts); null: Hydra's output directory.
   run_dir: null
   # Same as the top-level `resume` (kept for scripts that call po4ncpa_cli.commands.train.run).

@@ -7,6 +7,7 @@ The run directory (Hydra's output directory, ``outputs/train/<coronagraph>_<ncpa
     checkpoints/latest.pt     everything to resume (see po4ncpa_cli.io.checkpoint)
     checkpoints/best.pt       networks of the best validation Strehl so far
     train_log.csv             one row per episode (po4ncpa_cli.io.train_log)
+    tensorboard/              train.tensorboard=true: the same columns as TensorBoard scalars (po4ncpa_cli.io.tensorboard)
     training_curve.png        Strehl, residual RMS and losses against episode, redrawn as it runs
     calibration.json          agent.dynamics=optical: every calibration (gains, flux, registration)
     episodes/train_<first>-<last>.h5   training episodes (po4ncpa_cli.io.storage layout); the
@@ -59,6 +60,7 @@ from ..io.checkpoint import BEST, LATEST, MALFORMED, CheckpointError, checkpoint
 from ..evaluation import file_sha256
 from ..io.resume import check_resume_dir, check_same_run, lock_run_dir, remove_stale_files, resume_target
 from ..io.storage import run_metadata, write_episodes, write_json_atomic
+from ..io.tensorboard import ScalarLog, summary_writer_class
 from ..io.train_log import write_log
 from ..metrics import NM, modal_errors, rmse_statistics
 from ..ncpa.statistics import estimate_mode_std
@@ -162,8 +164,12 @@ class RunFiles:
     """Everything a training writes into its run directory (each file atomically): episode
     chunks, the two checkpoints, the log and the training curve."""
 
-    def __init__(self, run_dir: Path, cfg: DictConfig, optics):
+    def __init__(self, run_dir: Path, cfg: DictConfig, optics, first_episode: int = 0):
         self.run_dir, self.ckpt_dir, self.episodes_dir = run_dir, checkpoint_dir(run_dir), run_dir / "episodes"
+        #: ``train.tensorboard=true``: the log's rows as TensorBoard scalars too (a run recorded
+        #: before the key existed has none).
+        self.scalars = ScalarLog(run_dir, first_episode) \
+            if OmegaConf.select(cfg, "train.tensorboard", default=False) else None
         self.config_yaml = to_yaml(cfg)
         self.attrs = run_metadata(cfg, optics) | {"kind": "training"}
         self.keep_files, self.per_file = int(cfg.train.keep_episode_files), int(cfg.train.episodes_per_file)
@@ -199,8 +205,15 @@ class RunFiles:
         save_checkpoint(self.ckpt_dir / LATEST, "latest", self.config_yaml, agent.state_dict(),
                         state.to_checkpoint(elapsed_s, full=True))
 
-    def log(self, state: TrainState) -> None:
+    def log(self, state: TrainState, rows: list[dict[str, Any]]) -> None:
+        """``train_log.csv`` (all of ``state.log``) and, with TensorBoard on, the new ``rows``."""
         write_log(self.run_dir / "train_log.csv", state.log)
+        if self.scalars is not None:
+            self.scalars.add(rows)
+
+    def close(self) -> None:
+        if self.scalars is not None:
+            self.scalars.close()
 
     def calibration(self, agent) -> None:
         """``calibration.json``: every calibration of an optical-model agent (none for the CNN one)."""
@@ -357,6 +370,8 @@ def run(cfg: DictConfig) -> Path:
     validate(cfg, AGENT_CHECKS)
     check_memory(cfg, int(cfg.train.num_envs), "train.num_envs")  # again on the node a launcher chose
     console_logging(LOG)
+    if OmegaConf.select(cfg, "train.tensorboard", default=False):
+        summary_writer_class()  # installed, or one line before anything is built
     if cfg.agent.name != "po4ncpa":
         raise ConfigError(f"agent={cfg.agent.name} does not learn: po4ncpa train needs agent=po4ncpa "
                           "(baselines are run by po4ncpa evaluate)")
@@ -381,7 +396,6 @@ def _train(cfg: DictConfig, run_dir: Path, resume: Optional[dict[str, Any]]) -> 
     t_start = time.perf_counter()
     sim = Simulator(cfg, num_envs=int(tc.num_envs))
     agent = make_agent(cfg.agent, AgentSpec.from_simulator(sim), device=device, seed=seed)
-    files = RunFiles(run_dir, cfg, sim.optics)
     if resume is not None:
         state = _restore(agent, resume, checkpoint_dir(run_dir) / LATEST)
         LOG.info(f"po4ncpa train: resuming {run_dir} at episode {state.episode} of {int(tc.episodes)}")
@@ -396,6 +410,15 @@ def _train(cfg: DictConfig, run_dir: Path, resume: Optional[dict[str, Any]]) -> 
         else:
             agent.set_action_scale(estimate_mode_std(sim.optics, sim.ncpa_spec, int(cfg.agent.action_scale_screens), seed))
     remove_stale_files(run_dir, state.files)
+    files = RunFiles(run_dir, cfg, sim.optics, first_episode=state.episode)
+    with closing(files):
+        return _loop(cfg, run_dir, sim, agent, files, state, t_start)
+
+
+def _loop(cfg: DictConfig, run_dir: Path, sim: Simulator, agent, files: RunFiles, state: TrainState,
+          t_start: float) -> Path:
+    """The training loop of :func:`_train`, from ``state`` on (``t_start``: when the build began)."""
+    tc, seed = cfg.train, int(cfg.seed)
     agent.explore = True
     elapsed0 = state.elapsed_s  # wall time of earlier sessions; this session's setup counts in the budget too
 
@@ -451,7 +474,7 @@ def _train(cfg: DictConfig, run_dir: Path, resume: Optional[dict[str, Any]]) -> 
             for row in rows:
                 row["episode_io_s"] = (time.perf_counter() - t3) / len(ks)
                 row["wall_time_s"] = elapsed()
-            files.log(state)
+            files.log(state, rows)
             files.calibration(agent)
             if state.episode - last_plot >= int(tc.plot_every) or done:
                 files.curve(state)

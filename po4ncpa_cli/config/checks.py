@@ -133,6 +133,7 @@ RANGE_CHECKS: list[tuple[str, Any, str]] = [
     ("train.validate_episodes", lambda v, c: is_int(v) and 1 <= v <= 1000, "an integer in [1, 1000]"),
     ("train.torch_threads", lambda v, c: v is None or (is_int(v) and 1 <= v <= 1024), "null or an integer in [1, 1024]"),
     ("train.progress", lambda v, c: v in ("auto", "bar", "lines", "none"), "one of auto, bar, lines, none"),
+    ("train.tensorboard", lambda v, c: isinstance(v, bool), "true or false"),
     ("train.progress_every", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
     ("train.init_checkpoint", lambda v, c: v in ("latest", "best"), "one of latest, best"),
     ("train.init_replay", lambda v, c: isinstance(v, bool), "true or false"),
