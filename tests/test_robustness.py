@@ -1053,6 +1053,12 @@ CASES: list[Case] = [
     Case("env-fractional-num-envs", "a fractional number of environments", ["make_env('telescope=tiny', num_envs=2.5)"],
          "ConfigError: num_envs=2.5 is not allowed: must be an integer in [1, 4096]", exit="ConfigError", kind="api",
          call=lambda tmp: __import__("po4ncpa_cli.sim.env", fromlist=["make_env"]).make_env("telescope=tiny", num_envs=2.5)),
+    Case("gym-make-episode-steps", "the episode length set through gymnasium.make's overrides (its TimeLimit would cut it)",
+         ["gymnasium.make('po4ncpa/SvcStatic-v0', overrides=['telescope=tiny', 'sim.episode_steps=16'])"],
+         "ConfigError: sim.episode_steps=16 is refused by gymnasium.make, whose episode length is max_episode_steps "
+         "(registered: 20): pass max_episode_steps=16 instead", exit="ConfigError", kind="api",
+         call=lambda tmp: __import__("gymnasium").make("po4ncpa/SvcStatic-v0",
+                                                       overrides=["telescope=tiny", "sim.episode_steps=16"])),
     Case("minari-export-no-config", "exporting to Minari an episode file without its `config_yaml` attribute",
          ["episode_buffers(['bad.h5'])"],
          "ValueError: {tmp}/bad.h5: no config_yaml attribute (the config of the system its episodes ran on), which the "
