@@ -44,9 +44,9 @@ INFO_KEYS = ("strehl", "residual_rms", "ncpa_coeffs", "dm_coeffs")
 
 
 def episode_buffers(paths: Sequence[Path | str]):
-    """``(buffers, env_spec, config_yaml)`` of the episode files ``paths``: Minari episode buffers in
-    the dtypes of the spaces of ``env_spec`` (:func:`po4ncpa_cli.sim.env.recorded_spec`), which
-    ``gymnasium.make`` turns into the files' system."""
+    """``(buffers, env_spec, config_yaml)`` of the episode files ``paths``: Minari episode buffers
+    (the files' dtypes; :func:`export` casts them to the spaces') and the ``gymnasium.EnvSpec`` of
+    the files' system (:func:`po4ncpa_cli.sim.env.recorded_spec`)."""
     from minari.data_collector import EpisodeBuffer
 
     buffers, config, shape, n_modes, steps_per_episode = [], None, None, None, None
