@@ -1,9 +1,9 @@
-"""``po4ncpa report run=<run or eval directory>``: the paper's figures and ``report.md``.
+"""``po4ncpa report run=<run or eval directory>``: the paper's figures, ``report.md`` and ``report.html``.
 
 * ``run=<eval dir>`` (holds ``summary.json``): report of that evaluation.
 * ``run=<train run dir>``: report of its latest evaluation (``<run>/eval/<time>/``).
 * ``run=<directory of runs>`` (e.g. ``outputs/paper``): a report for each run's latest
-  evaluation and an ``index.md`` comparing them all with the paper.
+  evaluation and an ``index.md`` comparing them all with the paper (``index.html``, ``index.csv``).
 
 Figures and text: :mod:`po4ncpa_cli.report`.
 """
@@ -31,4 +31,7 @@ def run(cfg: DictConfig) -> list[Path]:
     paths = report_path(target, formats)
     for p in paths:
         print(f"po4ncpa report: {p}")
+        for beside in (p.with_suffix(".html"), p.with_suffix(".csv")):  # report.html, index.html, index.csv
+            if beside.is_file():
+                print(f"po4ncpa report: {beside}")
     return paths

@@ -8,17 +8,22 @@
 * ``run=<directory of runs>`` (e.g. ``outputs/paper``): a report for each run's latest
   evaluation and an ``index.md`` comparing them all with the paper.
 
+Every page is built once as blocks (:mod:`.document`) and written twice: Markdown here and a
+self-contained HTML page beside it (:mod:`.html`: ``report.html``, ``index.html``), so both show the
+same table rows. ``index.csv`` beside ``index.md``: the same comparison with the paper as numbers.
+
 Figures: :mod:`.figures`; the paper's numbers: :mod:`.paper` (a dash where the paper gives none).
 """
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
 import numpy as np
-
 
 from ..config.compose import recorded_config
 from ..config.sections import magnitude_of_photons, section
@@ -31,6 +36,8 @@ from ..io.train_log import read_csv_columns, read_log_rows
 from .figures import (controller_order, figure_magnitude_sweep, figure_mean_command, figure_modal_mean,
                       figure_modal_rms, figure_modal_rms_pair, figure_psf_contrast, figure_rejection,
                       figure_step_response, figure_time_series, figure_training_curve, label)
+from .document import Block, Bullets, Code, Figure, Heading, Link, Paragraph, Strong, Table, to_markdown
+from .html import write_html
 from .paper import PAPER, PAPER_NCPA_RMS_NM, PAPER_PROTOCOL
 
 
@@ -140,14 +147,17 @@ def _fmt(value: Optional[float], digits: int) -> str:
     return "—" if value is None else f"{value:.{digits}f}"
 
 
-def _rmse(s: dict) -> str:
-    if s.get("median_rmse_nm") is None:
+def _rmse(r: dict, prefix: str = "") -> str:
+    """``"median ± std"`` of a :func:`comparison_records` record (``prefix="paper_"``: the paper's)."""
+    median, std = r[prefix + "median_rmse_nm"], r[prefix + "rmse_std_nm"]
+    if median is None:
         return "—"
-    return f"{s['median_rmse_nm']:.1f} ± {s['rmse_std_nm']:.0f}" if "rmse_std_nm" in s else f"{s['median_rmse_nm']:.1f}"
+    return f"{median:.1f}" if std is None else f"{median:.1f} ± {std:.0f}"
 
 
-def _minmax(s: dict) -> str:
-    return f"{s['rmse_min_nm']:.1f} / {s['rmse_max_nm']:.1f}" if s.get("rmse_min_nm") is not None else "—"
+def _minmax(r: dict, prefix: str = "") -> str:
+    low, high = r[prefix + "rmse_min_nm"], r[prefix + "rmse_max_nm"]
+    return "—" if low is None else f"{low:.1f} / {high:.1f}"
 
 
 def paper_values(summary: dict) -> dict[str, dict[str, float]]:
@@ -157,26 +167,40 @@ def paper_values(summary: dict) -> dict[str, dict[str, float]]:
 #: What the report says of the phase-diversity controller, wherever it is evaluated.
 MODEL_BASED_NOTE = ("Phase diversity uses a model of the optics, as fitting and fitting + delay use the truth: at each "
                     "frame it fits the NCPA's modes to the last frames through an optical model of the system, the "
-                    "DM's known command changes being the diversity (no training; `conf/agent/phase_diversity.yaml`). "
-                    "Its model is the simulated system unless `agent.model_system` says otherwise.")
+                    "DM's known command changes being the diversity (no training; ", Code("conf/agent/phase_diversity.yaml"),
+                    "). Its model is the simulated system unless ", Code("agent.model_system"), " says otherwise.")
+
+#: The numbers of :func:`comparison_records` after ``controller`` and ``label``: this evaluation's,
+#: then the paper's (``paper_*``, None where the paper gives none). Strehl in percent, RMSE in nm.
+COMPARISON_KEYS = ("strehl_percent", "paper_strehl_percent", "strehl_median_percent", "median_rmse_nm", "rmse_std_nm",
+                   "paper_median_rmse_nm", "paper_rmse_std_nm", "rmse_min_nm", "rmse_max_nm", "paper_rmse_min_nm",
+                   "paper_rmse_max_nm")
+
+
+def comparison_records(summary: dict) -> list[dict[str, Any]]:
+    """One record per controller (report order): ``controller`` (its key), ``label`` and the
+    numbers of :data:`COMPARISON_KEYS` (None where missing). The one source of the report's table,
+    the index's and ``index.csv``."""
+    paper = paper_values(summary)
+    records = []
+    for name in controller_order(summary):
+        s, p = summary["controllers"][name], paper.get(name, {})
+        records.append({"controller": name, "label": label(name),
+                        **{k: (p.get(k.removeprefix("paper_")) if k.startswith("paper_") else s.get(k))
+                           for k in COMPARISON_KEYS}})
+    return records
+
+
+#: Columns of :func:`comparison_rows`.
+COMPARISON_HEADER = ["controller", "Strehl [%]", "paper", "median inst. Strehl [%]", "median RMSE ± std [nm]", "paper",
+                     "RMSE min / max [nm]", "paper"]
 
 
 def comparison_rows(summary: dict) -> list[list[str]]:
     """Rows ``controller | Strehl | paper | median inst. Strehl | RMSE | paper | min/max | paper``."""
-    paper = paper_values(summary)
-    rows = []
-    for name in controller_order(summary):
-        s = summary["controllers"][name]
-        p = paper.get(name, {})
-        rows.append([label(name), _fmt(s["strehl_percent"], 2), _fmt(p.get("strehl_percent"), 2),
-                     _fmt(s["strehl_median_percent"], 2), _rmse(s), _rmse(p), _minmax(s), _minmax(p)])
-    return rows
-
-
-def _table(header: list[str], rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines)
+    return [[r["label"], _fmt(r["strehl_percent"], 2), _fmt(r["paper_strehl_percent"], 2),
+             _fmt(r["strehl_median_percent"], 2), _rmse(r), _rmse(r, "paper_"), _minmax(r), _minmax(r, "paper_")]
+            for r in comparison_records(summary)]
 
 
 def system_extras(cfg: dict) -> str:
@@ -196,43 +220,54 @@ def system_extras(cfg: dict) -> str:
     return "; " + "; ".join(parts)
 
 
-def render_report(summary: dict, figures: list[str], training_log: Optional[Path],
-                  analysis: Optional[dict] = None) -> str:
+#: The section title of each report figure.
+FIGURE_TITLES = {"modal_rms.png": "RMS modal error per mode (Eq. 6)",
+                 "modal_mean.png": "Mean modal error with standard deviation (Eq. 4, 5)",
+                 "psf_contrast.png": "Images and raw contrast",
+                 "time_series.png": "Modal RMSE and Strehl against time",
+                 "training_curve.png": "Training curve"}
+
+
+def report_blocks(summary: dict, figures: list[str], training_log: Optional[Path],
+                  analysis: Optional[dict] = None) -> list[Block]:
+    """The blocks of one evaluation's report (``report.md`` and ``report.html``); ``figures``:
+    file names in the evaluation directory."""
     prot = summary["protocol"]
     mode = summary["ncpa_mode"]
     pe, ps, pd = PAPER_PROTOCOL[mode]
     cfg = summary["config"]
     ol = summary["controllers"].get("open_loop", {})
-    header = ["controller", "Strehl [%]", "paper", "median inst. Strehl [%]", "median RMSE ± std [nm]", "paper",
-              "RMSE min / max [nm]", "paper"]
-    lines = [
-        f"# {summary['coronagraph'].upper()}, {mode} NCPA: "
-        + (f"{label(summary['agent'])} and the baselines" if summary.get("run") else "the controllers that need no training"),
-        "",
-        f"* run: `{summary['run']}`" if summary.get("run") else "* run: none (`run=none`: the system of the command line, "
-                                                                  "no trained agent)",
-        f"* evaluation: {prot['episodes']} episodes x {prot['steps']} frames, the first {prot['discard']} of each left out "
-        f"(paper: {pe} x {ps}, first {pd} left out); seed {prot['seed']}, episodes {prot['first_episode']}.."
-        f"{prot['first_episode'] + prot['episodes'] - 1}; engine `{cfg['sim']['engine']}`; "
-        f"{summary['wall_time_s']:.0f} s",
-        f"* system: {cfg['telescope']['name']} pupil, {cfg['telescope']['pupil_pixels']} px; {cfg['dm']['n_modes']} modes; "
+    facts = [
+        ["run: ", Code(summary["run"])] if summary.get("run") else
+        ["run: none (", Code("run=none"), ": the system of the command line, no trained agent)"],
+        [f"evaluation: {prot['episodes']} episodes x {prot['steps']} frames, the first {prot['discard']} of each left out "
+         f"(paper: {pe} x {ps}, first {pd} left out); seed {prot['seed']}, episodes {prot['first_episode']}.."
+         f"{prot['first_episode'] + prot['episodes'] - 1}; engine ", Code(str(cfg["sim"]["engine"])),
+         f"; {summary['wall_time_s']:.0f} s"],
+        f"system: {cfg['telescope']['name']} pupil, {cfg['telescope']['pupil_pixels']} px; {cfg['dm']['n_modes']} modes; "
         f"noise {'on' if cfg['camera']['noise'] else 'off'}; r0 = {cfg['ncpa']['r0_m']} m, L0 = {cfg['ncpa']['L0_m']} m"
         + (f", screens rescaled to {cfg['ncpa']['target_rms_nm']} nm RMS" if cfg["ncpa"].get("target_rms_nm") else "")
         + system_extras(cfg),
-        *([f"* checkpoint: `{summary['checkpoint']}`" if summary.get("checkpoint") else "* checkpoint: none (baseline agent)",
-           f"* training: {training_budget(training_log) or 'not recorded (no train_log.csv with episode, frames, wall_time_s)'}"]
-          if summary.get("run") else []),
-        "",
-        *([f"**{warning}**", ""] if (warning := worse_than_open_loop(summary, training_log)) else []),
-        "## This run next to the paper",
-        "",
-        _table(header, comparison_rows(summary)),
-        "",
-        "Strehl: of the time-averaged noise-free non-coronagraphic PSF over the retained frames of all episodes, read "
-        "on axis (HCIPy's get_strehl_from_focal). RMSE: RMS over the controlled modes of NCPA - DM per frame (the fitting error outside them "
-        "is not included), median ± standard deviation over the retained frames. Paper values from its Sec. 3 text; "
-        "— where it gives none.",
-        *(["", MODEL_BASED_NOTE] if "phase_diversity" in summary["controllers"] else []),
+    ]
+    if summary.get("run"):
+        facts += [["checkpoint: ", Code(summary["checkpoint"])] if summary.get("checkpoint")
+                  else "checkpoint: none (baseline agent)",
+                  "training: " + (training_budget(training_log)
+                                  or "not recorded (no train_log.csv with episode, frames, wall_time_s)")]
+    warning = worse_than_open_loop(summary, training_log)
+    blocks: list[Block] = [
+        Heading(1, f"{summary['coronagraph'].upper()}, {mode} NCPA: "
+                + (f"{label(summary['agent'])} and the baselines" if summary.get("run")
+                   else "the controllers that need no training")),
+        Bullets(facts),
+        *([Paragraph([Strong(warning)])] if warning else []),
+        Heading(2, "This run next to the paper"),
+        Table(COMPARISON_HEADER, comparison_rows(summary)),
+        Paragraph("Strehl: of the time-averaged noise-free non-coronagraphic PSF over the retained frames of all "
+                  "episodes, read on axis (HCIPy's get_strehl_from_focal). RMSE: RMS over the controlled modes of "
+                  "NCPA - DM per frame (the fitting error outside them is not included), median ± standard deviation "
+                  "over the retained frames. Paper values from its Sec. 3 text; — where it gives none."),
+        *([Paragraph(MODEL_BASED_NOTE)] if "phase_diversity" in summary["controllers"] else []),
     ]
     hole = {n: c["dark_hole_contrast"] for n, c in summary["controllers"].items() if "dark_hole_contrast" in c}
     if hole:
@@ -240,41 +275,46 @@ def render_report(summary: dict, figures: list[str], training_log: Optional[Path
         where = (f"{r['region'].replace('_', ' ')} {r['inner_lambda_d']:g}-{r['outer_lambda_d']:g} lambda/D"
                  + ("" if r["region"] == "annulus" else f", side {r['side']}")
                  + (f", |v| < {r['half_height_lambda_d']:g} lambda/D" if r["region"] == "box" else ""))
-        lines += ["", f"Dark hole ({where}; the reward of this run): mean raw contrast of the time-averaged "
-                      "noise-free coronagraphic image there: "
-                      + ", ".join(f"{label(n)} {hole[n]:.2e}" for n in controller_order(summary) if n in hole) + "."]
+        blocks.append(Paragraph(f"Dark hole ({where}; the reward of this run): mean raw contrast of the time-averaged "
+                                "noise-free coronagraphic image there: "
+                                + ", ".join(f"{label(n)} {hole[n]:.2e}" for n in controller_order(summary) if n in hole)
+                                + "."))
     if ol.get("median_residual_rms_nm") is not None:
         rms, (prms, pstd) = ol["median_residual_rms_nm"], PAPER_NCPA_RMS_NM
-        lines += ["", f"Open-loop NCPA: median piston-removed RMS {rms:.0f} nm over the retained frames, "
-                      f"{rms / prms:.2f} times the paper's {prms:.0f} ± {pstd:.0f} nm (Table 1). The paper's 266 nm and "
-                      "98.85 % open-loop Strehl do not follow from its own r0 and L0 (see the README); this run "
-                      "simulates the stated r0 and L0"
-                  + (f" rescaled to {cfg['ncpa']['target_rms_nm']} nm." if cfg["ncpa"].get("target_rms_nm") else ".")]
-    titles = {"modal_rms.png": "RMS modal error per mode (Eq. 6)",
-              "modal_mean.png": "Mean modal error with standard deviation (Eq. 4, 5)",
-              "psf_contrast.png": "Images and raw contrast",
-              "time_series.png": "Modal RMSE and Strehl against time",
-              "training_curve.png": "Training curve"}
+        blocks.append(Paragraph(
+            f"Open-loop NCPA: median piston-removed RMS {rms:.0f} nm over the retained frames, "
+            f"{rms / prms:.2f} times the paper's {prms:.0f} ± {pstd:.0f} nm (Table 1). The paper's 266 nm and "
+            "98.85 % open-loop Strehl do not follow from its own r0 and L0 (see the README); this run "
+            "simulates the stated r0 and L0"
+            + (f" rescaled to {cfg['ncpa']['target_rms_nm']} nm." if cfg["ncpa"].get("target_rms_nm") else ".")))
     for fig in figures:
-        lines += ["", f"## {titles.get(fig, fig)}", "", f"![{titles.get(fig, fig)}]({fig})"]
+        title = FIGURE_TITLES.get(fig, fig)
+        blocks += [Heading(2, title), Figure(title, fig)]
         if fig == "psf_contrast.png":
-            lines += ["", "Raw contrast: azimuthal mean of the time-averaged noise-free coronagraphic image over the "
-                          "off-axis PSF peak (through the Lyot stop, no focal mask), in one-pixel rings; shaded: the "
-                          "standard deviation of the per-episode curves. Dashed black: the same from the "
-                          "background-subtracted observed frames, whose mean keeps the averaged background shot noise. "
-                          "5-sigma contrast: five times the azimuthal standard deviation of the time-averaged image in "
-                          "each ring, over the same peak."]
+            blocks.append(Paragraph(
+                "Raw contrast: azimuthal mean of the time-averaged noise-free coronagraphic image over the "
+                "off-axis PSF peak (through the Lyot stop, no focal mask), in one-pixel rings; shaded: the "
+                "standard deviation of the per-episode curves. Dashed black: the same from the "
+                "background-subtracted observed frames, whose mean keeps the averaged background shot noise. "
+                "5-sigma contrast: five times the azimuthal standard deviation of the time-averaged image in "
+                "each ring, over the same peak."))
         if fig == "training_curve.png" and training_log is not None:
-            lines += ["", f"From `{training_log}`."]
+            blocks.append(Paragraph(["From ", Code(str(training_log)), "."]))
     if analysis is not None:
-        lines += ["", "## What the policy does (po4ncpa analyze)", "", _table(ANALYSIS_HEADER, analysis_rows(analysis)),
-                  "", "Details and figures: [analysis.md](analysis.md)."]
-    return "\n".join(lines) + "\n"
+        blocks += [Heading(2, "What the policy does (po4ncpa analyze)"), Table(ANALYSIS_HEADER, analysis_rows(analysis)),
+                   Paragraph(["Details and figures: ", Link("analysis.md", "analysis.md"), "."])]
+    return blocks
+
+
+def render_report(summary: dict, figures: list[str], training_log: Optional[Path],
+                  analysis: Optional[dict] = None) -> str:
+    """``report.md`` of one evaluation (:func:`report_blocks` as Markdown)."""
+    return to_markdown(report_blocks(summary, figures, training_log, analysis))
 
 
 def write_report(eval_dir: Path, formats: Sequence[str] = ("png",)) -> Path:
-    """Figures (``formats``: png, and pdf on request) and ``report.md`` of one evaluation
-    directory; returns the report's path."""
+    """Figures (``formats``: png, and pdf on request), ``report.md`` and ``report.html`` (the same
+    blocks, figures embedded) of one evaluation directory; returns the Markdown report's path."""
     eval_dir = Path(eval_dir)
     summary = load_summary(eval_dir)
     primary = summary["agent"] if summary["agent"] in summary["controllers"] else next(iter(summary["controllers"]))
@@ -290,16 +330,39 @@ def write_report(eval_dir: Path, formats: Sequence[str] = ("png",)) -> Path:
         if made is not None:
             figures.append(made.name)
     analysis = json.loads((eval_dir / ANALYSIS).read_text()) if (eval_dir / ANALYSIS).is_file() else None
-    return write_text_atomic(eval_dir / "report.md", render_report(summary, figures, log_path, analysis))
+    blocks = report_blocks(summary, figures, log_path, analysis)
+    path = write_text_atomic(eval_dir / "report.md", to_markdown(blocks))
+    write_html(eval_dir / "report.html", blocks, markdown_twin="report.md")
+    return path
 
 
 EXPERIMENT_ORDER = [("svc", "static"), ("vvc", "static"), ("svc", "dynamic"), ("vvc", "dynamic")]
 
 
+#: Columns of ``index.csv``: the experiment, its evaluation directory (relative to the index where
+#: it lies below it), then :func:`comparison_records` (empty where the paper gives no number).
+INDEX_CSV_COLUMNS = ("experiment", "coronagraph", "ncpa_mode", "eval_dir", "controller", "label", *COMPARISON_KEYS)
+
+
+def index_csv(entries: Sequence[tuple[str, dict]]) -> str:
+    """``index.csv`` of ``(eval_dir as written in the index, summary)`` pairs: one row per
+    experiment and controller, Strehl in percent and RMSE in nm at full precision."""
+    out = io.StringIO()
+    writer = csv.DictWriter(out, fieldnames=INDEX_CSV_COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    for rel, s in entries:
+        for r in comparison_records(s):
+            writer.writerow({"experiment": f"{s['coronagraph'].upper()} {s['ncpa_mode']}", "coronagraph": s["coronagraph"],
+                             "ncpa_mode": s["ncpa_mode"], "eval_dir": rel,
+                             **{k: ("" if r[k] is None else r[k]) for k in ("controller", "label", *COMPARISON_KEYS)}})
+    return out.getvalue()
+
+
 def write_index(root: Path, eval_dirs: list[Path], formats: Sequence[str] = ("png",)) -> Path:
     """``index.md`` in ``root``: every evaluation's figures next to the paper's, with links; for
     each NCPA mode with an SVC and a VVC evaluation, their modal errors side by side
-    (``modal_rms_svc_vvc_<mode>.png``, the paper's Fig. 3)."""
+    (``modal_rms_svc_vvc_<mode>.png``, the paper's Fig. 3). Beside it ``index.html`` (the same
+    page, self-contained) and ``index.csv`` (:func:`index_csv`). Returns the Markdown's path."""
     root = Path(root)
     entries = []
     for d in eval_dirs:
@@ -308,40 +371,39 @@ def write_index(root: Path, eval_dirs: list[Path], formats: Sequence[str] = ("pn
         order = EXPERIMENT_ORDER.index(key) if key in EXPERIMENT_ORDER else len(EXPERIMENT_ORDER)
         entries.append((order, str(d), d, s))
     entries.sort()
-    header = ["experiment", "controller", "Strehl [%]", "paper", "median inst. Strehl [%]", "median RMSE ± std [nm]",
-              "paper", "RMSE min / max [nm]", "paper"]
-    rows, links = [], []
+    rows, links, written = [], [], []
     for _, _, d, s in entries:
         name = f"{s['coronagraph'].upper()} {s['ncpa_mode']}"
         rel = Path(d).resolve().relative_to(root.resolve()) if Path(d).resolve().is_relative_to(root.resolve()) else Path(d)
+        page = Link(name, f"{rel.as_posix()}/report.md", f"{rel.as_posix()}/report.html")
+        written.append((rel.as_posix(), s))
         for row in comparison_rows(s):
-            rows.append([f"[{name}]({rel.as_posix()}/report.md)"] + row)
+            rows.append([[page]] + row)
         p = s["protocol"]
-        links.append(f"* [{name}]({rel.as_posix()}/report.md): {p['episodes']} x {p['steps']} frames, first {p['discard']} "
-                     f"left out, {s['wall_time_s']:.0f} s; "
-                     + (f"agent trained in `{Path(s['run']).name}`" if s.get("run") else "no trained run")
-                     + (f": {budget}" if (budget := training_budget(find_training_log(train_run_of(d, s)))) else ""))
-    pairs = []
+        links.append([page, f": {p['episodes']} x {p['steps']} frames, first {p['discard']} left out, "
+                            f"{s['wall_time_s']:.0f} s; ",
+                      *(["agent trained in ", Code(Path(s["run"]).name)] if s.get("run") else ["no trained run"]),
+                      *([f": {budget}"] if (budget := training_budget(find_training_log(train_run_of(d, s)))) else [])])
+    pairs: list[Block] = []
     for mode in ("static", "dynamic"):
         found = {s["coronagraph"]: s for _, _, _, s in entries if s["ncpa_mode"] == mode}
         if "svc" in found and "vvc" in found:
             fig = figure_modal_rms_pair([found["svc"], found["vvc"]], root / f"modal_rms_svc_vvc_{mode}.png", formats)
-            pairs += [f"## SVC and VVC, {mode} NCPA: RMS modal error per mode", "", f"![SVC | VVC {mode}]({fig.name})", ""]
-    text = "\n".join([
-        "# The paper's four experiments: this reproduction next to Taskin et al. 2026",
-        "",
-        _table(header, rows),
-        "",
-        "Strehl: of the time-averaged noise-free PSF; RMSE: over the controlled modes, median ± std over the retained "
-        "frames; paper values from its Sec. 3 text (— where it gives none). Every experiment's report has the modal "
-        "error bars, images, raw contrast curves and training curve:",
-        "",
-        *links,
-        *(["", MODEL_BASED_NOTE] if any("phase_diversity" in s["controllers"] for *_, s in entries) else []),
-        "",
+            pairs += [Heading(2, f"SVC and VVC, {mode} NCPA: RMS modal error per mode"), Figure(f"SVC | VVC {mode}", fig.name)]
+    blocks: list[Block] = [
+        Heading(1, "The paper's four experiments: this reproduction next to Taskin et al. 2026"),
+        Table(["experiment", *COMPARISON_HEADER], rows),
+        Paragraph("Strehl: of the time-averaged noise-free PSF; RMSE: over the controlled modes, median ± std over the "
+                  "retained frames; paper values from its Sec. 3 text (— where it gives none). Every experiment's report "
+                  "has the modal error bars, images, raw contrast curves and training curve:"),
+        Bullets(links),
+        *([Paragraph(MODEL_BASED_NOTE)] if any("phase_diversity" in s["controllers"] for *_, s in entries) else []),
         *pairs,
-    ])
-    return write_text_atomic(root / "index.md", text)
+    ]
+    path = write_text_atomic(root / "index.md", to_markdown(blocks))
+    write_html(root / "index.html", blocks, markdown_twin="index.md")
+    write_text_atomic(root / "index.csv", index_csv(written))
+    return path
 
 
 ANALYSIS = "analysis.json"
@@ -391,17 +453,20 @@ def write_analysis(eval_dir: Path, analysis: dict, curves: Optional[dict], respo
                         figure_mean_command(mean, noll, analysis["mean_of"], eval_dir / "mean_command.png", formats)))
     analysis = analysis | {"figures": [p.name for _, p in figures]}
     write_json_atomic(eval_dir / ANALYSIS, analysis)
-    lines = [f"# What the policy does: {summary['coronagraph'].upper()}, {summary['ncpa_mode']} NCPA", "",
-             f"From `{eval_dir}` (`po4ncpa analyze`).", "", _table(ANALYSIS_HEADER, analysis_rows(analysis)), "",
-             f"Rejection: residual PSD over open loop's, all modes (Welch, {analysis.get('nperseg', '—')}-frame "
-             "segments); the first frequency where it reaches 1. Step: a static single-mode NCPA of "
-             f"+-{analysis['step_nm']:g} nm on a flat wavefront, every mode, {analysis['step_frames']} frames; gain = DM "
-             f"coefficient of that mode over the last quarter of the frames / step; settled: the mode's residual stays "
-             f"within {analysis['settle_fraction']:g} of the step. Fixed offset: modes whose mean error over the "
-             "evaluation is more than 3 standard errors (episode means) and 5 nm from zero."]
+    blocks: list[Block] = [
+        Heading(1, f"What the policy does: {summary['coronagraph'].upper()}, {summary['ncpa_mode']} NCPA"),
+        Paragraph(["From ", Code(str(eval_dir)), " (", Code("po4ncpa analyze"), ")."]),
+        Table(ANALYSIS_HEADER, analysis_rows(analysis)),
+        Paragraph(f"Rejection: residual PSD over open loop's, all modes (Welch, {analysis.get('nperseg', '—')}-frame "
+                  "segments); the first frequency where it reaches 1. Step: a static single-mode NCPA of "
+                  f"+-{analysis['step_nm']:g} nm on a flat wavefront, every mode, {analysis['step_frames']} frames; gain "
+                  "= DM coefficient of that mode over the last quarter of the frames / step; settled: the mode's residual "
+                  f"stays within {analysis['settle_fraction']:g} of the step. Fixed offset: modes whose mean error over "
+                  "the evaluation is more than 3 standard errors (episode means) and 5 nm from zero."),
+    ]
     for title, fig in figures:
-        lines += ["", f"## {title}", "", f"![{title}]({fig.name})"]
-    return write_text_atomic(eval_dir / "analysis.md", "\n".join(lines) + "\n")
+        blocks += [Heading(2, title), Figure(title, fig.name)]
+    return write_text_atomic(eval_dir / "analysis.md", to_markdown(blocks))
 
 
 #: Keys an evaluation of a flux sweep may differ in besides the star's flux (where it is written).
@@ -439,20 +504,24 @@ def write_magnitude_sweep(run_dir: Path, points: list[tuple[float, dict]], forma
         rows.append([f"{mag:g}", f"{flux:.3g}"] + [f"{s['controllers'][n]['strehl_percent']:.2f} / "
                                                    f"{s['controllers'][n]['median_rmse_nm']:.1f}" for n in names])
     s0 = points[0][1]
-    text = "\n".join([
-        f"# {s0['coronagraph'].upper()}, {s0['ncpa_mode']} NCPA: against the star's magnitude",
-        "",
-        f"Run `{s0['run']}`, evaluated with the same protocol ({s0['protocol']['episodes']} episodes x "
-        f"{s0['protocol']['steps']} frames) at each flux; zero point: magnitude 1 = 3.67e9 photons per frame. "
-        "Strehl of the time-averaged PSF; median modal RMSE over the retained frames.",
-        "",
-        _table(header, rows),
-        "",
-        "Evaluations: " + ", ".join(f"`{Path(s['eval_dir']).name}`" for _, s in points),
-        "",
-        f"![against magnitude]({fig.name})",
-    ])
-    return write_text_atomic(out / "magnitude_sweep.md", text + "\n")
+    blocks = [
+        Heading(1, f"{s0['coronagraph'].upper()}, {s0['ncpa_mode']} NCPA: against the star's magnitude"),
+        Paragraph(["Run ", Code(str(s0["run"])), f", evaluated with the same protocol ({s0['protocol']['episodes']} "
+                   f"episodes x {s0['protocol']['steps']} frames) at each flux; zero point: magnitude 1 = 3.67e9 photons "
+                   "per frame. Strehl of the time-averaged PSF; median modal RMSE over the retained frames."]),
+        Table(header, rows),
+        Paragraph(["Evaluations: ", *_joined([Code(Path(s["eval_dir"]).name) for _, s in points], ", ")]),
+        Figure("against magnitude", fig.name),
+    ]
+    return write_text_atomic(out / "magnitude_sweep.md", to_markdown(blocks))
+
+
+def _joined(items: Sequence[Any], sep: str) -> list[Any]:
+    """``items`` with ``sep`` between each two (inline pieces of a paragraph)."""
+    out: list[Any] = []
+    for k, item in enumerate(items):
+        out += [sep, item] if k else [item]
+    return out
 
 
 def report_path(target: Path, formats: Sequence[str] = ("png",)) -> list[Path]:
