@@ -1,2 +1,3 @@
-"""Reports of evaluations: figures (:mod:`.figures`), ``report.md`` / ``index.md`` (:mod:`.markdown`)
-and the paper's numbers they are set beside (:mod:`.paper`)."""
+"""Reports of evaluations: figures (:mod:`.figures`), the pages ``report.md`` / ``index.md`` /
+``index.csv`` (:mod:`.markdown`) built as blocks (:mod:`.document`) and also written as
+self-contained HTML (:mod:`.html`), and the paper's numbers they are set beside (:mod:`.paper`)."""
