@@ -36,9 +36,9 @@ from ..io.train_log import read_csv_columns, read_log_rows
 from .figures import (controller_order, figure_magnitude_sweep, figure_mean_command, figure_modal_mean,
                       figure_modal_rms, figure_modal_rms_pair, figure_psf_contrast, figure_rejection,
                       figure_step_response, figure_time_series, figure_training_curve, label)
+from .paper import PAPER, PAPER_NCPA_RMS_NM, PAPER_PROTOCOL
 from .document import Block, Bullets, Code, Figure, Heading, Link, Paragraph, Strong, Table, to_markdown
 from .html import write_html
-from .paper import PAPER, PAPER_NCPA_RMS_NM, PAPER_PROTOCOL
 
 
 def is_eval_dir(path: Path) -> bool:
@@ -313,8 +313,8 @@ def render_report(summary: dict, figures: list[str], training_log: Optional[Path
 
 
 def write_report(eval_dir: Path, formats: Sequence[str] = ("png",)) -> Path:
-    """Figures (``formats``: png, and pdf on request), ``report.md`` and ``report.html`` (the same
-    blocks, figures embedded) of one evaluation directory; returns the Markdown report's path."""
+    """Figures (``formats``: png, and pdf on request) and ``report.md`` of one evaluation
+    directory; returns the report's path."""
     eval_dir = Path(eval_dir)
     summary = load_summary(eval_dir)
     primary = summary["agent"] if summary["agent"] in summary["controllers"] else next(iter(summary["controllers"]))
@@ -332,7 +332,7 @@ def write_report(eval_dir: Path, formats: Sequence[str] = ("png",)) -> Path:
     analysis = json.loads((eval_dir / ANALYSIS).read_text()) if (eval_dir / ANALYSIS).is_file() else None
     blocks = report_blocks(summary, figures, log_path, analysis)
     path = write_text_atomic(eval_dir / "report.md", to_markdown(blocks))
-    write_html(eval_dir / "report.html", blocks, markdown_twin="report.md")
+    write_html(eval_dir / "report.html", blocks, markdown_twin="report.md")  # the same page, self-contained
     return path
 
 
