@@ -21,7 +21,8 @@ from po4ncpa_cli.commands import report as rp
 from po4ncpa_cli.config import compose
 from po4ncpa_cli.errors import UserError
 from po4ncpa_cli.report import markdown as md
-from po4ncpa_cli.report.document import Code, Figure, Heading, Link, Paragraph, Strong, Table, table_markdown, to_markdown
+from po4ncpa_cli.report.document import (Code, Figure, Heading, Link, Paragraph, Strong, Table, table_markdown,
+                                         to_markdown)
 from po4ncpa_cli.report.html import PNG_SIGNATURE, png_data_uri, to_html
 from po4ncpa_cli.report.paper import PAPER
 from tests.test_evaluate import QUICK, make_dummy_run
@@ -112,7 +113,8 @@ def test_report_html_has_the_tables_of_report_md(reported):
 
 def test_every_image_is_an_embedded_png_and_nothing_is_loaded_from_elsewhere(reported):
     root, evals, _ = reported
-    pages = [(d / "report.html", d / "report.md") for d, _ in evals.values()] + [(root / "index.html", root / "index.md")]
+    pages = [(d / "report.html", d / "report.md") for d, _ in evals.values()]
+    pages.append((root / "index.html", root / "index.md"))
     for html_path, md_path in pages:
         text = html_path.read_text()
         page = _Page(text)

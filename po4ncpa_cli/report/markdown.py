@@ -167,8 +167,9 @@ def paper_values(summary: dict) -> dict[str, dict[str, float]]:
 #: What the report says of the phase-diversity controller, wherever it is evaluated.
 MODEL_BASED_NOTE = ("Phase diversity uses a model of the optics, as fitting and fitting + delay use the truth: at each "
                     "frame it fits the NCPA's modes to the last frames through an optical model of the system, the "
-                    "DM's known command changes being the diversity (no training; ", Code("conf/agent/phase_diversity.yaml"),
-                    "). Its model is the simulated system unless ", Code("agent.model_system"), " says otherwise.")
+                    "DM's known command changes being the diversity (no training; ",
+                    Code("conf/agent/phase_diversity.yaml"), "). Its model is the simulated system unless ",
+                    Code("agent.model_system"), " says otherwise.")
 
 #: The numbers of :func:`comparison_records` after ``controller`` and ``label``: this evaluation's,
 #: then the paper's (``paper_*``, None where the paper gives none). Strehl in percent, RMSE in nm.
@@ -240,12 +241,13 @@ def report_blocks(summary: dict, figures: list[str], training_log: Optional[Path
     facts = [
         ["run: ", Code(summary["run"])] if summary.get("run") else
         ["run: none (", Code("run=none"), ": the system of the command line, no trained agent)"],
-        [f"evaluation: {prot['episodes']} episodes x {prot['steps']} frames, the first {prot['discard']} of each left out "
-         f"(paper: {pe} x {ps}, first {pd} left out); seed {prot['seed']}, episodes {prot['first_episode']}.."
+        [f"evaluation: {prot['episodes']} episodes x {prot['steps']} frames, the first {prot['discard']} of each "
+         f"left out (paper: {pe} x {ps}, first {pd} left out); seed {prot['seed']}, episodes {prot['first_episode']}.."
          f"{prot['first_episode'] + prot['episodes'] - 1}; engine ", Code(str(cfg["sim"]["engine"])),
          f"; {summary['wall_time_s']:.0f} s"],
-        f"system: {cfg['telescope']['name']} pupil, {cfg['telescope']['pupil_pixels']} px; {cfg['dm']['n_modes']} modes; "
-        f"noise {'on' if cfg['camera']['noise'] else 'off'}; r0 = {cfg['ncpa']['r0_m']} m, L0 = {cfg['ncpa']['L0_m']} m"
+        f"system: {cfg['telescope']['name']} pupil, {cfg['telescope']['pupil_pixels']} px; "
+        f"{cfg['dm']['n_modes']} modes; noise {'on' if cfg['camera']['noise'] else 'off'}; "
+        f"r0 = {cfg['ncpa']['r0_m']} m, L0 = {cfg['ncpa']['L0_m']} m"
         + (f", screens rescaled to {cfg['ncpa']['target_rms_nm']} nm RMS" if cfg["ncpa"].get("target_rms_nm") else "")
         + system_extras(cfg),
     ]
@@ -301,7 +303,8 @@ def report_blocks(summary: dict, figures: list[str], training_log: Optional[Path
         if fig == "training_curve.png" and training_log is not None:
             blocks.append(Paragraph(["From ", Code(str(training_log)), "."]))
     if analysis is not None:
-        blocks += [Heading(2, "What the policy does (po4ncpa analyze)"), Table(ANALYSIS_HEADER, analysis_rows(analysis)),
+        blocks += [Heading(2, "What the policy does (po4ncpa analyze)"),
+                   Table(ANALYSIS_HEADER, analysis_rows(analysis)),
                    Paragraph(["Details and figures: ", Link("analysis.md", "analysis.md"), "."])]
     return blocks
 
@@ -352,8 +355,8 @@ def index_csv(entries: Sequence[tuple[str, dict]]) -> str:
     writer.writeheader()
     for rel, s in entries:
         for r in comparison_records(s):
-            writer.writerow({"experiment": f"{s['coronagraph'].upper()} {s['ncpa_mode']}", "coronagraph": s["coronagraph"],
-                             "ncpa_mode": s["ncpa_mode"], "eval_dir": rel,
+            writer.writerow({"experiment": f"{s['coronagraph'].upper()} {s['ncpa_mode']}",
+                             "coronagraph": s["coronagraph"], "ncpa_mode": s["ncpa_mode"], "eval_dir": rel,
                              **{k: ("" if r[k] is None else r[k]) for k in ("controller", "label", *COMPARISON_KEYS)}})
     return out.getvalue()
 
@@ -374,7 +377,8 @@ def write_index(root: Path, eval_dirs: list[Path], formats: Sequence[str] = ("pn
     rows, links, written = [], [], []
     for _, _, d, s in entries:
         name = f"{s['coronagraph'].upper()} {s['ncpa_mode']}"
-        rel = Path(d).resolve().relative_to(root.resolve()) if Path(d).resolve().is_relative_to(root.resolve()) else Path(d)
+        here = Path(d).resolve()
+        rel = here.relative_to(root.resolve()) if here.is_relative_to(root.resolve()) else Path(d)
         page = Link(name, f"{rel.as_posix()}/report.md", f"{rel.as_posix()}/report.html")
         written.append((rel.as_posix(), s))
         for row in comparison_rows(s):
@@ -389,13 +393,14 @@ def write_index(root: Path, eval_dirs: list[Path], formats: Sequence[str] = ("pn
         found = {s["coronagraph"]: s for _, _, _, s in entries if s["ncpa_mode"] == mode}
         if "svc" in found and "vvc" in found:
             fig = figure_modal_rms_pair([found["svc"], found["vvc"]], root / f"modal_rms_svc_vvc_{mode}.png", formats)
-            pairs += [Heading(2, f"SVC and VVC, {mode} NCPA: RMS modal error per mode"), Figure(f"SVC | VVC {mode}", fig.name)]
+            pairs += [Heading(2, f"SVC and VVC, {mode} NCPA: RMS modal error per mode"),
+                      Figure(f"SVC | VVC {mode}", fig.name)]
     blocks: list[Block] = [
         Heading(1, "The paper's four experiments: this reproduction next to Taskin et al. 2026"),
         Table(["experiment", *COMPARISON_HEADER], rows),
         Paragraph("Strehl: of the time-averaged noise-free PSF; RMSE: over the controlled modes, median ± std over the "
-                  "retained frames; paper values from its Sec. 3 text (— where it gives none). Every experiment's report "
-                  "has the modal error bars, images, raw contrast curves and training curve:"),
+                  "retained frames; paper values from its Sec. 3 text (— where it gives none). Every experiment's "
+                  "report has the modal error bars, images, raw contrast curves and training curve:"),
         Bullets(links),
         *([Paragraph(MODEL_BASED_NOTE)] if any("phase_diversity" in s["controllers"] for *_, s in entries) else []),
         *pairs,
@@ -414,7 +419,8 @@ def analysis_rows(analysis: dict) -> list[list[str]]:
     rows = []
     for name, a in analysis["controllers"].items():
         cross = a.get("crossing_hz")
-        rows.append([label(name), "—" if "crossing_hz" not in a else ("stays below 1" if cross is None else f"{cross:.2f}"),
+        crossing = "—" if "crossing_hz" not in a else ("stays below 1" if cross is None else f"{cross:.2f}")
+        rows.append([label(name), crossing,
                      f"{a['step_gain_median']:.2f} ({a['step_gain_min']:.2f} .. {a['step_gain_max']:.2f})",
                      f"{a['step_sign_right']} / {a['step_cases']}",
                      f"{a['step_settle_median']:g}" if a["step_settle_median"] is not None else "never",
@@ -445,7 +451,8 @@ def write_analysis(eval_dir: Path, analysis: dict, curves: Optional[dict], respo
     frame_rate = float(summary["config"]["camera"]["frame_rate_hz"])
     figures = []
     if curves is not None:
-        figures.append(("Closed-loop rejection", figure_rejection(curves, frame_rate, eval_dir / "rejection.png", formats)))
+        figures.append(("Closed-loop rejection",
+                        figure_rejection(curves, frame_rate, eval_dir / "rejection.png", formats)))
     figures.append(("Step response per mode", figure_step_response(responses, noll, analysis["step_nm"],
                                                                      eval_dir / "step_response.png", formats)))
     if mean is not None:
@@ -459,10 +466,10 @@ def write_analysis(eval_dir: Path, analysis: dict, curves: Optional[dict], respo
         Table(ANALYSIS_HEADER, analysis_rows(analysis)),
         Paragraph(f"Rejection: residual PSD over open loop's, all modes (Welch, {analysis.get('nperseg', '—')}-frame "
                   "segments); the first frequency where it reaches 1. Step: a static single-mode NCPA of "
-                  f"+-{analysis['step_nm']:g} nm on a flat wavefront, every mode, {analysis['step_frames']} frames; gain "
-                  "= DM coefficient of that mode over the last quarter of the frames / step; settled: the mode's residual "
-                  f"stays within {analysis['settle_fraction']:g} of the step. Fixed offset: modes whose mean error over "
-                  "the evaluation is more than 3 standard errors (episode means) and 5 nm from zero."),
+                  f"+-{analysis['step_nm']:g} nm on a flat wavefront, every mode, {analysis['step_frames']} frames; "
+                  "gain = DM coefficient of that mode over the last quarter of the frames / step; settled: the mode's "
+                  f"residual stays within {analysis['settle_fraction']:g} of the step. Fixed offset: modes whose mean "
+                  "error over the evaluation is more than 3 standard errors (episode means) and 5 nm from zero."),
     ]
     for title, fig in figures:
         blocks += [Heading(2, title), Figure(title, fig.name)]
@@ -507,8 +514,8 @@ def write_magnitude_sweep(run_dir: Path, points: list[tuple[float, dict]], forma
     blocks = [
         Heading(1, f"{s0['coronagraph'].upper()}, {s0['ncpa_mode']} NCPA: against the star's magnitude"),
         Paragraph(["Run ", Code(str(s0["run"])), f", evaluated with the same protocol ({s0['protocol']['episodes']} "
-                   f"episodes x {s0['protocol']['steps']} frames) at each flux; zero point: magnitude 1 = 3.67e9 photons "
-                   "per frame. Strehl of the time-averaged PSF; median modal RMSE over the retained frames."]),
+                   f"episodes x {s0['protocol']['steps']} frames) at each flux; zero point: magnitude 1 = 3.67e9 "
+                   "photons per frame. Strehl of the time-averaged PSF; median modal RMSE over the retained frames."]),
         Table(header, rows),
         Paragraph(["Evaluations: ", *_joined([Code(Path(s["eval_dir"]).name) for _, s in points], ", ")]),
         Figure("against magnitude", fig.name),
