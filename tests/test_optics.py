@@ -6,9 +6,6 @@ import hcipy
 import numpy as np
 import pytest
 
-from po4ncpa_cli.config import compose
-from po4ncpa_cli.optics.system import OpticalSystem
-
 from .conftest import cached_optics
 
 WAVELENGTH = 11e-6
@@ -67,7 +64,10 @@ def test_crane_arm_breaks_centro_symmetry():
     n = 128
     with_crane = cached_optics("coronagraph=none").aperture.reshape(n, n)
     without = cached_optics("coronagraph=none", "telescope.crane_arm=false").aperture.reshape(n, n)
-    flip = lambda a: a[::-1, ::-1]
+
+    def flip(a):
+        return a[::-1, ::-1]
+
     # An even-sized grid centred on the axis maps onto itself under (x, y) -> (-x, -y).
     assert np.abs(without - flip(without)).max() < 1e-12
     # The 386 mm arm is 184 mm wider than its opposite: about 0.6 pixel of 0.307 m, over ~15 m.

@@ -9,10 +9,8 @@ PO4NCPA's residual is 0.53 of open loop's (0.50 after 96).
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
-from omegaconf import OmegaConf
 
 from po4ncpa_cli.commands import train
 from po4ncpa_cli.agents import AgentSpec, make_agent

@@ -14,8 +14,6 @@ import sys
 import time
 from pathlib import Path
 
-import h5py
-import numpy as np
 import pytest
 
 from po4ncpa_cli.io.checkpoint import load_checkpoint

@@ -117,7 +117,7 @@ def test_cli_train_smoke_and_cuda_error(tmp_path):
     assert (tmp_path / "cli" / "checkpoints" / "latest.pt").is_file()
     assert f"run written to {tmp_path / 'cli'}" in done.stdout
     # The same messages, timed, in the job's log named after the subcommand.
-    assert f"[po4ncpa.train][INFO] - po4ncpa train: 2 episodes" in (tmp_path / "cli" / "train.log").read_text()
+    assert "[po4ncpa.train][INFO] - po4ncpa train: 2 episodes" in (tmp_path / "cli" / "train.log").read_text()
     bad = subprocess.run(args + ["train.episodes=1", "device=cuda", f"hydra.run.dir={tmp_path / 'cuda'}"],
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2

@@ -31,7 +31,7 @@ import zipfile
 from pathlib import Path
 from typing import Any, Optional
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from ..config.compose import recorded_config
 from ..config.sections import canonical_section, flatten

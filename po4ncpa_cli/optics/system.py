@@ -208,8 +208,8 @@ class OpticalSystem:
     def vortex_charges(self) -> list[int]:
         """Topological charges of the focal mask: SVC ``[l]``; VVC ``[l, -l]`` (its two circular
         polarisations, averaged for unpolarised light); ``[]`` without coronagraph."""
-        l = int(self.coronagraph.charge)
-        return {"svc": [l], "vvc": [l, -l], "none": []}[str(self.coronagraph.type)]
+        charge = int(self.coronagraph.charge)
+        return {"svc": [charge], "vvc": [charge, -charge], "none": []}[str(self.coronagraph.type)]
 
     @cached_property
     def dm_gains(self) -> np.ndarray:

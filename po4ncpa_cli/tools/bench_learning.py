@@ -34,7 +34,6 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 import numpy as np
-from omegaconf import OmegaConf
 
 from ..commands.evaluate import evaluate_run as po4ncpa_evaluate
 from ..commands.evaluate import load_run_config
