@@ -13,6 +13,7 @@ import os
 import sys
 from typing import Callable, Optional, Sequence
 
+from .commands import subcommand_checks
 from .config.budget import check_memory
 from .config.compose import (CONF_MODULE, HYDRA_VERSION_BASE, LOCAL_CONF_ENV, agent_config, close_key, compose,
                              unapplied_site_default, with_local_searchpath)
@@ -109,19 +110,6 @@ def _expand_sweeps(overrides: list[str]) -> list[list[str]]:
         alt[i] = line
         out.append(alt)
     return out
-
-
-def subcommand_checks(config_name: str) -> list:
-    """The range checks a subcommand's job adds to the common ones (``validate(cfg, extra)``)."""
-    if config_name == "train":
-        from .agents.po4ncpa import AGENT_CHECKS
-
-        return list(AGENT_CHECKS)
-    if config_name == "evaluate":
-        from .commands.evaluate import EXTRA_CHECKS
-
-        return list(EXTRA_CHECKS)
-    return []
 
 
 MODEL_SYSTEM = "agent.model_system."

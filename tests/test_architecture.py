@@ -1,5 +1,6 @@
 """The package's floors (docs/architecture.md): nothing imports what sits above it, and no module
-imports the console script or the subcommands, at module level or inside a function."""
+but the console script and the Python API (``api``, beside it) imports the subcommands, at module
+level or inside a function."""
 
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ FLOORS = {
     "evaluation": 7, "report": 7, "analysis": 7,
     "commands": 8,
     "tools": 9,
-    "cli": 10,
+    "cli": 10, "api": 10,
 }
 
 
@@ -81,7 +82,12 @@ def test_nothing_imports_what_sits_above_it():
 
 
 def test_the_console_script_and_the_subcommands_are_imported_by_nobody_below():
+    """Nobody imports the console script; the subcommands are imported by it, the API, the tools
+    and each other only."""
+    def wrong_import(here: str, name: str) -> bool:
+        there = _part(name)
+        return (there == "cli" and here != "cli") or (there == "commands" and here not in ("cli", "api", "commands", "tools"))
+
     wrong = [f"{p.relative_to(PACKAGE)}:{line} imports {name}" for p in _modules() for name, line in _imports(p)
-             if _part(name) in ("cli", "commands") and _part(".".join(p.relative_to(PACKAGE.parent).parts)) not in
-             ("cli", "commands", "tools")]
+             if wrong_import(_part(".".join(p.relative_to(PACKAGE.parent).parts)), name)]
     assert not wrong, "\n".join(wrong)

@@ -19,16 +19,23 @@ from ..io.resume import evaluation_target
 from ..report.markdown import report_path
 
 
-@exit_on_error
-def run(cfg: DictConfig) -> list[Path]:
-    """Entry point of ``po4ncpa report``: user mistakes exit 2 with one line."""
+def write_reports(cfg: DictConfig) -> list[Path]:
+    """The reports of ``po4ncpa report`` for a composed ``report`` config (``run``,
+    ``report.formats``): their paths. One-line :class:`~po4ncpa_cli.errors.UserError` for a
+    missing or wrong ``run=`` or an unknown format."""
     target = evaluation_target(cfg, "an eval directory, a train run directory or a directory of runs, "
                                     "e.g. po4ncpa report run=outputs/train/svc_static/<time>")
     formats = OmegaConf.select(cfg, "report.formats", default=["png"])
     formats = [formats] if isinstance(formats, str) else list(formats or [])
     if "png" not in formats or not set(formats) <= {"png", "pdf"} or len(set(formats)) != len(formats):
         raise UserError(f"report.formats={formats} is not allowed: must be [png] or [png,pdf]")
-    paths = report_path(target, formats)
+    return report_path(target, formats)
+
+
+@exit_on_error
+def run(cfg: DictConfig) -> list[Path]:
+    """Entry point of ``po4ncpa report``: user mistakes exit 2 with one line."""
+    paths = write_reports(cfg)
     for p in paths:
         print(f"po4ncpa report: {p}")
     return paths

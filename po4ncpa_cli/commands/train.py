@@ -77,12 +77,15 @@ LOG = logging.getLogger("po4ncpa.train")
 VALIDATION_FIRST_EPISODE = 90000
 
 
-def output_dir(cfg: DictConfig) -> Path:
-    """The run directory: ``resume`` if resuming, else ``train.run_dir``, else Hydra's."""
+def output_dir(cfg: DictConfig, run_dir: Optional[Path] = None) -> Path:
+    """The run directory: ``resume`` if resuming, else ``train.run_dir``, else ``run_dir`` (the
+    directory the Python API chose for the job, :func:`po4ncpa_cli.api.train`), else Hydra's."""
     if resume_target(cfg):
         return Path(resume_target(cfg)).expanduser().absolute()
     if cfg.train.get("run_dir"):
         return Path(str(cfg.train.run_dir))
+    if run_dir is not None:
+        return Path(run_dir)
     try:
         from hydra.core.hydra_config import HydraConfig
 
@@ -352,15 +355,17 @@ def _log_rows(res: dict[str, Any], episodes: list[int], phase: str, losses: dict
     return rows
 
 
-def run(cfg: DictConfig) -> Path:
-    """Train the agent of ``cfg`` (must be ``agent=po4ncpa``); returns the run directory."""
+def run(cfg: DictConfig, run_dir: Optional[Path] = None) -> Path:
+    """Train the agent of ``cfg`` (must be ``agent=po4ncpa``); returns the run directory
+    (:func:`output_dir`; ``run_dir``: where it goes when neither ``resume`` nor ``train.run_dir``
+    names one and no Hydra job runs)."""
     validate(cfg, AGENT_CHECKS)
     check_memory(cfg, int(cfg.train.num_envs), "train.num_envs")  # again on the node a launcher chose
     console_logging(LOG)
     if cfg.agent.name != "po4ncpa":
         raise ConfigError(f"agent={cfg.agent.name} does not learn: po4ncpa train needs agent=po4ncpa "
                           "(baselines are run by po4ncpa evaluate)")
-    run_dir = output_dir(cfg)
+    run_dir = output_dir(cfg, run_dir)
     resume = _load_resume(cfg, run_dir)
     if resume is None and cfg.get("init"):
         init_checkpoint(Path(str(cfg.init)), str(cfg.train.init_checkpoint))  # before anything is built

@@ -253,6 +253,39 @@ def read_episodes(path: Path | str,
     return episodes, attrs
 
 
+def read_system(path: Path | str) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """``(system, units)`` of an episode file: the datasets under ``/system`` (by their path
+    inside it, e.g. ``noll_indices``), and the ``units`` attribute of each of them and of each
+    dataset of the first episode (by name), as the file records them. Call it on a file
+    :func:`read_episodes` accepted; :class:`StorageError` (one line) if it cannot be read."""
+    system: dict[str, np.ndarray] = {}
+    units: dict[str, str] = {}
+
+    def units_of(dataset) -> str:
+        value = dataset.attrs.get("units", "")
+        return value.decode() if isinstance(value, bytes) else str(value)
+
+    try:
+        with h5py.File(path, "r") as f:
+            group = f.get("system")
+            if isinstance(group, h5py.Group):
+                def visit(name, obj):
+                    if isinstance(obj, h5py.Dataset):
+                        system[name] = obj[()]
+                        units[name] = units_of(obj)
+
+                group.visititems(visit)
+            episodes = f.get("episodes")
+            first = sorted(episodes.keys())[0] if isinstance(episodes, h5py.Group) and len(episodes) else None
+            if first is not None:
+                for name, obj in episodes[first].items():
+                    if isinstance(obj, h5py.Dataset):
+                        units[name] = units_of(obj)
+    except (OSError, KeyError, ValueError, TypeError) as exc:
+        raise StorageError(f"{path}: unreadable or corrupt HDF5 file ({first_line(exc)})") from None
+    return system, units
+
+
 def write_bytes_atomic(path: Path | str, data) -> Path:
     """Write ``data`` (bytes or a buffer, built in memory) atomically with plain file I/O, so that
     a full disk is one ``OSError`` (ENOSPC), whatever library serialised the data."""
