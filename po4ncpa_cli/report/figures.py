@@ -77,9 +77,17 @@ def read_episode_images(path: Path, names: tuple[str, ...] = ("mean_image_noisel
 
 
 def _plt():
+    """pyplot, on the Agg backend (files only, no display needed) unless the process chose its
+    own before (pyplot already imported, or ``$MPLBACKEND``, as a Jupyter kernel sets it): a
+    report or training curve drawn from Python (:mod:`po4ncpa_cli.api`, a notebook) leaves the
+    caller's plotting as it was. Every figure here is closed once saved."""
+    import os
+    import sys
+
     import matplotlib
 
-    matplotlib.use("Agg")
+    if "matplotlib.pyplot" not in sys.modules and not os.environ.get("MPLBACKEND"):
+        matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     return plt
