@@ -26,6 +26,7 @@ other). Messages go to stdout (or to the caller's logging configuration); there 
 
 from __future__ import annotations
 
+import copy
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -61,7 +62,7 @@ def compose(*overrides: str, subcommand: str = "train") -> DictConfig:
 
 def _job_config(full: DictConfig) -> DictConfig:
     """A composed config without its ``hydra`` node: what a Hydra job hands its task function."""
-    cfg = full.copy()
+    cfg = copy.deepcopy(full)
     with open_dict(cfg):
         del cfg["hydra"]
     return cfg
