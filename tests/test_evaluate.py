@@ -144,7 +144,7 @@ def test_episode_file_layout_round_trips_with_plain_h5py(static_eval):
     _, eval_dir, summary = static_eval
     path = eval_dir / "episodes_fitting.h5"
     episodes, attrs = read_episodes(path)
-    assert attrs["schema"] == "po4ncpa-episodes" and attrs["schema_version"] == 1
+    assert attrs["schema"] == "po4ncpa-episodes" and attrs["schema_version"] == 2
     assert attrs["controller"] == "fitting" and attrs["kind"] == "evaluation" and attrs["seed"] == 0
     assert json.loads(attrs["protocol"]) == summary["protocol"]
     assert OmegaConf.create(attrs["config_yaml"]).telescope.pupil_pixels == 48
@@ -268,7 +268,8 @@ def test_failure_while_writing_keeps_finished_batches_and_resumes(tmp_path, monk
 
     def flaky(self, *a, **k):
         calls["n"] += 1
-        if calls["n"] == 65:  # inside the second batch (each of its two files writes 2 + 2 episodes x 12 datasets)
+        # Inside the second batch: each file writes 11 /system datasets and 2 episodes x 12 datasets.
+        if calls["n"] == 85:
             raise KeyboardInterrupt("simulated interrupt while writing")
         return original(self, *a, **k)
 

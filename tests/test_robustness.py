@@ -1144,7 +1144,7 @@ CASES: list[Case] = [
          "StorageError: {tmp}/bad.h5: not a po4ncpa episode file (schema attribute None)", kind="api",
          setup=foreign_h5, call=read_bad_h5, exit="StorageError"),
     Case("h5-version", "episode file of a future schema version", ["read_episodes('bad.h5')"],
-         "StorageError: {tmp}/bad.h5: schema version 99, this po4ncpa reads 1", kind="api",
+         "StorageError: {tmp}/bad.h5: schema version 99, this po4ncpa reads versions 1 and 2", kind="api",
          setup=future_version_h5, call=read_bad_h5, exit="StorageError"),
     Case("h5-layout", "/episodes is a dataset, not a group", ["read_episodes('bad.h5')"],
          "StorageError: {tmp}/bad.h5: not a po4ncpa episode file (no /episodes group)", kind="api",

@@ -1,23 +1,30 @@
 """Episodes on disk: one self-describing HDF5 layout for training and evaluation.
 
-Layout (schema version :data:`SCHEMA_VERSION`), readable with plain h5py::
+Layout (schema version :data:`SCHEMA_VERSION`), readable with plain h5py (the full table, with
+an example rebuilding an OPD from a file alone, is in docs/files.md)::
 
     /                       attrs: schema = "po4ncpa-episodes", schema_version, kind (training |
                                    evaluation), config_yaml (resolved config), seed, packages
                                    (JSON of versions), created (ISO time), time_axis (the
-                                   convention below, in words), and the system's scalars:
+                                   convention below, in words), provenance (po4ncpa_version,
+                                   git_commit, reference: the paper), orientation (of the pupil
+                                   and detector axes, in words), and the system's scalars:
                                    offaxis_peak_photons (raw contrast = image / it),
                                    pixel_scale_lambda_d, lambda_over_d_mas, pixel_scale_mas,
                                    frame_time_s, wavelength_m, diameter_m; plus any caller attrs
-    /system/                datasets: noll_indices (n_modes,) int, the Noll index of each mode
-                            (columns of the *_coeffs datasets); separation_lambda_d (ny, nx)
-                            float64, each pixel centre's distance to the optical axis
+    /system/                noll_indices (n_modes,) int, the Noll index of each mode (columns
+                            of the *_coeffs datasets); separation_lambda_d (ny, nx) float64,
+                            each pixel centre's distance to the optical axis; x_lambda_d (nx,),
+                            y_lambda_d (ny,), x_mas, y_mas: detector pixel-centre coordinates;
+                            modes (n_modes, N, N) float64, the orthonormal DM modes on the N x N
+                            pupil grid (OPD in metres = coeffs @ modes); pupil, lyot_stop (N, N)
+                            float64 amplitude transmissions; pupil_x_m (N,), pupil_y_m (N,)
     /episodes/<NNNNNN>/     one group per episode, NNNNNN = episode index (6 digits)
         attrs: episode (int), controller (str), seed (int)
-        images       (T, ny, nx) float32  photons per pixel (as observed)
-        dm_coeffs    (T, n_modes) float64 metres, DM command on the DM during each frame
+        images       (T, ny, nx) float32  photons per pixel (as observed); chunked, gzip + shuffle
+        dm_coeffs    (T, n_modes) float64 metres, the DM's shape during each frame
         actions      (T - 1, n_modes) float64 metres, the command computed from frame t, on the
-                     DM (clipped) during frame t + 1: dm_coeffs[1:]
+                     DM (clipped) during frame t + 1: dm_coeffs[1:] (without a DM gain error)
         ncpa_coeffs  (T, n_modes) float64 metres, projection of each frame's NCPA
         strehl       (T,)         float64 exact Strehl of each frame
         reward       (T,)         float64 each frame's reward (-||o_t||^2, so reward[t + 1]
@@ -28,8 +35,16 @@ Layout (schema version :data:`SCHEMA_VERSION`), readable with plain h5py::
         time (T,) s, and noise-free images (ny, nx) float64 photons: mean_psf /
         mean_image_noiseless (non-coronagraphic PSF / science image, means over the retained
         frames t >= protocol discard), final_psf / final_image_noiseless (frame T - 1)
-    Every dataset of the layout has a ``units`` attribute ("1": dimensionless; "" for a caller's
-    extra dataset the layout does not know).
+    Every dataset of the layout has a ``units`` attribute (as in version 1: "1" dimensionless,
+    "photons per pixel", "lambda/D"; "" for a caller's extra dataset the layout does not know),
+    ``units_astropy`` (the same unit as ``astropy.units.Unit`` parses it: "ph / pix", "" for
+    dimensionless, one lambda/D as the angle it is, e.g. "57.73 mas") and a ``description``. Axes
+    carry HDF5 dimension labels (frame, mode, y, x, pupil_y, pupil_x) and the dimension scales of
+    /system (and, in evaluation files, each episode's ``time``) attached to them.
+
+Schema history: version 1 had no /system modes, pupil, Lyot stop or coordinates, no
+``units_astropy``, ``description``, dimension scales or compression; :func:`read_episodes`
+reads both.
 
 Time axis (training and evaluation alike): frames t = 0 .. T - 1; frame 0 is taken right after
 the reset with the DM flat; the command computed from frame t acts on frame t + 1 (one-frame
@@ -56,19 +71,92 @@ import h5py
 import numpy as np
 
 from ..errors import UserError, first_line
+from .provenance import PAPER_REFERENCE, git_commit, software_version
 
 SCHEMA = "po4ncpa-episodes"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+#: The schema versions :func:`read_episodes` reads (version 1: no /system modes, pupil, Lyot
+#: stop or coordinates, no units_astropy, description, dimension scales or compression).
+READABLE_VERSIONS = (1, 2)
+#: HDF5 file-format bounds: the 1.8 format (readable by any HDF5 since 2008), which stores large
+#: attributes densely (the dimension scales' back-references grow with the number of episodes).
+LIBVER = ("v108", "v108")
 #: Milliarcseconds per radian (separations on sky).
 MAS_PER_RAD = 180 / np.pi * 3.6e6
 REQUIRED_DATASETS = ("images", "dm_coeffs", "ncpa_coeffs", "strehl", "reward")
-#: The ``units`` attribute of each dataset ("1": dimensionless).
+#: The ``units`` attribute of each dataset ("1": dimensionless), as in schema version 1.
 UNITS = {"images": "photons per pixel", "dm_coeffs": "m", "actions": "m", "ncpa_coeffs": "m", "strehl": "1",
          "reward": "1", "residual_rms": "m", "time": "s", "mean_psf": "photons per pixel",
          "mean_image_noiseless": "photons per pixel", "final_psf": "photons per pixel",
-         "final_image_noiseless": "photons per pixel", "noll_indices": "1", "separation_lambda_d": "lambda/D"}
+         "final_image_noiseless": "photons per pixel", "noll_indices": "1", "separation_lambda_d": "lambda/D",
+         "x_lambda_d": "lambda/D", "y_lambda_d": "lambda/D", "x_mas": "mas", "y_mas": "mas", "modes": "1",
+         "pupil": "1", "lyot_stop": "1", "pupil_x_m": "m", "pupil_y_m": "m"}
+#: ``units`` in the form ``astropy.units.Unit`` parses ("lambda/D" is written per file as the
+#: angle one lambda/D is, in mas: :func:`astropy_units`).
+ASTROPY_UNITS = {"photons per pixel": "ph / pix", "1": "", "m": "m", "s": "s", "mas": "mas", "": ""}
+#: The ``description`` attribute of each dataset.
+DESCRIPTIONS = {
+    "images": "observed frames: photons per pixel per frame, background subtracted (its shot noise kept)",
+    "dm_coeffs": "the DM's shape during each frame, metres of RMS OPD per orthonormal mode (/system/modes); "
+                 "the commands times the DM gains (the commands themselves without a gain error)",
+    "actions": "the command computed from frame t, on the DM (clipped) during frame t + 1, metres per mode",
+    "ncpa_coeffs": "weighted least-squares projection of each frame's NCPA on /system/modes, metres per mode",
+    "strehl": "exact Strehl of each frame's whole residual phase, |sum A exp(i phi)|^2 / |sum A|^2",
+    "reward": "each frame's reward; reward[t + 1] is what actions[t] earned",
+    "residual_rms": "RMS OPD of each frame's whole residual (NCPA - DM, fitting error included, piston removed)",
+    "time": "time of each frame since the reset",
+    "mean_psf": "noise-free non-coronagraphic PSF, mean over the retained frames (t >= protocol discard)",
+    "mean_image_noiseless": "noise-free coronagraphic science image without background, mean over the retained "
+                            "frames (t >= protocol discard)",
+    "final_psf": "noise-free non-coronagraphic PSF of the last frame",
+    "final_image_noiseless": "noise-free coronagraphic science image of the last frame, without background",
+    "noll_indices": "Noll index of each mode: the mode axis of the *_coeffs datasets and of modes",
+    "separation_lambda_d": "distance of each detector pixel centre to the optical axis",
+    "x_lambda_d": "detector pixel-centre x coordinate (columns of the images), from the optical axis",
+    "y_lambda_d": "detector pixel-centre y coordinate (rows of the images), from the optical axis",
+    "x_mas": "detector pixel-centre x coordinate on sky, from the optical axis",
+    "y_mas": "detector pixel-centre y coordinate on sky, from the optical axis",
+    "modes": "orthonormal DM modes on the pupil grid (zero where the pupil transmits nothing): the OPD in metres "
+             "of coefficients c (n_modes,) in metres is c @ modes.reshape(n_modes, -1); orthonormal under the "
+             "weights pupil / pupil.sum()",
+    "pupil": "pupil amplitude transmission (grey edges, spiders): the weights of the modal projection",
+    "lyot_stop": "Lyot stop amplitude transmission",
+    "pupil_x_m": "pupil-grid pixel-centre x coordinate (columns of modes, pupil, lyot_stop)",
+    "pupil_y_m": "pupil-grid pixel-centre y coordinate (rows of modes, pupil, lyot_stop)",
+}
+#: HDF5 dimension labels of each dataset, one per axis.
+DIMENSIONS = {
+    "images": ("frame", "y", "x"), "dm_coeffs": ("frame", "mode"), "actions": ("frame", "mode"),
+    "ncpa_coeffs": ("frame", "mode"), "strehl": ("frame",), "reward": ("frame",), "residual_rms": ("frame",),
+    "time": ("frame",), "mean_psf": ("y", "x"), "mean_image_noiseless": ("y", "x"), "final_psf": ("y", "x"),
+    "final_image_noiseless": ("y", "x"), "noll_indices": ("mode",), "separation_lambda_d": ("y", "x"),
+    "x_lambda_d": ("x",), "y_lambda_d": ("y",), "x_mas": ("x",), "y_mas": ("y",), "modes": ("mode", "pupil_y", "pupil_x"),
+    "pupil": ("pupil_y", "pupil_x"), "lyot_stop": ("pupil_y", "pupil_x"), "pupil_x_m": ("pupil_x",),
+    "pupil_y_m": ("pupil_y",),
+}
+#: The /system datasets that are dimension scales, for each label (an evaluation episode's
+#: ``time`` is the scale of its own frame axis).
+SCALES = {"mode": ("noll_indices",), "x": ("x_lambda_d", "x_mas"), "y": ("y_lambda_d", "y_mas"),
+          "pupil_x": ("pupil_x_m",), "pupil_y": ("pupil_y_m",)}
+#: Datasets of at least this many elements and two axes are chunked and compressed (gzip + shuffle).
+COMPRESS_MIN_SIZE = 1024
+#: Elements per chunk at most (about 256 KiB of float32 frames): whole frames or modes per chunk.
+CHUNK_ELEMENTS = 65536
 TIME_AXIS = ("frames t = 0 .. T-1; frame 0 taken right after the reset with the DM flat; the command computed from "
              "frame t (actions[t]) is on the DM during frame t+1 (dm_coeffs[t+1]); reward[t] is frame t's")
+ORIENTATION = ("pupil arrays are [iy, ix] at (pupil_y_m[iy], pupil_x_m[ix]); detector images are [iy, ix] at "
+               "(y_lambda_d[iy], x_lambda_d[ix]), row 0 the most negative y (draw with origin='lower', as the reports "
+               "and DS9 show FITS). The detector axes are the pupil's (HCIPy Fraunhofer propagation, no inversion): "
+               "an OPD rising by one wavelength across D along +x moves the PSF by +1 lambda/D in x. No sky "
+               "orientation (north, east, position angle) is simulated.")
+
+
+def astropy_units(units: str, lambda_over_d_mas: Optional[float] = None) -> str:
+    """``units`` (this layout's form) as ``astropy.units.Unit`` parses it: "lambda/D" becomes the
+    angle of one lambda/D in mas (``"57.73... mas"``), "" when the file does not record it."""
+    if units == "lambda/D":
+        return "" if lambda_over_d_mas is None else f"{float(lambda_over_d_mas)!r} mas"
+    return ASTROPY_UNITS[units]
 
 
 class StorageError(UserError):
@@ -132,7 +220,15 @@ def episode_file_metadata(optics) -> dict[str, Any]:
     arrays under the key ``"system"``), from an :class:`~po4ncpa_cli.optics.system.OpticalSystem`."""
     lambda_d_mas = float(optics.lambda_over_d_rad * MAS_PER_RAD)
     pixel = 1.0 / float(optics.camera.pixels_per_lambda_d)
-    separation = np.asarray(optics.focal_grid.as_("polar").r).reshape(optics.image_shape) / optics.lambda_over_d_rad
+    ny, nx = optics.image_shape
+    focal = optics.focal_grid
+    separation = np.asarray(focal.as_("polar").r).reshape(optics.image_shape) / optics.lambda_over_d_rad
+    x = np.asarray(focal.x).reshape(ny, nx)[0] / optics.lambda_over_d_rad        # (nx,) lambda/D
+    y = np.asarray(focal.y).reshape(ny, nx)[:, 0] / optics.lambda_over_d_rad     # (ny,) lambda/D
+    n = int(optics.telescope.pupil_pixels)
+    pupil = np.asarray(optics.aperture, dtype=np.float64)
+    modes = np.where(pupil > 0, optics.modes, 0.0).reshape(optics.n_modes, n, n)
+    grid = optics.pupil_grid
     return {
         "offaxis_peak_photons": float(optics.offaxis_peak_photons),
         "pixel_scale_lambda_d": pixel,
@@ -141,8 +237,13 @@ def episode_file_metadata(optics) -> dict[str, Any]:
         "frame_time_s": 1.0 / float(optics.camera.frame_rate_hz),
         "wavelength_m": float(optics.telescope.wavelength_m),
         "diameter_m": float(optics.telescope.diameter_m),
+        "orientation": ORIENTATION,
         "system": {"noll_indices": np.asarray(optics.noll_indices, dtype=np.int64),
-                   "separation_lambda_d": separation.astype(np.float64)},
+                   "separation_lambda_d": separation.astype(np.float64),
+                   "x_lambda_d": x, "y_lambda_d": y, "x_mas": x * lambda_d_mas, "y_mas": y * lambda_d_mas,
+                   "modes": modes, "pupil": pupil.reshape(n, n),
+                   "lyot_stop": np.asarray(optics.lyot_stop, dtype=np.float64).reshape(n, n),
+                   "pupil_x_m": np.asarray(grid.x).reshape(n, n)[0], "pupil_y_m": np.asarray(grid.y).reshape(n, n)[:, 0]},
     }
 
 
@@ -153,24 +254,29 @@ def write_episodes(path: Path | str, episodes: Sequence[Mapping[str, Any]], attr
     arrays with a leading time axis, plus the scalars ``episode`` (int), ``controller`` (str) and
     ``seed`` (int); ``actions`` is added from ``dm_coeffs``. ``attrs`` must hold ``config_yaml``
     and ``seed``; its ``system`` entry (a dict of arrays, :func:`episode_file_metadata`) becomes
-    the ``/system`` group. Package versions, schema, time-axis convention and creation time are
-    added here, and each dataset's ``units``.
+    the ``/system`` group. Package versions, provenance, schema, time-axis convention and
+    creation time are added here, and each dataset's ``units``, ``units_astropy`` and
+    ``description``, its dimension labels and scales.
     """
     path = Path(path)
     # The file is built in memory and written with plain file I/O: HDF5 never touches the disk,
     # so a full disk is one OSError (ENOSPC) that the atomic writer cleans up after. HDF5
     # writing to a file that fills up prints pages of errors and can crash the process.
     image = io.BytesIO()
-    with h5py.File(image, "w") as f:
+    lambda_d_mas = attrs.get("lambda_over_d_mas")
+    with h5py.File(image, "w", libver=LIBVER) as f:
         f.attrs["schema"] = SCHEMA
         f.attrs["schema_version"] = SCHEMA_VERSION
         f.attrs["packages"] = json.dumps(package_versions())
+        f.attrs["po4ncpa_version"] = software_version()
+        f.attrs["git_commit"] = git_commit()
+        f.attrs["reference"] = PAPER_REFERENCE
         f.attrs["created"] = datetime.now(timezone.utc).isoformat()
         f.attrs["time_axis"] = TIME_AXIS
         for key, value in attrs.items():
             if key == "system":
                 for name, array in value.items():
-                    _dataset(f.require_group("system"), name, array)
+                    _dataset(f.require_group("system"), name, array, lambda_d_mas)
             else:
                 f.attrs[key] = value
         group = f.create_group("episodes")
@@ -180,14 +286,67 @@ def write_episodes(path: Path | str, episodes: Sequence[Mapping[str, Any]], attr
                 g.attrs[key] = ep[key]
             for key, value in ep.items():
                 if key not in ("episode", "controller", "seed"):
-                    _dataset(g, key, value)
+                    _dataset(g, key, value, lambda_d_mas)
             if "dm_coeffs" in ep and "actions" not in ep:
-                _dataset(g, "actions", np.asarray(ep["dm_coeffs"])[1:])
+                _dataset(g, "actions", np.asarray(ep["dm_coeffs"])[1:], lambda_d_mas)
+        # Scales are attached once every dataset exists: each attachment rewrites the scale's
+        # list of back-references, and interleaved with the datasets' creation the freed copies
+        # could not be reused (a 500-episode file grew tenfold).
+        _attach_scales(f)
     return write_bytes_atomic(path, image.getbuffer())
 
 
-def _dataset(group, name: str, value) -> None:
-    group.create_dataset(name, data=np.asarray(value)).attrs["units"] = UNITS.get(name, "")
+def _dataset(group, name: str, value, lambda_over_d_mas: Optional[float] = None) -> None:
+    """One dataset of the layout with its attributes and dimension labels; chunked and
+    compressed (gzip + shuffle, lossless) when it has two axes or more and ``COMPRESS_MIN_SIZE``
+    elements: whole frames (or modes) per chunk, about ``CHUNK_ELEMENTS`` elements each."""
+    array = np.asarray(value)
+    options: dict[str, Any] = {}
+    if array.ndim >= 2 and array.size >= COMPRESS_MIN_SIZE and (np.issubdtype(array.dtype, np.number)
+                                                                or array.dtype == bool):
+        per_row = int(np.prod(array.shape[1:]))
+        rows = max(1, min(array.shape[0], CHUNK_ELEMENTS // max(per_row, 1)))
+        options = {"chunks": (rows, *array.shape[1:]), "compression": "gzip", "compression_opts": 4, "shuffle": True}
+    ds = group.create_dataset(name, data=array, **options)
+    units = UNITS.get(name, "")
+    ds.attrs["units"] = units
+    ds.attrs["units_astropy"] = astropy_units(units, lambda_over_d_mas)
+    ds.attrs["description"] = DESCRIPTIONS.get(name, "")
+    labels = DIMENSIONS.get(name)
+    if labels is not None and len(labels) == array.ndim:
+        for axis, label in enumerate(labels):
+            ds.dims[axis].label = label
+
+
+def _attach_scales(f) -> None:
+    """Make the /system coordinates dimension scales and attach them to every axis of the file
+    whose label they stand for (and of the same length); in each episode holding ``time``,
+    attach it to the frame axis of that episode's per-frame datasets."""
+    system = f.get("system")
+    scales: dict[str, list] = {}
+    for label, names in SCALES.items():
+        for name in names:
+            ds = system.get(name) if isinstance(system, h5py.Group) else None
+            if isinstance(ds, h5py.Dataset) and ds.ndim == 1:
+                ds.make_scale(name)
+                scales.setdefault(label, []).append(ds)
+    groups = [system] if isinstance(system, h5py.Group) else []
+    groups += [g for g in f["episodes"].values()]
+    for g in groups:
+        time_scale = g.get("time") if g.name != "/system" else None
+        if isinstance(time_scale, h5py.Dataset) and time_scale.ndim == 1:
+            time_scale.make_scale("time")
+        else:
+            time_scale = None
+        for name, ds in g.items():
+            if not isinstance(ds, h5py.Dataset) or ds.is_scale:
+                continue
+            for axis in range(ds.ndim):
+                label = ds.dims[axis].label
+                found = [time_scale] if label == "frame" and time_scale is not None else scales.get(label, [])
+                for scale in found:
+                    if scale.shape[0] == ds.shape[axis]:
+                        ds.dims[axis].attach_scale(scale)
 
 
 def _plain(attrs) -> dict[str, Any]:
@@ -223,8 +382,9 @@ def read_episodes(path: Path | str,
             if not isinstance(schema, str) or schema != SCHEMA:
                 raise StorageError(f"{path}: not a po4ncpa episode file (schema attribute {schema!r})")
             version = int(f.attrs.get("schema_version", -1))
-            if version != SCHEMA_VERSION:
-                raise StorageError(f"{path}: schema version {version}, this po4ncpa reads {SCHEMA_VERSION}")
+            if version not in READABLE_VERSIONS:
+                raise StorageError(f"{path}: schema version {version}, this po4ncpa reads versions "
+                                   f"{', '.join(map(str, READABLE_VERSIONS[:-1]))} and {READABLE_VERSIONS[-1]}")
             attrs = _plain(f.attrs)
             group = f.get("episodes")
             if not isinstance(group, h5py.Group):

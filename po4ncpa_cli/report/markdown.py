@@ -31,6 +31,7 @@ from ..io.train_log import read_csv_columns, read_log_rows
 from .figures import (controller_order, figure_magnitude_sweep, figure_mean_command, figure_modal_mean,
                       figure_modal_rms, figure_modal_rms_pair, figure_psf_contrast, figure_rejection,
                       figure_step_response, figure_time_series, figure_training_curve, label)
+from .fits import write_fits
 from .paper import PAPER, PAPER_NCPA_RMS_NM, PAPER_PROTOCOL
 
 
@@ -273,8 +274,9 @@ def render_report(summary: dict, figures: list[str], training_log: Optional[Path
 
 
 def write_report(eval_dir: Path, formats: Sequence[str] = ("png",)) -> Path:
-    """Figures (``formats``: png, and pdf on request) and ``report.md`` of one evaluation
-    directory; returns the report's path."""
+    """Figures (``formats``: png, and pdf on request), the time-averaged images as FITS
+    (:mod:`.fits`, in ``fits/``) and ``report.md`` of one evaluation directory; returns the
+    report's path."""
     eval_dir = Path(eval_dir)
     summary = load_summary(eval_dir)
     primary = summary["agent"] if summary["agent"] in summary["controllers"] else next(iter(summary["controllers"]))
@@ -283,6 +285,7 @@ def write_report(eval_dir: Path, formats: Sequence[str] = ("png",)) -> Path:
                figure_psf_contrast(summary, primary, eval_dir, eval_dir / "psf_contrast.png", formats).name]
     if summary["ncpa_mode"] == "dynamic":
         figures.append(figure_time_series(summary, eval_dir, eval_dir / "time_series.png", formats).name)
+    write_fits(eval_dir, summary)
     log_path = find_training_log(train_run_of(eval_dir, summary))
     if log_path is not None:
         made = figure_training_curve(read_log_rows(log_path), eval_dir / "training_curve.png",
