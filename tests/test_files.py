@@ -23,7 +23,7 @@ from astropy.wcs import WCS
 from po4ncpa_cli.agents import AgentSpec, make_baseline
 from po4ncpa_cli.commands import evaluate as ev
 from po4ncpa_cli.config import compose
-from po4ncpa_cli.io.provenance import git_commit, software_version
+from po4ncpa_cli.io.provenance import PAPER_REFERENCE, git_commit, software_version
 from po4ncpa_cli.io.storage import SCHEMA_VERSION, read_episodes, run_metadata, write_episodes
 from po4ncpa_cli.report.figures import read_episode_images
 from po4ncpa_cli.runner import run_controllers, to_storage
@@ -246,3 +246,21 @@ def test_report_writes_fits_images_that_astropy_reads_back(evaluation):
     curve = summary["controllers"]["open_loop"]["contrast"]
     assert contrast[np.floor(r) == ring].mean() == pytest.approx(curve["raw_contrast"][ring], rel=1e-9)
     assert h["PIXSCLD"] == pytest.approx(1 / 3)
+
+
+def test_the_recorded_reference_is_the_citation_files():
+    """The paper's reference in the files (episode attributes, FITS ``REFERENC``) names the
+    title and authors of CITATION.cff's preferred citation; the git commit is this checkout's."""
+    import unicodedata
+
+    import yaml
+
+    repo = Path(__file__).resolve().parents[1]
+    cited = yaml.safe_load((repo / "CITATION.cff").read_text())["preferred-citation"]
+    assert cited["title"] in PAPER_REFERENCE and str(cited["year"]) in PAPER_REFERENCE
+    for author in cited["authors"]:
+        plain = unicodedata.normalize("NFKD", author["family-names"].replace("ı", "i")).encode("ascii", "ignore")
+        assert plain.decode() in PAPER_REFERENCE
+    head = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True)
+    if head.returncode == 0:                                   # a git checkout (not an unpacked sdist)
+        assert git_commit().split("-")[0] == head.stdout.strip()

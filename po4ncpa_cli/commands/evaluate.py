@@ -15,10 +15,10 @@ shared disk):
 
 * ``config.yaml``, ``overrides.yaml`` at the start; ``partial/`` batch files while it runs;
 * ``episodes_<controller>.h5``: the episodes (layout of :mod:`po4ncpa_cli.io.storage`, documented
-  in the README), with per-episode noise-free mean images over the retained frames;
+  in docs/files.md), with per-episode noise-free mean images over the retained frames;
 * ``summary.json``: the metrics of :mod:`po4ncpa_cli.metrics` per controller and the run's
   metadata (keys documented in the README);
-* ``report.md`` and figures (:mod:`po4ncpa_cli.report`) unless ``evaluate.report=false``.
+* ``report.md``, figures and ``fits/`` (:mod:`po4ncpa_cli.report`) unless ``evaluate.report=false``.
 
 An interrupted evaluation (Ctrl-C, SIGTERM, SIGKILL) keeps its finished batches and no
 half-written file; the same command with ``evaluate.out_dir=<that eval dir>`` resumes it

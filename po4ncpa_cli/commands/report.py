@@ -5,7 +5,7 @@
 * ``run=<directory of runs>`` (e.g. ``outputs/paper``): a report for each run's latest
   evaluation and an ``index.md`` comparing them all with the paper.
 
-Figures and text: :mod:`po4ncpa_cli.report`.
+Figures, text and the FITS images (``<eval dir>/fits/``): :mod:`po4ncpa_cli.report`.
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from ..errors import UserError, exit_on_error
 from ..io.resume import evaluation_target
+from ..report.fits import FITS_DIR
 from ..report.markdown import report_path
 
 
@@ -31,4 +32,6 @@ def run(cfg: DictConfig) -> list[Path]:
     paths = report_path(target, formats)
     for p in paths:
         print(f"po4ncpa report: {p}")
+        if p.name == "report.md" and (p.parent / FITS_DIR).is_dir():
+            print(f"po4ncpa report: {p.parent / FITS_DIR}/ (time-averaged images as FITS)")
     return paths

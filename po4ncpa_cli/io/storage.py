@@ -100,7 +100,8 @@ DESCRIPTIONS = {
     "dm_coeffs": "the DM's shape during each frame, metres of RMS OPD per orthonormal mode (/system/modes); "
                  "the commands times the DM gains (the commands themselves without a gain error)",
     "actions": "the command computed from frame t, on the DM (clipped) during frame t + 1, metres per mode",
-    "ncpa_coeffs": "weighted least-squares projection of each frame's NCPA on /system/modes, metres per mode",
+    "ncpa_coeffs": "weighted least-squares projection of each frame's NCPA (plus the low-wind effect, if on) on "
+                   "/system/modes, metres per mode",
     "strehl": "exact Strehl of each frame's whole residual phase, |sum A exp(i phi)|^2 / |sum A|^2",
     "reward": "each frame's reward; reward[t + 1] is what actions[t] earned",
     "residual_rms": "RMS OPD of each frame's whole residual (NCPA - DM, fitting error included, piston removed)",
