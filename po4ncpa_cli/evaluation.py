@@ -440,12 +440,15 @@ def evaluate(cfg: DictConfig, run_cfg: DictConfig, run_dir: Path, eval_dir: Path
     bar = tqdm(total=n_batches, initial=len(done), unit="batch", desc="po4ncpa evaluate",
                disable=not sys.stderr.isatty(), dynamic_ncols=True)
     batch_log = tqdm.write if not bar.disable and log is print else log
+    # The batch files are the evaluation's own, assembled into the episode files at the end: they
+    # carry the system's scalars, not its /system arrays (the mode basis alone is 4.3 MB at N = 128).
+    batch_attrs = {key: value for key, value in attrs.items() if key != "system"}
     t_batch = time.time()
     with bar:
         for i, batch in simulate_batches(cfg, controllers, protocol, sim, log=batch_log, skip=done):
             for name, eps in batch.items():
                 write_episodes(part_path(eval_dir, i, name), eps,
-                               attrs | {"controller": name, "batch": i, "batch_wall_time_s": time.time() - t_batch,
+                               batch_attrs | {"controller": name, "batch": i, "batch_wall_time_s": time.time() - t_batch,
                                         "episodes": json.dumps(batches[i]), "checkpoint_sha256": sha})
             bar.update(1)
             t_batch = time.time()

@@ -268,8 +268,10 @@ def test_failure_while_writing_keeps_finished_batches_and_resumes(tmp_path, monk
 
     def flaky(self, *a, **k):
         calls["n"] += 1
-        # Inside the second batch: each file writes 11 /system datasets and 2 episodes x 12 datasets.
-        if calls["n"] == 85:
+        # Inside the second batch's first file: batch files hold no /system arrays, so the first
+        # batch's two files write 2 episodes x 12 datasets each (calls 1-48), the second batch's
+        # first file 1 x 12 (calls 49-60).
+        if calls["n"] == 55:
             raise KeyboardInterrupt("simulated interrupt while writing")
         return original(self, *a, **k)
 

@@ -154,9 +154,11 @@ ORIENTATION = ("pupil arrays are [iy, ix] at (pupil_y_m[iy], pupil_x_m[ix]); det
 
 def astropy_units(units: str, lambda_over_d_mas: Optional[float] = None) -> str:
     """``units`` (this layout's form) as ``astropy.units.Unit`` parses it: "lambda/D" becomes the
-    angle of one lambda/D in mas (``"57.73... mas"``), "" when the file does not record it."""
+    angle of one lambda/D in mas (``"57.73... mas"``), which the file's ``lambda_over_d_mas`` gives."""
     if units == "lambda/D":
-        return "" if lambda_over_d_mas is None else f"{float(lambda_over_d_mas)!r} mas"
+        if lambda_over_d_mas is None:
+            raise ValueError("a dataset in lambda/D needs the file's lambda_over_d_mas attribute (run_metadata)")
+        return f"{float(lambda_over_d_mas)!r} mas"
     return ASTROPY_UNITS[units]
 
 
@@ -292,7 +294,8 @@ def write_episodes(path: Path | str, episodes: Sequence[Mapping[str, Any]], attr
                 _dataset(g, "actions", np.asarray(ep["dm_coeffs"])[1:], lambda_d_mas)
         # Scales are attached once every dataset exists: each attachment rewrites the scale's
         # list of back-references, and interleaved with the datasets' creation the freed copies
-        # could not be reused (a 500-episode file grew tenfold).
+        # are not reused (measured: 500 episodes of three (4, 6) datasets, 1.4 MB attached at
+        # the end, 18.7 MB attached as they were created).
         _attach_scales(f)
     return write_bytes_atomic(path, image.getbuffer())
 
