@@ -86,7 +86,8 @@ def test_the_console_script_and_the_subcommands_are_imported_by_nobody_below():
     and each other only."""
     def wrong_import(here: str, name: str) -> bool:
         there = _part(name)
-        return (there == "cli" and here != "cli") or (there == "commands" and here not in ("cli", "api", "commands", "tools"))
+        return (there == "cli" and here != "cli") or \
+            (there == "commands" and here not in ("cli", "api", "commands", "tools"))
 
     wrong = [f"{p.relative_to(PACKAGE)}:{line} imports {name}" for p in _modules() for name, line in _imports(p)
              if wrong_import(_part(".".join(p.relative_to(PACKAGE.parent).parts)), name)]

@@ -8,7 +8,6 @@ file with h5py and NumPy alone and compared with the simulator's.
 
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
 from pathlib import Path
@@ -185,7 +184,8 @@ def test_a_version_1_file_is_still_read(tmp_path):
         g.attrs.update({"episode": 7, "controller": "open_loop", "seed": 0})
         for key, value in {"images": np.ones((4, 5, 5), np.float32), "dm_coeffs": np.zeros((4, 3)),
                            "ncpa_coeffs": np.ones((4, 3)), "strehl": np.ones(4), "reward": np.zeros(4),
-                           "mean_image_noiseless": np.full((5, 5), 2.0), "final_image_noiseless": np.ones((5, 5))}.items():
+                           "mean_image_noiseless": np.full((5, 5), 2.0),
+                           "final_image_noiseless": np.ones((5, 5))}.items():
             g.create_dataset(key, data=value).attrs["units"] = "1"
     episodes, attrs = read_episodes(path)
     assert attrs["schema_version"] == 1 and episodes[0]["episode"] == 7 and episodes[0]["images"].shape == (4, 5, 5)

@@ -191,7 +191,8 @@ def test_sb3_check_env_has_no_warning_about_the_commands():
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         sb3_check_env(env.unwrapped)
-    about_commands = [str(w.message) for w in caught if "commands" in str(w.message) or "unconventional" in str(w.message)]
+    about_commands = [str(w.message) for w in caught
+                      if "commands" in str(w.message) or "unconventional" in str(w.message)]
     assert not about_commands, about_commands
     # Flat, oldest first: the last n_modes entries are the command on the DM during the newest frame.
     obs, _ = env.reset(seed=0)

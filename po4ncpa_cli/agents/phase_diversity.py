@@ -66,7 +66,8 @@ def _int_in(lo: int, hi: int) -> tuple:
 
 
 def _number_in(lo: float, hi: float, open_low: bool = False) -> tuple:
-    ok = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and (lo < v if open_low else lo <= v) and v <= hi  # noqa: E731
+    def ok(v) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and (lo < v if open_low else lo <= v) and v <= hi
     return ok, f"a number in {'(' if open_low else '['}{lo:g}, {hi:g}]"
 
 

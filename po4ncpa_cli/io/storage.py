@@ -131,7 +131,8 @@ DIMENSIONS = {
     "ncpa_coeffs": ("frame", "mode"), "strehl": ("frame",), "reward": ("frame",), "residual_rms": ("frame",),
     "time": ("frame",), "mean_psf": ("y", "x"), "mean_image_noiseless": ("y", "x"), "final_psf": ("y", "x"),
     "final_image_noiseless": ("y", "x"), "noll_indices": ("mode",), "separation_lambda_d": ("y", "x"),
-    "x_lambda_d": ("x",), "y_lambda_d": ("y",), "x_mas": ("x",), "y_mas": ("y",), "modes": ("mode", "pupil_y", "pupil_x"),
+    "x_lambda_d": ("x",), "y_lambda_d": ("y",), "x_mas": ("x",), "y_mas": ("y",),
+    "modes": ("mode", "pupil_y", "pupil_x"),
     "pupil": ("pupil_y", "pupil_x"), "lyot_stop": ("pupil_y", "pupil_x"), "pupil_x_m": ("pupil_x",),
     "pupil_y_m": ("pupil_y",),
 }
@@ -246,7 +247,8 @@ def episode_file_metadata(optics) -> dict[str, Any]:
                    "x_lambda_d": x, "y_lambda_d": y, "x_mas": x * lambda_d_mas, "y_mas": y * lambda_d_mas,
                    "modes": modes, "pupil": pupil.reshape(n, n),
                    "lyot_stop": np.asarray(optics.lyot_stop, dtype=np.float64).reshape(n, n),
-                   "pupil_x_m": np.asarray(grid.x).reshape(n, n)[0], "pupil_y_m": np.asarray(grid.y).reshape(n, n)[:, 0]},
+                   "pupil_x_m": np.asarray(grid.x).reshape(n, n)[0],
+                   "pupil_y_m": np.asarray(grid.y).reshape(n, n)[:, 0]},
     }
 
 

@@ -22,7 +22,6 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Mapping
 
-import numpy as np
 
 from ..io.provenance import PAPER_REFERENCE, git_commit, software_version
 from ..io.storage import atomic_path, read_attrs

@@ -37,7 +37,7 @@ import gymnasium as gym
 import numpy as np
 from ..config import recorded_config, validate
 from ..errors import UserError
-from ..io.storage import read_attrs, read_episodes
+from ..io.storage import read_episodes
 from ..sim.env import recorded_spec
 
 INFO_KEYS = ("strehl", "residual_rms", "ncpa_coeffs", "dm_coeffs")
