@@ -164,6 +164,21 @@ def _print_evaluation_config(overrides: list[str]) -> None:
     sys.exit(0)
 
 
+def _print_reported_configs(overrides: list[str]) -> None:
+    """``po4ncpa report run=<target> --cfg job``: the config of each evaluation the report reads
+    (its system, agent and protocol) with the report's keys, one YAML document each; exits."""
+    from omegaconf import OmegaConf
+
+    from .commands.report import reported_configs
+
+    try:
+        pairs = reported_configs(compose("report", overrides, extra_checks=subcommand_checks("report")))
+    except (ConfigError, UserError) as exc:
+        fail(str(exc))
+    print("\n---\n".join(f"# the evaluation {eval_dir}\n" + OmegaConf.to_yaml(c) for eval_dir, c in pairs), end="")
+    sys.exit(0)
+
+
 def check_overrides(config_name: str, overrides: list[str], multirun: bool):
     """Compose and validate as the job will, the subcommand's own range checks included, every
     job of a sweep before the first starts; raises :class:`ConfigError` with one line. Returns
@@ -412,6 +427,8 @@ def _main(argv: Optional[Sequence[str]] = None) -> None:
     overrides, multirun, runs_job = split_overrides(rest)
     if sub == "evaluate" and not multirun and _asks_job_config(rest):
         _print_evaluation_config(overrides)
+    if sub == "report" and not multirun and _asks_job_config(rest):
+        _print_reported_configs(overrides)
     if sub == "train":
         try:
             rest = expand_resume(rest, overrides, multirun)

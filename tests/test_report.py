@@ -36,6 +36,26 @@ def tiny_runs(tmp_path_factory):
     return root, out
 
 
+def test_report_cfg_job_prints_each_reported_evaluations_config(tiny_runs):
+    """``po4ncpa report run=<target> --cfg job``: the config of each evaluation the report would
+    read (its own coronagraph and NCPA, not the defaults), with the report's keys; writes nothing."""
+    from tests.test_cli import po4ncpa
+
+    root, runs = tiny_runs
+    _, vvc_eval, _ = runs["vvc_dynamic"]
+    res = po4ncpa("report", f"run={vvc_eval}", "report.formats=[png,pdf]", "--cfg", "job")
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.startswith(f"# the evaluation {vvc_eval}\n")
+    assert "type: vvc" in res.stdout and "mode: dynamic" in res.stdout and "- pdf" in res.stdout
+    assert not (vvc_eval / "report.md").exists()
+    every = po4ncpa("report", f"run={root}", "--cfg", "job")  # a directory of runs: one document each
+    assert every.returncode == 0 and every.stdout.count("# the evaluation ") == 2, every.stderr
+    assert "type: svc" in every.stdout.split("\n---\n")[0] and "type: vvc" in every.stdout.split("\n---\n")[1]
+    missing = po4ncpa("report", f"run={root / 'nowhere'}", "--cfg", "job")
+    assert missing.returncode == 2
+    assert missing.stderr.strip() == f"po4ncpa: error: run={root / 'nowhere'}: no such directory"
+
+
 def _links(markdown: str) -> list[str]:
     return re.findall(r"\]\(([^)]+)\)", markdown)
 

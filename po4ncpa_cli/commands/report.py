@@ -14,23 +14,36 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
+from ..config.compose import recorded_config
 from ..errors import UserError, exit_on_error
 from ..io.resume import evaluation_target
 from ..report.fits import FITS_DIR
-from ..report.markdown import report_path
+from ..report.markdown import load_summary, report_path, report_sources
+
+REQUIRED = ("an eval directory, a train run directory or a directory of runs, "
+            "e.g. po4ncpa report run=outputs/train/svc_static/<time>")
 
 
 def write_reports(cfg: DictConfig) -> list[Path]:
     """The reports of ``po4ncpa report`` for a composed ``report`` config (``run``,
     ``report.formats``): their paths. One-line :class:`~po4ncpa_cli.errors.UserError` for a
     missing or wrong ``run=`` or an unknown format."""
-    target = evaluation_target(cfg, "an eval directory, a train run directory or a directory of runs, "
-                                    "e.g. po4ncpa report run=outputs/train/svc_static/<time>")
+    target = evaluation_target(cfg, REQUIRED)
     formats = OmegaConf.select(cfg, "report.formats", default=["png"])
     formats = [formats] if isinstance(formats, str) else list(formats or [])
     if "png" not in formats or not set(formats) <= {"png", "pdf"} or len(set(formats)) != len(formats):
         raise UserError(f"report.formats={formats} is not allowed: must be [png] or [png,pdf]")
     return report_path(target, formats)
+
+
+def reported_configs(cfg: DictConfig) -> list[tuple[Path, DictConfig]]:
+    """``po4ncpa report run=<target> --cfg job``: for each evaluation the report reads, its
+    directory and the config it ran with (its ``summary.json``'s, recorded as data) with this
+    command's ``run`` and ``report`` keys. One-line :class:`~po4ncpa_cli.errors.UserError` as
+    :func:`write_reports`."""
+    target = evaluation_target(cfg, REQUIRED)
+    mine = OmegaConf.create({"run": str(target), "report": OmegaConf.to_container(cfg.report)})
+    return [(e, OmegaConf.merge(recorded_config(load_summary(e)["config"]), mine)) for e in report_sources(target)]
 
 
 @exit_on_error

@@ -534,26 +534,39 @@ def _joined(items: Sequence[Any], sep: str) -> list[Any]:
     return out
 
 
-def report_path(target: Path, formats: Sequence[str] = ("png",)) -> list[Path]:
-    """Write the report(s) for ``target`` (eval dir, run dir or directory of runs); their paths.
-    ``formats``: of the figures, png and optionally pdf."""
+def report_sources(target: Path) -> list[Path]:
+    """The evaluation directories ``po4ncpa report run=<target>`` reports on: ``target`` itself (an
+    eval dir), a train run's latest evaluation, or each run's latest under a directory of runs.
+    One-line :class:`UserError` when there is none."""
     target = Path(target)
     if not target.is_dir():
         raise UserError(f"run={target}: no such directory")
     if is_eval_dir(target):
-        return [write_report(target, formats)]
+        return [target]
     if is_run_dir(target):
         latest = latest_eval_dir(target)
         if latest is None:
             raise UserError(f"run={target}: no evaluation yet (no eval/<time>/summary.json); "
                             f"run `po4ncpa evaluate run={target}` first")
-        points = magnitude_sweep(sorted(p for p in (target / "eval").glob("*") if is_eval_dir(p)))
-        return [write_report(latest, formats)] + ([write_magnitude_sweep(target, points, formats)] if points else [])
+        return [latest]
     runs = sorted({p.parent.parent.parent for p in target.rglob("eval/*/summary.json")})
     evals = [e for e in (latest_eval_dir(r) for r in runs) if e is not None]
     if not evals:
         raise UserError(f"run={target}: neither an evaluation, a train run, nor a directory of evaluated runs")
+    return evals
+
+
+def report_path(target: Path, formats: Sequence[str] = ("png",)) -> list[Path]:
+    """Write the report(s) for ``target`` (eval dir, run dir or directory of runs, see
+    :func:`report_sources`); their paths. ``formats``: of the figures, png and optionally pdf."""
+    target = Path(target)
+    evals = report_sources(target)
     reports = [write_report(e, formats) for e in evals]
+    if is_eval_dir(target):
+        return reports
+    if is_run_dir(target):
+        points = magnitude_sweep(sorted(p for p in (target / "eval").glob("*") if is_eval_dir(p)))
+        return reports + ([write_magnitude_sweep(target, points, formats)] if points else [])
     return reports + [write_index(target, evals, formats)]
 
 
