@@ -8,7 +8,8 @@ from omegaconf import OmegaConf
 
 from po4ncpa_cli.agents import AgentSpec, make_agent
 from po4ncpa_cli.agents.phase_diversity import PhaseDiversity
-from po4ncpa_cli.agents.po4ncpa_optical import OBSERVER_FIXED
+from po4ncpa_cli.agents.calibration import frames_to_block_end
+from po4ncpa_cli.agents.po4ncpa_optical import OBSERVER_FIXED, block_maps
 from po4ncpa_cli.config import compose
 from po4ncpa_cli.config.compose import agent_config
 from po4ncpa_cli.ncpa.statistics import estimate_mode_std
@@ -134,3 +135,37 @@ def test_a_resumed_training_continues_as_if_uninterrupted(tmp_path):
     for key in ("gains", "flux"):
         np.testing.assert_array_equal(states[0]["dynamics"][key].numpy(), states[1]["dynamics"][key].numpy())
     np.testing.assert_array_equal(states[0]["policy"]["weight"].numpy(), states[1]["policy"]["weight"].numpy())
+
+
+def _rotation(n: int, angle_rad: float) -> np.ndarray:
+    """A known motion: mode pairs (0, 1), (2, 3), ... rotated by ``angle_rad`` per frame."""
+    r = np.eye(n)
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    for i in range(0, n - 1, 2):
+        r[i:i + 2, i:i + 2] = [[c, -s], [s, c]]
+    return r
+
+
+@pytest.mark.parametrize("window", [1, 3])
+def test_the_calibrations_block_maps_move_the_last_frames_aberration_back_by_the_motion_model(window):
+    """A motion ``F`` (a rotation of mode pairs): the observer's backward maps of its window are
+    ``F^-j``; the calibration's maps for a block of 6 frames are ``F^-5, ..., F^-1, I`` whether the
+    block is longer than the window (window 3: ``B_2 B_1^3``) or the window is one frame
+    (``B_1 = F^-1``). Exact up to round-off (1e-12)."""
+    forward = _rotation(6, 0.3)
+    inverse = np.linalg.inv(forward)
+    backward = np.stack([np.linalg.matrix_power(inverse, j) for j in range(window)][::-1])    # oldest first
+    maps = block_maps(backward, forward, 6)
+    expected = np.stack([np.linalg.matrix_power(inverse, j) for j in range(6)][::-1])
+    assert maps.shape == (6, 6, 6)
+    np.testing.assert_allclose(maps, expected, atol=1e-12)
+
+
+def test_a_short_last_block_ends_at_the_episodes_last_frame():
+    """Blocks of 4 over 21 frames (a training episode): five full blocks and one of a single frame,
+    which is its own block's last frame (distance 0, the identity map), not the oldest of a
+    block that would end after the episode."""
+    d = frames_to_block_end(21, 4)
+    assert d.tolist() == [3, 2, 1, 0] * 5 + [0]
+    assert frames_to_block_end(6, 4).tolist() == [3, 2, 1, 0, 1, 0]
+    assert frames_to_block_end(8, 8).tolist() == list(range(7, -1, -1))

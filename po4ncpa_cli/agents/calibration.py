@@ -69,6 +69,14 @@ def _lbfgs(params, loss_fn, iterations: int) -> None:
     opt.step(closure)
 
 
+
+def frames_to_block_end(n_frames: int, block: int) -> np.ndarray:
+    """``(n_frames,)`` int: how many frames each frame of an episode comes before the last frame of
+    its block of ``block`` consecutive frames (a last block of fewer frames ends at the episode's
+    last frame): ``frames_to_block_end(6, 4) = [3, 2, 1, 0, 1, 0]``."""
+    t = np.arange(n_frames)
+    return np.minimum((t // block + 1) * block, n_frames) - 1 - t
+
 def fit_calibration(model: OpticalModel, frames: np.ndarray, commands_m: np.ndarray, background_photons: float,
                     offset_photons: float = 0.0, iterations: int = 200, dm_gain0: Optional[np.ndarray] = None,
                     flux_scale0: float = 1.0, aberration0_m: Optional[np.ndarray] = None,
@@ -85,8 +93,9 @@ def fit_calibration(model: OpticalModel, frames: np.ndarray, commands_m: np.ndar
     aberrations skips the first, gains-held pass). ``frames_per_aberration``: the aberration is
     one per block of this many consecutive frames of an episode (dynamic NCPA; ``None``: one per
     episode, ``n_blocks = 1``). ``frame_maps`` ``(frames_per_aberration, n_total, n_total)``,
-    oldest first, the last the identity (a motion model's backward maps): frame ``p`` of a block
-    sees ``frame_maps[p] a``, ``a`` the aberration of the block's last frame (``None``: every
+    oldest first, the last the identity (a motion model's backward maps): a frame ``j`` frames
+    before its block's last frame sees ``frame_maps[-1 - j] a``, ``a`` the aberration of that
+    last frame (a last block of fewer frames ends at the episode's last frame; ``None``: every
     frame of a block sees the same ``a``).
     """
     E, T = frames.shape[:2]
@@ -108,7 +117,8 @@ def fit_calibration(model: OpticalModel, frames: np.ndarray, commands_m: np.ndar
         if frames_per_aberration is None or maps.shape != (block, model.n_total, model.n_total):
             raise ValueError(f"frame_maps {tuple(maps.shape)} do not fit blocks of {frames_per_aberration} frames of "
                              f"{model.n_total} modes")
-        maps = maps[torch.arange(T, device=model.device) % block].repeat(E, 1, 1)                # (E T, n, n)
+        distance = torch.as_tensor(frames_to_block_end(T, block), device=model.device)
+        maps = maps[block - 1 - distance].repeat(E, 1, 1)                                         # (E T, n, n)
     a0 = (torch.zeros((E * n_blocks, model.n_total), **dev) if aberration0_m is None else
           model.radians(np.asarray(aberration0_m, dtype=float).reshape(E * n_blocks, model.n_total)))
     a = a0.clone().requires_grad_(True)

@@ -66,6 +66,21 @@ LATE_ESTIMATES = 5
 OBSERVER_FIXED = {"gain": 1.0, "probe_nm": 0.0}
 
 
+
+def block_maps(backward: np.ndarray, forward: np.ndarray, size: int) -> np.ndarray:
+    """The motion model's maps ``(size, n, n)`` from the NCPA of a block's last frame to each of its
+    ``size`` frames, oldest first (the last the identity), as
+    :func:`~po4ncpa_cli.agents.calibration.fit_calibration` takes them: ``backward`` ``(K, n, n)``
+    the observer's backward maps of its window, oldest first (``B_{K-1}, ..., B_1, B_0 = I``),
+    ``forward`` ``(n, n)`` its one-frame prediction ``F``. A frame ``j`` frames older gets ``B_j``,
+    and beyond the window ``B_{K-1} B_1^{j-K+1}`` (``B_1 = F^-1`` for a window of one)."""
+    newest_first = np.asarray(backward)[::-1]
+    K = len(newest_first)
+    one = newest_first[1] if K > 1 else np.linalg.inv(forward)
+    lag = [newest_first[j] if j < K else newest_first[K - 1] @ np.linalg.matrix_power(one, j - K + 1)
+           for j in range(size)]
+    return np.stack(lag[::-1])
+
 class EstimatePolicy(torch.nn.Module):
     """``delta_i = r_i + w_i0 r_i + sum_j w_ij d_ij`` per mode ``i`` (module docstring): ``r`` ``(B, n)``
     the residual estimate and ``d`` ``(B, (k - 1) n)`` the mode's last changes of the estimate
@@ -260,7 +275,9 @@ class OpticalPo4ncpa(ScaledAgent):
         if n_blocks == 1:
             start = estimates[:, -LATE_ESTIMATES:].mean(1, keepdims=True)
         else:
-            at = np.arange(n_blocks) * size + (size - 1 if maps is not None else size // 2 + self.lag)
+            first = np.arange(n_blocks) * size
+            last = np.minimum(first + size, T1) - 1                                              # a short last block
+            at = last if maps is not None else first + (last - first + 1) // 2 + self.lag
             start = estimates[:, np.minimum(at, estimates.shape[1] - 1)]
         start_m = start / self.model.phase_per_m
         chi2 = []
@@ -283,15 +300,8 @@ class OpticalPo4ncpa(ScaledAgent):
         return float(np.mean(chi2))
 
     def _block_maps(self, size: int) -> np.ndarray:
-        """The motion model's maps ``(size, n_total, n_total)`` from the NCPA of a block's last frame to
-        each of its ``size`` frames, oldest first (the last the identity): the observer's backward
-        map ``B_j`` for a frame ``j`` frames older, and beyond its window of ``K`` frames
-        ``B_{K-1} B_1^{j-K+1}`` (``B_1 = F^-1`` for a window of one)."""
-        backward = self.observer.backward.cpu().numpy()[::-1]                               # B_0 = I, B_1, ..., B_{K-1}
-        K = len(backward)
-        one = backward[1] if K > 1 else np.linalg.inv(self.observer.forward.cpu().numpy())
-        lag = [backward[j] if j < K else backward[K - 1] @ np.linalg.matrix_power(one, j - K + 1) for j in range(size)]
-        return np.stack(lag[::-1])
+        """The motion model's maps for the calibration's blocks of ``size`` frames (:func:`block_maps`)."""
+        return block_maps(self.observer.backward.cpu().numpy(), self.observer.forward.cpu().numpy(), size)
 
     def _images(self, residual: torch.Tensor, member: int) -> torch.Tensor:
         """Member ``member``'s observation ``(B, ny, nx)`` of residuals ``(B, n_total)`` radians."""
