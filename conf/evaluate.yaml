@@ -10,7 +10,8 @@
 # (e.g. `sim.engine=torch`, `camera.noise=false`, `coronagraph=vvc`); the system defaults
 # composed below only make those overrides type-checked and are otherwise unused.
 # `experiment=...` is accepted (so one multirun can sweep the paper's experiments) but never
-# changes the run's system: it only selects `run` through the sweep.
+# changes the run's system: it selects `run` through the sweep, and an experiment's own `eval`
+# block (e.g. experiment=smoke's short protocol) applies.
 defaults:
   - system
   - agent: po4ncpa

@@ -1,5 +1,5 @@
-# `po4ncpa report run=<dir>`: the paper's figures, report.md and the time-averaged images as FITS
-# (<eval dir>/fits/).
+# `po4ncpa report run=<dir>`: the paper's figures, report.md, report.html and the time-averaged
+# images as FITS (<eval dir>/fits/); over a directory of runs also index.md, index.html, index.csv.
 #   run=<eval dir>         (holds summary.json): report of that evaluation;
 #   run=<train run dir>    report of its latest evaluation (<run>/eval/<time>/);
 #   run=<directory of runs> (e.g. outputs/paper): a report per run and an index.md beside them.

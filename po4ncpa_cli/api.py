@@ -18,10 +18,10 @@ exiting::
 What differs from the console script: no Hydra job runs (Hydra has no public call that runs one
 job outside ``hydra.main``; its compose API makes no run directory), so :func:`train` takes the
 run directory Hydra would (``hydra.run.dir``: ``outputs/train/<coronagraph>_<ncpa>/<time>``)
-and writes there the two records a console-script run has, ``.hydra/config.yaml`` and
-``.hydra/overrides.yaml`` (a run trained here is resumed, evaluated and reported like any
-other). Messages go to stdout (or to the caller's logging configuration); there is no
-``train.log``. Multiruns (``-m``) are the console script's.
+and writes there the two of Hydra's records that po4ncpa reads back, ``.hydra/config.yaml`` and
+``.hydra/overrides.yaml`` (not Hydra's own ``hydra.yaml``); a run trained here is resumed,
+evaluated and reported like any other. Messages go to stdout (or to the caller's logging
+configuration); there is no ``train.log``. Multiruns (``-m``) are the console script's.
 """
 
 from __future__ import annotations
@@ -38,9 +38,9 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from .commands import subcommand_checks
 from .config import compose as compose_config
 from .errors import UserError
-from .io.resume import check_existing_run, claim_run_dir, expand_resume, hydra_quote, release_claim
+from .io.resume import check_existing_run, claim_run_dir, expand_resume, hydra_quote, release_claim, resolve_latest
 from .io.storage import read_episodes, read_system, write_text_atomic
-from .io.summary import read_summary
+from .io.summary import primary_controller, read_summary
 
 #: The subcommands whose config :func:`compose` composes (``conf/<name>.yaml``).
 SUBCOMMANDS = ("train", "evaluate", "report", "analyze", "inspect")
@@ -148,9 +148,11 @@ def report(target: str | Path, formats: Sequence[str] = ("png",)) -> list[Path]:
 
 def _summary_path(path: Path) -> Path:
     """``summary.json`` of ``path``: the file itself, an evaluation directory's, or the latest
-    evaluation's of a train run directory."""
+    evaluation's of a train run directory; ``"latest"``: the newest evaluation under ./outputs
+    (as ``run=latest``)."""
     from .report.markdown import is_eval_dir, latest_eval_dir
 
+    path = Path(resolve_latest(str(path), "summary.json", "evaluation"))
     if path.is_file():
         return path
     if is_eval_dir(path):
@@ -185,7 +187,7 @@ class Episodes:
     ``data[name]``: the dataset ``name`` of every episode stacked on a leading episode axis N,
     in episode order (``episodes[name]`` is the same); evaluation files, T frames each:
 
-    * ``images`` (N, T, ny, nx) float32, photons per pixel (observed, background subtracted);
+    * ``images`` (N, T, ny, nx) float32, photons per pixel (observed; background subtracted by default);
     * ``dm_coeffs``, ``ncpa_coeffs`` (N, T, n_modes) float64, metres of RMS OPD per orthonormal
       mode (columns: ``system["noll_indices"]``); ``actions`` (N, T - 1, n_modes), metres;
     * ``strehl``, ``reward`` (N, T) dimensionless; ``residual_rms`` (N, T) metres;
@@ -219,12 +221,12 @@ class Episodes:
 
 
 def _episode_file(path: Path, controller: Optional[str]) -> Path:
-    """The episode file of ``controller`` in an evaluation directory (default: its agent), or
-    ``path`` itself when it is a file."""
+    """The episode file of ``controller`` in an evaluation directory (default:
+    :func:`~po4ncpa_cli.io.summary.primary_controller`), or ``path`` itself when it is a file."""
     if path.is_file():
         return path
     summary = load_summary(path)
-    name = summary["agent"] if controller is None else controller
+    name = primary_controller(summary) if controller is None else controller
     if name not in summary["files"]:
         raise UserError(f"controller={name} was not evaluated in {_summary_path(path).parent}; choose one of: "
                         f"{', '.join(summary['files'])}")
@@ -238,9 +240,10 @@ def load_episodes(path: str | Path, controller: Optional[str] = None,
     ``path``: an episode file (``episodes_<controller>.h5``, a training's
     ``episodes/train_*.h5``), or an evaluation directory (or a train run directory: its latest
     evaluation) with ``controller`` naming one of its controllers (default: the evaluated
-    agent). ``datasets``: read only these (e.g. ``["ncpa_coeffs", "dm_coeffs"]``, leaving the
-    frames on disk); None: all. The file's layout is checked (:func:`po4ncpa_cli.io.storage.read_episodes`);
-    one-line :class:`UserError` otherwise, or if its episodes differ in length.
+    agent; for ``run=none`` the first controller). ``datasets``: read only these (e.g.
+    ``["ncpa_coeffs", "dm_coeffs"]``, leaving the frames on disk); None: all. The file's layout is
+    checked (:func:`po4ncpa_cli.io.storage.read_episodes`); one-line :class:`UserError` otherwise,
+    or if its episodes differ in length or in their datasets.
     """
     file = _episode_file(Path(path), controller)
     episodes, attrs = read_episodes(file, datasets)
@@ -248,9 +251,13 @@ def load_episodes(path: str | Path, controller: Optional[str] = None,
         raise UserError(f"{file}: holds no episode")
     system, units = read_system(file)
     scalars = ("episode", "controller", "seed")
-    names = [k for k in episodes[0] if k not in scalars and all(k in ep for ep in episodes)]
+    names = [k for k in episodes[0] if k not in scalars]
     data = {}
     for name in names:
+        lacking = [int(ep["episode"]) for ep in episodes if name not in ep]
+        if lacking:
+            raise UserError(f"{file}: episodes {', '.join(map(str, lacking[:5]))} have no {name} dataset: "
+                            f"read them one by one with po4ncpa_cli.io.storage.read_episodes, or pass datasets=")
         shapes = {np.shape(ep[name]) for ep in episodes}
         if len(shapes) != 1:
             raise UserError(f"{file}: the episodes' {name} differ in shape ({', '.join(map(str, sorted(shapes)))}): "

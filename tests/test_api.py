@@ -134,6 +134,18 @@ def test_load_errors_are_one_line(evaluated, tmp_path):
         api.load_summary(tmp_path / "absent")
 
 
+def test_load_summary_of_latest_is_the_newest_evaluation_under_outputs(evaluated, tmp_path, monkeypatch):
+    """``"latest"`` as ``run=latest``: the newest evaluation under ./outputs; none there, one line."""
+    import shutil
+
+    _, eval_dir = evaluated
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(UserError, match=r"run=latest: no evaluation under .*outputs \(no summary.json found\)"):
+        api.load_summary("latest")
+    shutil.copytree(eval_dir, tmp_path / "outputs" / "copy")
+    assert api.load_summary("latest") == api.load_summary(eval_dir)
+
+
 def test_evaluation_config_is_the_runs_own_system(evaluated):
     run, eval_dir = evaluated
     cfg = api.evaluation_config(run, *EVAL)
@@ -195,6 +207,7 @@ def test_the_notebook_is_stored_without_outputs():
 def test_the_notebook_runs_top_to_bottom(tmp_path):
     nbformat = pytest.importorskip("nbformat", reason="nbformat is in the dev extra: pip install -e '.[dev]'")
     nbclient = pytest.importorskip("nbclient", reason="nbclient is in the dev extra: pip install -e '.[dev]'")
+    kernelspec = pytest.importorskip("jupyter_client.kernelspec")
 
     nb = nbformat.read(NOTEBOOK, as_version=4)
     client = nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
@@ -202,8 +215,8 @@ def test_the_notebook_runs_top_to_bottom(tmp_path):
     with contextlib.ExitStack() as stack:
         try:
             stack.enter_context(client.setup_kernel())
-        except Exception as exc:  # no kernel spec, no ipykernel, no ports: the only reason to skip
-            pytest.skip(f"the Jupyter kernel could not start: {type(exc).__name__}: {exc}")
+        except (ImportError, ModuleNotFoundError, kernelspec.NoSuchKernel) as exc:
+            pytest.skip(f"no Jupyter kernel here: {type(exc).__name__}: {exc}")  # anything else fails
         for index, cell in enumerate(nb.cells):
             client.execute_cell(cell, index)  # a failing cell raises nbclient's CellExecutionError
     images = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if "image/png" in o.get("data", {})]

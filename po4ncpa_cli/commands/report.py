@@ -37,7 +37,7 @@ def write_reports(cfg: DictConfig) -> list[Path]:
 
 
 def reported_configs(cfg: DictConfig) -> list[tuple[Path, DictConfig]]:
-    """``po4ncpa report run=<target> --cfg job``: for each evaluation the report reads, its
+    """``po4ncpa report run=<target> --cfg job``: for each evaluation it writes a report of, its
     directory and the config it ran with (its ``summary.json``'s, recorded as data) with this
     command's ``run`` and ``report`` keys. One-line :class:`~po4ncpa_cli.errors.UserError` as
     :func:`write_reports`."""

@@ -18,13 +18,11 @@ PAPER_REFERENCE = ("Taskin, Nousiainen, Orban de Xivry, Absil, Kasper 2026, 'Exp
 
 
 def software_version() -> str:
-    """The installed po4ncpa distribution's version (``"unknown"`` when it is not installed)."""
-    from importlib.metadata import PackageNotFoundError, version
+    """po4ncpa's version: ``po4ncpa_cli.__version__``, the one place it is written (the
+    distribution's metadata reads it too), so a source tree that is not installed has it as well."""
+    from .. import __version__
 
-    try:
-        return version("po4ncpa")
-    except PackageNotFoundError:
-        return "unknown"
+    return __version__
 
 
 @functools.lru_cache(maxsize=1)

@@ -96,7 +96,8 @@ UNITS = {"images": "photons per pixel", "dm_coeffs": "m", "actions": "m", "ncpa_
 ASTROPY_UNITS = {"photons per pixel": "ph / pix", "1": "", "m": "m", "s": "s", "mas": "mas", "": ""}
 #: The ``description`` attribute of each dataset.
 DESCRIPTIONS = {
-    "images": "observed frames: photons per pixel per frame, background subtracted (its shot noise kept)",
+    "images": "observed frames: photons per pixel per frame; the known mean background subtracted when the "
+              "config_yaml's camera.subtract_background is true (the default), its shot noise kept",
     "dm_coeffs": "the DM's shape during each frame, metres of RMS OPD per orthonormal mode (/system/modes); "
                  "the commands times the DM gains (the commands themselves without a gain error)",
     "actions": "the command computed from frame t, on the DM (clipped) during frame t + 1, metres per mode",
@@ -172,8 +173,8 @@ def package_versions() -> dict[str, str]:
     """Versions of the packages that determine results."""
     from importlib.metadata import PackageNotFoundError, version
 
-    out = {}
-    for name in ("po4ncpa", "hcipy", "numpy", "scipy", "torch", "hydra-core", "omegaconf", "h5py", "gymnasium"):
+    out = {"po4ncpa": software_version()}
+    for name in ("hcipy", "numpy", "scipy", "torch", "hydra-core", "omegaconf", "h5py", "gymnasium"):
         try:
             out[name] = version(name)
         except PackageNotFoundError:

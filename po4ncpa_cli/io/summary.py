@@ -1,6 +1,6 @@
 """``summary.json`` of an evaluation: its schema name and version, and the layout a reader relies on.
 
-:func:`po4ncpa_cli.evaluation.build_summary` writes it (the README documents every key);
+:func:`po4ncpa_cli.evaluation.build_summary` writes it (docs/files.md documents every key);
 :func:`read_summary` reads it back for the report and refuses, in one line naming the first
 problem, a file that is not JSON, not UTF-8, or lacks a key of :data:`LAYOUT` or has a value of
 the wrong type or length there.
@@ -107,3 +107,9 @@ def read_summary(path: Path) -> dict[str, Any]:
     if problem:
         raise UserError(f"{path}: not a valid po4ncpa evaluation summary ({problem})")
     return summary
+
+
+def primary_controller(summary: dict[str, Any]) -> str:
+    """The controller an evaluation is about: its agent, or (an evaluation of ``run=none``, whose
+    agent was not evaluated) its first controller."""
+    return summary["agent"] if summary["agent"] in summary["controllers"] else next(iter(summary["controllers"]))

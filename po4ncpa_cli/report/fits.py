@@ -18,17 +18,21 @@ Written through :mod:`astropy.io.fits`, atomically.
 
 from __future__ import annotations
 
+import textwrap
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Mapping
 
 
 from ..io.provenance import PAPER_REFERENCE, git_commit, software_version
-from ..io.storage import atomic_path, read_attrs
+from ..io.storage import ORIENTATION, atomic_path, read_attrs
 from .figures import controller_order, label, read_episode_images
 
 #: Where the FITS files of an evaluation go, inside its directory.
 FITS_DIR = "fits"
+#: INSTRUME's comment for each coronagraph (``summary["coronagraph"]``).
+INSTRUMENT = {"svc": "scalar vortex coronagraph + Lyot stop", "vvc": "vector vortex coronagraph + Lyot stop",
+              "none": "no coronagraph, Lyot stop"}
 #: File suffix -> (episode-file dataset averaged, IMAGETYP, what it is).
 IMAGES = {
     "coronagraphic": ("mean_image_noiseless", "coronagraphic", "noise-free, no background, mean of frames"),
@@ -65,10 +69,10 @@ def fits_header(summary: Mapping[str, Any], attrs: Mapping[str, Any], controller
         ("TOTEXP", frame_s * int(entry["retained_frames"]), "[s] NFRAMES * EXPTIME"),
         ("WAVELNTH", float(attrs["wavelength_m"]), "[m] wavelength (monochromatic)"),
         ("WAVEUNIT", "m", "unit of WAVELNTH"),
-        ("TELESCOP", "ELT" if tel.get("segmented", True) else "circular aperture", "simulated pupil"),
+        ("TELESCOP", "ELT" if tel["segmented"] else "circular aperture", "simulated pupil"),
         ("TELCONF", str(tel.get("name", "")), "po4ncpa telescope config"),
         ("DIAMETER", float(attrs["diameter_m"]), "[m] telescope diameter D"),
-        ("INSTRUME", "METIS-like (simulated)", "N band, vortex coronagraph + Lyot stop"),
+        ("INSTRUME", "METIS-like (simulated)", INSTRUMENT[str(summary["coronagraph"])]),
         ("DATE", datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%S"), "[UTC] file creation"),
         ("IMAGETYP", IMAGES[kind][1], IMAGES[kind][2]),
         ("CONTROL", controller, label(controller)),
@@ -94,10 +98,7 @@ def fits_header(summary: Mapping[str, Any], attrs: Mapping[str, Any], controller
     for key in ("LATPOLE", "MJDREF"):  # what astropy.wcs adds for any WCS; meaningless for offsets
         header.remove(key, ignore_missing=True)
     header["REFERENC"] = PAPER_REFERENCE
-    for line in ("Data [iy, ix]: row 0 is the most negative y (pixel (1,1) bottom left).",
-                 "The detector axes are the pupil's (no inversion): an OPD rising along",
-                 "+x moves the PSF to +x. No sky orientation (north, east) is simulated.",
-                 "Raw contrast of the coronagraphic image: data / OFFAXPK."):
+    for line in textwrap.wrap(ORIENTATION, 72) + ["Raw contrast of the coronagraphic image: data / OFFAXPK."]:
         header.add_comment(line)
     return header
 

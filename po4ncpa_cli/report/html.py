@@ -12,7 +12,8 @@ from pathlib import Path
 from typing import Sequence
 
 from ..errors import UserError
-from ..io.storage import package_versions, write_text_atomic
+from ..io.provenance import software_version
+from ..io.storage import write_text_atomic
 from .document import (Block, Bullets, Code, Figure, Heading, Link, Paragraph, Strong, Table, Text, pieces, plain,
                        title_of)
 
@@ -101,7 +102,7 @@ def to_html(blocks: Sequence[Block], base_dir: Path, markdown_twin: str) -> str:
     """One self-contained page of ``blocks``; figures are read from ``base_dir``;
     ``markdown_twin``: the name of the Markdown file with the same content (linked in the footer)."""
     body = "\n".join(block_html(b, base_dir) for b in blocks)
-    version = package_versions()["po4ncpa"]
+    version = software_version()
     return "\n".join([
         "<!DOCTYPE html>",
         '<html lang="en">',

@@ -8,9 +8,11 @@
 * ``run=<directory of runs>`` (e.g. ``outputs/paper``): a report for each run's latest
   evaluation and an ``index.md`` comparing them all with the paper.
 
-Every page is built once as blocks (:mod:`.document`) and written twice: Markdown here and a
-self-contained HTML page beside it (:mod:`.html`: ``report.html``, ``index.html``), so both show the
-same table rows. ``index.csv`` beside ``index.md``: the same comparison with the paper as numbers.
+``report.md`` and ``index.md`` are built once as blocks (:mod:`.document`) and written twice:
+Markdown here and an HTML page beside it with its figures embedded (:mod:`.html`: ``report.html``,
+``index.html``), so both show the same table rows (``magnitude_sweep.md`` and ``analysis.md``, the
+latter linked from the report, are Markdown only). ``index.csv`` beside ``index.md``: the same
+comparison with the paper as numbers.
 
 Figures: :mod:`.figures`; the paper's numbers: :mod:`.paper` (a dash where the paper gives none).
 """
@@ -31,7 +33,7 @@ from ..errors import UserError
 from ..io.checkpoint import system_difference
 from ..io.resume import config_differences
 from ..io.storage import write_json_atomic, write_text_atomic
-from ..io.summary import read_summary
+from ..io.summary import primary_controller, read_summary
 from ..io.train_log import read_csv_columns, read_log_rows
 from .figures import (controller_order, figure_magnitude_sweep, figure_mean_command, figure_modal_mean,
                       figure_modal_rms, figure_modal_rms_pair, figure_psf_contrast, figure_rejection,
@@ -322,7 +324,7 @@ def write_report(eval_dir: Path, formats: Sequence[str] = ("png",)) -> Path:
     report's path."""
     eval_dir = Path(eval_dir)
     summary = load_summary(eval_dir)
-    primary = summary["agent"] if summary["agent"] in summary["controllers"] else next(iter(summary["controllers"]))
+    primary = primary_controller(summary)
     figures = [figure_modal_rms(summary, primary, eval_dir / "modal_rms.png", formats).name,
                figure_modal_mean(summary, primary, eval_dir / "modal_mean.png", formats).name,
                figure_psf_contrast(summary, primary, eval_dir, eval_dir / "psf_contrast.png", formats).name]
