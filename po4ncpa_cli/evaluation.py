@@ -318,7 +318,7 @@ def build_summary(cfg: DictConfig, run_dir: Path, eval_dir: Path, protocol: Prot
                   controllers: dict[str, dict], reference_psf: np.ndarray, wall_time_s: float,
                   checkpoint: Optional[str]) -> dict[str, Any]:
     """``summary.json``: per-controller metrics ``controllers`` (:func:`~po4ncpa_cli.metrics.summarize_controller`
-    entries, in order) and the evaluation's metadata (README documents keys)."""
+    entries, in order) and the evaluation's metadata (docs/files.md documents the keys)."""
     noll = [int(j) for j in optics.noll_indices]
     sep, con = raw_contrast(optics, optics.reference_image)
     return {

@@ -235,8 +235,8 @@ def summarize_controller(episodes: Sequence[Mapping[str, Any]], discard: int, re
     ``(T, ny, nx)`` and the per-episode means over the retained frames ``mean_psf`` and
     ``mean_image_noiseless`` ``(ny, nx)`` photons. ``reference_psf`` ``(ny, nx)`` photons is the
     unaberrated noise-free PSF; ``contrast_fn(image) -> (separation_lambda_d, raw_contrast)``.
-    All episodes must have the same length. Keys are documented in the README
-    ("Episode files and summary.json").
+    All episodes must have the same length. Keys are documented in docs/files.md
+    ("summary.json").
     """
     if not episodes:
         raise ValueError("no episodes to summarise")

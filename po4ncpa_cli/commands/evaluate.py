@@ -17,7 +17,7 @@ shared disk):
 * ``episodes_<controller>.h5``: the episodes (layout of :mod:`po4ncpa_cli.io.storage`, documented
   in docs/files.md), with per-episode noise-free mean images over the retained frames;
 * ``summary.json``: the metrics of :mod:`po4ncpa_cli.metrics` per controller and the run's
-  metadata (keys documented in the README);
+  metadata (keys documented in docs/files.md);
 * ``report.md``, figures and ``fits/`` (:mod:`po4ncpa_cli.report`) unless ``evaluate.report=false``.
 
 An interrupted evaluation (Ctrl-C, SIGTERM, SIGKILL) keeps its finished batches and no
