@@ -357,11 +357,12 @@ def test_a_bad_operator_cache_file_is_rebuilt(tmp_path, monkeypatch, capfd):
 
 
 def test_engine_options_come_from_the_config():
-    from po4ncpa_cli.sim.simulator import make_engine
+    from po4ncpa_cli.config.sections import section
+    from po4ncpa_cli.optics.engines import make_engine
 
     cfg = compose("system", ["telescope=tiny", "sim.engine=torch", "sim.torch_method=transforms",
                              "sim.torch_rank_rtol=1e-4"])
-    engine = make_engine(cfg, cached_optics("telescope=tiny"))
+    engine = make_engine(section(cfg, "sim"), cached_optics("telescope=tiny"), cfg.device)
     assert (engine.method, engine.rank_rtol) == ("transforms", 1e-4)
 
 

@@ -15,7 +15,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from ..errors import ConfigError, first_line
-from .sections import SPECS
+from .sections import ENGINES, SPECS
 
 
 # Largest Noll index HCIPy's Zernike generator is used for here (radial order 20).
@@ -37,6 +37,12 @@ MAX_STEPS = 100_000
 #: period counted in episodes: 1e7 episodes of a second each are 4 months of one core.
 MAX_EPISODES = 10_000_000
 
+#: The coronagraphs (``coronagraph.type``), each with the signs of its focal mask's vortex charges
+#: (times ``coronagraph.charge``): SVC one charge; VVC two, ``+l`` and ``-l`` (its two circular
+#: polarisations, averaged for unpolarised light); ``none`` no mask. The checks below and the engines
+#: (:attr:`po4ncpa_cli.optics.system.OpticalSystem.vortex_charges`) read this table.
+CORONAGRAPHS: dict[str, tuple[int, ...]] = {"svc": (1,), "vvc": (1, -1), "none": ()}
+
 # (key, test, what is allowed). Tests take the value and the whole config.
 RANGE_CHECKS: list[tuple[str, Any, str]] = [
     ("seed", lambda v, c: is_int(v) and 0 <= v < MAX_SEED, "a non-negative integer below 2**63"),
@@ -48,7 +54,7 @@ RANGE_CHECKS: list[tuple[str, Any, str]] = [
     ("telescope.crane_arm_index", lambda v, c: 0 <= v <= 5, "an integer in [0, 5]"),
     ("telescope.supersampling", lambda v, c: 1 <= v <= 16, "an integer in [1, 16]"),
     ("telescope.wavelength_m", lambda v, c: 0 < v < 1e-3, "in (0, 1e-3) metres"),
-    ("coronagraph.type", lambda v, c: v in ("svc", "vvc", "none"), "one of svc, vvc, none"),
+    ("coronagraph.type", lambda v, c: v in CORONAGRAPHS, f"one of {', '.join(CORONAGRAPHS)}"),
     ("coronagraph.charge", lambda v, c: v != 0 and abs(v) <= 16, "a non-zero integer, |charge| <= 16"),
     ("coronagraph.vortex_q", lambda v, c: 2 <= v <= 4096, "an integer in [2, 4096]"),
     ("coronagraph.lyot.outer_diameter", lambda v, c: 0 < v <= 1.2, "in (0, 1.2] (units of D)"),
@@ -106,7 +112,7 @@ RANGE_CHECKS: list[tuple[str, Any, str]] = [
      "(give one of the two: camera.star_photons=null camera.star_magnitude=<mag>)"),
     ("camera.background_photons", lambda v, c: 0 <= v < MAX_PHOTONS, f">= 0 and < {MAX_PHOTONS:g} photons per pixel per frame"),
     ("camera.frame_rate_hz", lambda v, c: v > 0, "> 0 Hz"),
-    ("sim.engine", lambda v, c: v in ("hcipy", "torch"), "one of hcipy, torch"),
+    ("sim.engine", lambda v, c: v in ENGINES, f"one of {', '.join(ENGINES)}"),
     ("sim.episode_steps", lambda v, c: 1 <= v <= MAX_STEPS, f"an integer in [1, {MAX_STEPS}]"),
     ("sim.torch_method", lambda v, c: v in ("lowrank", "dense", "transforms"), "one of lowrank, dense, transforms"),
     ("sim.torch_rank_rtol", lambda v, c: 0 < v < 1, "in (0, 1)"),

@@ -206,12 +206,20 @@ class RewardSpec:
     half_height_lambda_d: float = 2.0
 
 
+#: The values of ``sim.engine``: the HCIPy reference and the batched torch engine
+#: (:func:`po4ncpa_cli.optics.engines.make_engine` builds them; config/checks.py checks against this).
+ENGINES = ("hcipy", "torch")
+
+
 @dataclass
 class SimSpec:
+    """The simulation: which engine (one of :data:`ENGINES`), the episode length in steps, and the
+    torch engine's method and rank cut-off (:class:`~po4ncpa_cli.optics.torch_engine.TorchEngine`).
+    A run recorded before ``sim.torch_*`` existed used the defaults below (those of conf/system.yaml)."""
     engine: str
     episode_steps: int
-    torch_method: str
-    torch_rank_rtol: float
+    torch_method: str = "lowrank"
+    torch_rank_rtol: float = 1e-5
 
 
 @dataclass

@@ -24,6 +24,7 @@ import hcipy
 import numpy as np
 from omegaconf import DictConfig
 
+from ..config.checks import CORONAGRAPHS
 from ..config.sections import CameraSpec, CoronagraphSpec, DmSpec, LyotBarSpec, TelescopeSpec, section
 from ..errors import ConfigError
 
@@ -207,9 +208,10 @@ class OpticalSystem:
     @property
     def vortex_charges(self) -> list[int]:
         """Topological charges of the focal mask: SVC ``[l]``; VVC ``[l, -l]`` (its two circular
-        polarisations, averaged for unpolarised light); ``[]`` without coronagraph."""
+        polarisations, averaged for unpolarised light); ``[]`` without coronagraph
+        (:data:`po4ncpa_cli.config.checks.CORONAGRAPHS`)."""
         charge = int(self.coronagraph.charge)
-        return {"svc": [charge], "vvc": [charge, -charge], "none": []}[str(self.coronagraph.type)]
+        return [sign * charge for sign in CORONAGRAPHS[str(self.coronagraph.type)]]
 
     @cached_property
     def dm_gains(self) -> np.ndarray:

@@ -57,13 +57,15 @@ import hcipy
 import numpy as np
 import torch
 
+from ..config.sections import SimSpec
 from ..errors import first_line
 
 #: Complex dtype of the per-frame arithmetic (operator construction is done in complex128).
 DEFAULT_DTYPE = torch.complex64
-#: Default relative singular-value cut-off of the low-rank operator (see ``TorchEngine``).
-DEFAULT_RANK_RTOL = 1e-5
-DEFAULT_METHOD = "lowrank"
+#: Default relative singular-value cut-off of the low-rank operator (see ``TorchEngine``) and
+#: method: ``sim.torch_rank_rtol`` and ``sim.torch_method``'s (:class:`~po4ncpa_cli.config.sections.SimSpec`).
+DEFAULT_RANK_RTOL = SimSpec.torch_rank_rtol
+DEFAULT_METHOD = SimSpec.torch_method
 
 _REAL_OF = {torch.complex64: torch.float32, torch.complex128: torch.float64}
 
@@ -191,7 +193,8 @@ def _fingerprint(optics) -> str:
 
 
 class TorchEngine:
-    """Batched propagation engine; see the module docstring.
+    """Batched propagation engine; see the module docstring (and :mod:`po4ncpa_cli.optics.engines`
+    for the interface it shares with the HCIPy reference).
 
     OPD inputs are ``(B, npix)`` metres on the pupil grid or ``(B, n_support)`` on the aperture
     support only (``support``: the pixels where the aperture transmits; nothing outside it reaches
@@ -218,6 +221,8 @@ class TorchEngine:
         the nominal NCPA (Strehl down to 1 %): 1.4e-8 (1e-4: 1.1e-7, rank 232; 1e-6: 2.7e-9,
         rank 302; 1e-7: 1.2e-10, rank 339), below complex64 rounding (1.4e-7 of the peak).
     """
+
+    name = "torch"
 
     def __init__(self, optics, device="cpu", dtype=DEFAULT_DTYPE, method: str = DEFAULT_METHOD,
                  rank_rtol: float = DEFAULT_RANK_RTOL):
@@ -296,6 +301,21 @@ class TorchEngine:
         """Support OPD ``(B, n_support)`` -> pupil grid ``(B, npix)``, zero where the aperture is 0."""
         out = torch.zeros((opd_support.shape[0], self.npix), dtype=opd_support.dtype, device=opd_support.device)
         return out.index_copy_(1, self.support_t, opd_support)
+
+    def select(self, x: torch.Tensor, envs) -> torch.Tensor:
+        """Rows ``envs`` (NumPy indices) of a batch tensor."""
+        return x.index_select(0, torch.as_tensor(np.asarray(envs, dtype=np.int64).reshape(-1), device=self.device))
+
+    def repeat(self, x: torch.Tensor, k: int) -> torch.Tensor:
+        """Each row of a batch tensor ``k`` times in a row."""
+        return x.repeat_interleave(k, 0)
+
+    @staticmethod
+    def numpy(x) -> np.ndarray:
+        """A tensor (or array) as a float64 NumPy array."""
+        if hasattr(x, "detach"):
+            x = x.detach().cpu().numpy()
+        return np.asarray(x, dtype=np.float64)
 
     def unit_phasor(self, opd_s: torch.Tensor) -> torch.Tensor:
         """``exp(2 pi i OPD / lambda)`` of support OPDs ``(B, n_support)`` -> complex ``(B, n_support)``.

@@ -101,9 +101,11 @@ class NcpaEnv(gym.Env):
         #: None (``time_limit=False``, ``gymnasium.make``'s environments) when Gymnasium's ``TimeLimit`` does.
         self.episode_steps: Optional[int] = int(cfg.sim.episode_steps) if time_limit else None
         #: Steps the torch engine's frozen-flow screen was drawn for, where a longer episode would
-        #: jump to a new screen (``sim.engine=torch``, dynamic NCPA, no limit of its own); else None.
+        #: jump to a new screen (``sim.engine=torch``: a planned screen length; dynamic NCPA, no limit
+        #: of its own); else None.
+        planned = self.sim.ncpa.plan_frames is not None
         self._screen_steps = int(cfg.sim.episode_steps) \
-            if not time_limit and self.sim.batched and self.sim.ncpa_spec.mode == "dynamic" else None
+            if not time_limit and planned and self.sim.ncpa_spec.mode == "dynamic" else None
         self.metadata = {**self.metadata, "render_fps": float(cfg.camera.frame_rate_hz)}
         self.spaces = SpaceMap(env_spec(cfg), self.sim, int(cfg.seed))
         self.observation_space = self.spaces.observation_space

@@ -8,7 +8,9 @@ amplitude map and each frame is the mean of its AO sub-frame images.
 
 The Gymnasium environments in :mod:`po4ncpa_cli.sim.env` are thin wrappers around this class.
 
-With ``sim.engine=hcipy`` (the reference) every sub-environment has its own
+One path for both engines: the engine (:func:`po4ncpa_cli.optics.engines.make_engine`) and its
+batched NCPA (:func:`po4ncpa_cli.sim.ncpa_batch.make_ncpa`) share one interface. With
+``sim.engine=hcipy`` (the reference) every sub-environment has its own
 :class:`~po4ncpa_cli.ncpa.screens.NcpaScreen` and NumPy arithmetic. With ``sim.engine=torch`` the whole
 frame is batched on the engine's device: the NCPA (:class:`~po4ncpa_cli.ncpa.torch_screens.TorchNcpa`,
 the same screens for the same seeds in static mode), DM, residual, projections, Strehl and
@@ -27,27 +29,14 @@ from omegaconf import DictConfig, OmegaConf
 
 from ..config.checks import MAX_BATCH
 from ..config.sections import section
-from ..optics.camera import Camera, frame_time_s
 from ..errors import ConfigError
 from ..metrics import dark_hole_region
 from ..ncpa.aberrations import AberrationDraws
-from ..ncpa.screens import STREAM_NCPA, STREAM_NOISE, NcpaScreen, episode_seed
+from ..ncpa.screens import STREAM_NCPA, STREAM_NOISE, episode_seed
+from ..optics.camera import Camera, frame_time_s
+from ..optics.engines import make_engine
 from ..optics.system import OpticalSystem
-
-
-def make_engine(cfg: DictConfig, optics: OpticalSystem):
-    """The propagation engine named by ``sim.engine`` (``hcipy`` reference or batched ``torch``)."""
-    if cfg.sim.engine == "hcipy":
-        return optics.engine
-    if cfg.sim.engine == "torch":
-        from ..devices import resolve_device
-        from ..optics.torch_engine import DEFAULT_METHOD, DEFAULT_RANK_RTOL, TorchEngine
-
-        # A run recorded before sim.torch_* existed used the defaults.
-        return TorchEngine(optics, device=resolve_device(cfg.device),
-                           method=str(OmegaConf.select(cfg, "sim.torch_method", default=DEFAULT_METHOD)),
-                           rank_rtol=float(OmegaConf.select(cfg, "sim.torch_rank_rtol", default=DEFAULT_RANK_RTOL)))
-    raise ConfigError(f"sim.engine={cfg.sim.engine!r} is not allowed: must be one of hcipy, torch")
+from .ncpa_batch import make_ncpa
 
 
 class Simulator:
@@ -67,7 +56,12 @@ class Simulator:
         self.cfg = cfg
         self.num_envs = int(num_envs)
         self.optics = optics if optics is not None else OpticalSystem.from_config(cfg)
-        self.engine = make_engine(cfg, self.optics)
+        #: The ``sim`` section's record (:class:`~po4ncpa_cli.config.sections.SimSpec`).
+        self.sim_spec = section(cfg, "sim")
+        #: Steps per episode (``sim.episode_steps``).
+        self.episode_steps = self.sim_spec.episode_steps
+        #: The propagation engine, HCIPy or torch behind one interface (:mod:`po4ncpa_cli.optics.engines`).
+        self.engine = make_engine(self.sim_spec, self.optics, OmegaConf.select(cfg, "device", default="auto"))
         self.camera = Camera(self.optics.camera)
         self.frame_time_s = frame_time_s(self.optics.camera)
         #: The NCPA's record (:class:`~po4ncpa_cli.config.sections.NcpaSpec`).
@@ -81,15 +75,11 @@ class Simulator:
         gains = self.optics.dm_gains
         #: Gain of each DM mode ``(n_modes,)``, or None when all are 1 (the paper's perfect DM).
         self.dm_gains = None if np.all(gains == 1.0) else gains
-        self.batched = cfg.sim.engine == "torch"
-        if self.batched:
-            from ..ncpa.torch_screens import TorchNcpa
-
-            self.ncpa = TorchNcpa(self.engine, self.ncpa_spec, self.frame_time_s, self.num_envs, planned_frames(cfg))
-            self.screens = [_ScreenView(self.ncpa, b) for b in range(self.num_envs)]
-            self._coeffs_cache = None
-        else:
-            self.screens = [NcpaScreen(self.optics, self.ncpa_spec, self.frame_time_s) for _ in range(self.num_envs)]
+        #: The batched NCPA (:mod:`po4ncpa_cli.sim.ncpa_batch`) and ``screens[b]``, sub-environment
+        #: ``b``'s screen (``opd``, ``next_opd`` NumPy ``(npix,)`` metres, ``frame``, ``dynamic``).
+        self.ncpa, self.screens = make_ncpa(self.engine, self.ncpa_spec, self.frame_time_s, self.num_envs,
+                                            planned_frames(cfg))
+        self._coeffs_cache = None
         self.noise_rngs: list[Optional[np.random.Generator]] = [None] * self.num_envs
         self.dm = np.zeros((self.num_envs, self.optics.n_modes))
         self.episode = np.zeros(self.num_envs, dtype=np.int64)
@@ -122,15 +112,9 @@ class Simulator:
             if not np.all(np.isfinite(coeffs)):
                 raise ValueError("ncpa_coeffs contains NaN or inf; expected finite metres")
         self.episode[b] = episode
-        if self.batched:
-            self.ncpa.reset(b, episode_seed(seed, episode, STREAM_NCPA))
-        else:
-            self.screens[b].reset(episode_seed(seed, episode, STREAM_NCPA))
+        self.ncpa.reset(b, episode_seed(seed, episode, STREAM_NCPA))
         if coeffs is not None:
-            if self.batched:
-                self.ncpa.set_static(b, self.engine.opd_from_coeffs(coeffs[None])[0])
-            else:
-                self.screens[b].set_static(self.optics.opd_from_coeffs(coeffs))
+            self.ncpa.set_static(b, self.engine.opd_from_coeffs(coeffs[None])[0])
         self.noise_rngs[b] = np.random.default_rng(episode_seed(seed, episode, STREAM_NOISE))
         self.dm[b] = 0.0
         if self.draws is not None:
@@ -161,11 +145,7 @@ class Simulator:
         if self.draws is not None:
             self.draws.advance()
             self._lwe_t = None
-        if self.batched:
-            self.ncpa.advance()
-            return
-        for screen in self.screens:
-            screen.advance()
+        self.ncpa.advance()
 
     # ---- the DM -------------------------------------------------------------------------------
     def dm_shape(self, envs=None) -> np.ndarray:
@@ -180,15 +160,13 @@ class Simulator:
 
     # ---- the aberrations besides the NCPA --------------------------------------------------
     def _with_lwe(self, ncpa, envs):
-        """NCPA ``(b, npix)`` (NumPy) or ``(b, n_support)`` (engine tensor) plus the low-wind effect."""
+        """NCPA ``(b, n_support)`` (engine array) plus the low-wind effect."""
         lwe = None if self.draws is None else self.draws.lwe_opd
         if lwe is None:
             return ncpa
-        if not self.batched:
-            return ncpa + lwe[envs]
         if self._lwe_t is None:
             self._lwe_t = self.engine.support_opd(lwe)
-        return ncpa + self._lwe_t.index_select(0, torch_index(envs, self.engine.device))
+        return ncpa + self.engine.select(self._lwe_t, envs)
 
     def _images(self, fn, residual, envs, new_subframes: bool = False):
         """``fn`` (an engine's ``science_images`` or ``psf_images``) of the residuals of ``envs``,
@@ -203,10 +181,7 @@ class Simulator:
         if ao is None:
             return fn(residual, amp)
         b, k = ao.shape[:2]
-        if self.batched:
-            total = residual.repeat_interleave(k, 0) + self.engine.support_opd(ao.reshape(b * k, -1))
-        else:
-            total = (residual[:, None, :] + ao).reshape(b * k, -1)
+        total = self.engine.repeat(residual, k) + self.engine.support_opd(ao.reshape(b * k, -1))
         images = fn(total, None if amp is None else np.repeat(amp, k, axis=0))
         return images.reshape((b, k) + tuple(images.shape[1:])).mean(1)
 
@@ -214,7 +189,7 @@ class Simulator:
         """Non-coronagraphic images ``(b, ny, nx)`` photons of the last observed frame (its
         residual, amplitude maps and AO sub-frames): what the evaluation's Strehl is measured on."""
         envs = self._last_envs
-        return _to_numpy(self._images(self.engine.psf_images, self.last_residual, envs))
+        return self.engine.numpy(self._images(self.engine.psf_images, self.last_residual, envs))
 
     # ---- measurement ---------------------------------------------------------------------
     def reward(self, obs: np.ndarray) -> np.ndarray:
@@ -227,12 +202,9 @@ class Simulator:
 
     def residual_opd(self) -> np.ndarray:
         """NCPA (+ LWE) - DM, ``(B, npix)`` metres (zero outside the aperture with ``sim.engine=torch``)."""
-        envs = np.arange(self.num_envs)
-        if self.batched:
-            ncpa = self._with_lwe(self.ncpa.opd, envs)
-            return _to_numpy(self.engine.full_opd(ncpa - self.engine.opd_from_coeffs(self.dm_shape())))
-        ncpa = self._with_lwe(np.stack([s.opd for s in self.screens]), envs)
-        return ncpa - self.optics.opd_from_coeffs(self.dm_shape())
+        eng = self.engine
+        ncpa = self._with_lwe(self.ncpa.opd, np.arange(self.num_envs))
+        return eng.numpy(eng.full_opd(ncpa - eng.opd_from_coeffs(self.dm_shape())))
 
     def observe(self, envs: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray, dict]:
         """Take the images of the current frame: ``(obs (B, ny, nx), reward (B,), info)``.
@@ -250,71 +222,43 @@ class Simulator:
         """
         envs = np.arange(self.num_envs) if envs is None else np.asarray(envs, dtype=np.int64).reshape(-1)
         self._check_started(envs)
-        if self.batched:
-            return self._observe_batched(envs)
-        screens = [self.screens[b] for b in envs]
-        ncpa = self._with_lwe(np.stack([s.opd for s in screens]), envs)
-        residual = ncpa - self.optics.opd_from_coeffs(self.dm_shape(envs))
-        images = self._images(self.engine.science_images, residual, envs, new_subframes=True)
+        eng = self.engine
+        every = len(envs) == self.num_envs and np.array_equal(envs, np.arange(self.num_envs))
+        ncpa = self.ncpa.opd if every else eng.select(self.ncpa.opd, envs)   # (b, n_support) metres
+        ncpa = self._with_lwe(ncpa, envs)
+        residual = eng.residual(ncpa, self.dm_shape(envs))
+        images = eng.numpy(self._images(eng.science_images, residual, envs, new_subframes=True))
         self.last_residual, self.last_noiseless, self._last_envs = residual, images, envs
-        obs = np.stack([self.camera.expose(images[i], self.noise_rngs[b]) for i, b in enumerate(envs)])
+        obs = self.camera.expose_batch(images, [self.noise_rngs[b] for b in envs])
         reward = self.reward(obs)
-        frames = np.array([s.frame for s in screens])
+        coeffs, next_coeffs = self._ncpa_coeffs(ncpa, envs, every)
+        frames = self.ncpa.frame[envs].copy()
         info = {
-            "ncpa_coeffs": self.optics.project(ncpa),
-            "next_ncpa_coeffs": self.optics.project(self._with_lwe(np.stack([s.next_opd for s in screens]), envs)),
+            "ncpa_coeffs": eng.numpy(coeffs),
+            "next_ncpa_coeffs": eng.numpy(next_coeffs),
             "dm_coeffs": self.dm[envs].copy(),
             **self._shape_info(envs),
-            "residual_rms": self.optics.rms(residual),
-            "strehl": self.optics.strehl(residual),
+            "residual_rms": eng.numpy(eng.rms(residual)),
+            "strehl": eng.numpy(eng.strehl(residual)),
             "time": frames * self.frame_time_s,
             "episode_index": self.episode[envs].copy(),
             "frame_index": frames,
         }
         return obs, reward.astype(np.float64), info
 
-    def _observe_batched(self, envs: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
-        """:meth:`observe` with the torch engine: the same quantities, computed batched."""
+    def _ncpa_coeffs(self, ncpa, envs: np.ndarray, every: bool):
+        """Modal projections (engine arrays) of the NCPA ``ncpa`` of ``envs`` and of their next frame's."""
         eng = self.engine
-        every = len(envs) == self.num_envs and np.array_equal(envs, np.arange(self.num_envs))
-        sel = None if every else torch_index(envs, eng.device)
-        ncpa = self.ncpa.opd if every else self.ncpa.opd.index_select(0, sel)   # (b, n_support) metres
-        ncpa = self._with_lwe(ncpa, envs)
-        residual = eng.residual(ncpa, self.dm_shape(envs))
-        images = _to_numpy(self._images(self.engine.science_images, residual, envs, new_subframes=True))
-        self.last_residual, self.last_noiseless, self._last_envs = residual, images, envs
-        obs = self.camera.expose_batch(images, [self.noise_rngs[b] for b in envs])
-        reward = self.reward(obs)
         if every and self.draws is None:  # the projection changes only with the screens (static: once per episode)
             if self._coeffs_cache is None or self._coeffs_cache[0] != self.ncpa.version:
                 self._coeffs_cache = (self.ncpa.version, eng.project(ncpa))
             coeffs = self._coeffs_cache[1]
         else:
             coeffs = eng.project(ncpa)
-        if self.ncpa.dynamic[envs].any():
-            nxt = self.ncpa.next_opd if every else self.ncpa.next_opd.index_select(0, sel)
-            next_coeffs = eng.project(self._with_lwe(nxt, envs))
-        else:
-            next_coeffs = coeffs
-        frames = self.ncpa.frame[envs].copy()
-        info = {
-            "ncpa_coeffs": _to_numpy(coeffs),
-            "next_ncpa_coeffs": _to_numpy(next_coeffs),
-            "dm_coeffs": self.dm[envs].copy(),
-            **self._shape_info(envs),
-            "residual_rms": _to_numpy(eng.rms(residual)),
-            "strehl": _to_numpy(eng.strehl(residual)),
-            "time": frames * self.frame_time_s,
-            "episode_index": self.episode[envs].copy(),
-            "frame_index": frames,
-        }
-        return obs, reward.astype(np.float64), info
-
-
-def torch_index(idx: np.ndarray, device):
-    import torch
-
-    return torch.as_tensor(np.asarray(idx, dtype=np.int64), device=device)
+        if not self.ncpa.dynamic[envs].any():
+            return coeffs, coeffs
+        nxt = self.ncpa.next_opd if every else eng.select(self.ncpa.next_opd, envs)
+        return coeffs, eng.project(self._with_lwe(nxt, envs))
 
 
 def planned_frames(cfg: DictConfig) -> int:
@@ -330,33 +274,3 @@ def planned_frames(cfg: DictConfig) -> int:
         if isinstance(value, int):
             steps.append(value)
     return max(steps) + 2
-
-
-def _to_numpy(x) -> np.ndarray:
-    if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
-    return np.asarray(x, dtype=np.float64)
-
-
-class _ScreenView:
-    """``sim.screens[b]`` with the torch engine: read-only ``opd`` / ``next_opd`` ``(npix,)`` (NumPy,
-    metres, zero outside the aperture), ``frame``."""
-
-    def __init__(self, ncpa, b: int):
-        self._ncpa, self._b = ncpa, b
-
-    @property
-    def opd(self) -> np.ndarray:
-        return _to_numpy(self._ncpa.engine.full_opd(self._ncpa.opd[self._b:self._b + 1])[0])
-
-    @property
-    def next_opd(self) -> np.ndarray:
-        return _to_numpy(self._ncpa.engine.full_opd(self._ncpa.next_opd[self._b:self._b + 1])[0])
-
-    @property
-    def frame(self) -> int:
-        return int(self._ncpa.frame[self._b])
-
-    @property
-    def dynamic(self) -> bool:
-        return bool(self._ncpa.dynamic[self._b])
