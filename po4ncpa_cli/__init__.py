@@ -22,19 +22,9 @@ ENV_IDS: dict[str, tuple[str, ...]] = {
 }
 
 
-def _default_episode_steps() -> int:
-    """``sim.episode_steps`` of ``conf/system.yaml`` (read as YAML: nothing of the simulation is imported)."""
-    from importlib.resources import files
-
-    import yaml
-
-    return int(yaml.safe_load(files("po4ncpa_cli.conf").joinpath("system.yaml").read_text())["sim"]["episode_steps"])
-
-
 #: Steps per episode of every id of :data:`ENV_IDS` unless ``max_episode_steps`` says otherwise:
-#: ``sim.episode_steps`` of ``conf/system.yaml``, which no preset changes (tests/test_gym_api.py checks it).
-#: The registered specs' ``max_episode_steps``: ``gymnasium.make`` wraps its ``TimeLimit`` with it.
-ENV_EPISODE_STEPS: int = _default_episode_steps()
+#: ``sim.episode_steps`` of ``conf/system.yaml`` (:data:`po4ncpa_cli.sim.common.ENV_EPISODE_STEPS`).
+from .sim.common import ENV_EPISODE_STEPS  # noqa: E402
 
 
 def _register_envs() -> None:

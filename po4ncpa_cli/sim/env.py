@@ -51,35 +51,10 @@ from omegaconf import DictConfig
 from ..config import compose
 from ..config.checks import MAX_STEPS
 from ..errors import ConfigError
+from .common import (ENV_EPISODE_STEPS, RENDER_LOG10_RANGE, RENDER_UPSAMPLE, check_render_mode,  # noqa: F401
+                     fresh_seed, render_frame)
 from .simulator import Simulator
 from .spaces import SpaceMap, env_spec, take
-
-#: Raw contrast range of :func:`render_frame`'s log scale, and its upsampling.
-RENDER_LOG10_RANGE = (-5.0, 0.0)
-RENDER_UPSAMPLE = 8
-
-
-def render_frame(frame: np.ndarray, peak: float) -> np.ndarray:
-    """``(ny, nx)`` photons -> ``(8 ny, 8 nx, 3)`` uint8: log10 of frame / peak over
-    :data:`RENDER_LOG10_RANGE`, inferno colour map, each pixel an 8 x 8 block."""
-    from matplotlib import colormaps
-
-    lo, hi = RENDER_LOG10_RANGE
-    x = np.log10(np.maximum(np.asarray(frame, dtype=np.float64) / float(peak), 10.0 ** lo))
-    rgb = colormaps["inferno"](np.clip((x - lo) / (hi - lo), 0.0, 1.0))[..., :3]
-    rgb = np.repeat(np.repeat(rgb, RENDER_UPSAMPLE, axis=0), RENDER_UPSAMPLE, axis=1)
-    return (rgb * 255).round().astype(np.uint8)
-
-
-def check_render_mode(render_mode: Optional[str]) -> None:
-    if render_mode not in (None, "rgb_array"):
-        raise ValueError(f"render_mode={render_mode!r} is not allowed: must be None or 'rgb_array'")
-
-
-def fresh_seed(rng: np.random.Generator) -> int:
-    """A base seed drawn from ``rng`` (non-negative, below 2**63 like every seed of the package)."""
-    return int(rng.integers(0, 2 ** 63 - 1))
-
 
 def _unbatch(info: dict, b: int = 0) -> dict:
     return {k: (v[b].item() if np.ndim(v[b]) == 0 else v[b]) for k, v in info.items()}
@@ -197,9 +172,7 @@ def _refuse_episode_steps(cfg: DictConfig, maker: str) -> None:
     """One-line :class:`ConfigError` if ``cfg`` (composed from a ``maker``'s keyword arguments, its
     ``overrides`` and any site config) changes ``sim.episode_steps``: through Gymnasium's registry the
     episode length is ``max_episode_steps`` alone."""
-    import po4ncpa_cli  # the package's registration of the ids, where the registered length is read
-
-    registered = po4ncpa_cli.ENV_EPISODE_STEPS
+    registered = ENV_EPISODE_STEPS
     steps = int(cfg.sim.episode_steps)
     if steps != registered:
         raise ConfigError(f"sim.episode_steps={steps} is refused by {maker}, whose episode length is "

@@ -51,7 +51,7 @@ from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 from omegaconf import DictConfig
 
-from .env import check_render_mode, fresh_seed, render_frame
+from .common import check_render_mode, fresh_seed, render_frame
 from .simulator import Simulator
 from .spaces import SpaceMap, env_spec, take
 
