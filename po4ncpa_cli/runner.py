@@ -44,6 +44,31 @@ def _slice_info(info: dict, sl: slice) -> dict:
     return {k: v[sl] for k, v in info.items()}
 
 
+def _act(controllers: Mapping[str, Agent], blocks: Sequence[slice], obs, info, shape, t_agent: dict) -> np.ndarray:
+    """Every controller's commands for its block of sub-environments, ``(B, n_modes)``; the time
+    each spends in ``act`` is added to ``t_agent``."""
+    actions = []
+    for name, sl in zip(controllers, blocks):
+        ta = time.perf_counter()
+        actions.append(np.asarray(controllers[name].act(obs[sl], _slice_info(info, sl)), dtype=float).reshape(shape))
+        t_agent[name] += time.perf_counter() - ta
+    return np.concatenate(actions)
+
+
+def _record(frames: dict[str, list], obs, reward, info: dict) -> None:
+    """Append one frame's arrays to ``frames`` (those of its keys; see :func:`run_controllers`)."""
+    frames["reward"].append(reward)
+    if "images" in frames:
+        frames["images"].append(obs)
+    for key in ("dm_coeffs", "ncpa_coeffs", "residual_rms", "strehl", "time"):
+        frames[key].append(np.asarray(info[key]))
+    if "commands" in frames:
+        # With a DM gain error dm_coeffs is the DM's shape (the truth the metrics need) and
+        # commands what the controllers sent (they see it as info["dm_coeffs"]).
+        frames["commands"].append(frames["dm_coeffs"].pop())
+        frames["dm_coeffs"].append(np.asarray(info["dm_shape_coeffs"]))
+
+
 def run_controllers(sim, controllers: Mapping[str, Agent], seed: int, episodes: Sequence[int], commands: int,
                     keep_images: bool = True, hook: Optional[FrameHook] = None) -> dict[str, dict[str, Any]]:
     """Run every controller on the episodes ``episodes`` (indices) of base seed ``seed``.
@@ -88,29 +113,15 @@ def run_controllers(sim, controllers: Mapping[str, Agent], seed: int, episodes: 
         obs = info = None
         for t in range(commands + 1):
             if t > 0:
-                actions = []
-                for name, sl in zip(names, blocks):
-                    ta = time.perf_counter()
-                    actions.append(np.asarray(controllers[name].act(obs[sl], _slice_info(info, sl)), dtype=float)
-                                   .reshape(nb, n))
-                    t_agent[name] += time.perf_counter() - ta
+                actions = _act(controllers, blocks, obs, info, (nb, n), t_agent)
                 t0 = time.perf_counter()
-                sim.step_dm(np.concatenate(actions))
+                sim.step_dm(actions)
             obs, reward, info = sim.observe()
             t_sim += time.perf_counter() - t0
             if t == 0:
                 for name, sl in zip(names, blocks):
                     controllers[name].begin_episode(obs[sl], _slice_info(info, sl))
-            frames["reward"].append(reward)
-            if keep_images:
-                frames["images"].append(obs)
-            for key in ("dm_coeffs", "ncpa_coeffs", "residual_rms", "strehl", "time"):
-                frames[key].append(np.asarray(info[key]))
-            if "commands" in frames:
-                # With a DM gain error dm_coeffs is the DM's shape (the truth the metrics need) and
-                # commands what the controllers sent (they see it as info["dm_coeffs"]).
-                frames["commands"].append(frames["dm_coeffs"].pop())
-                frames["dm_coeffs"].append(np.asarray(info["dm_shape_coeffs"]))
+            _record(frames, obs, reward, info)
             if hook is not None:
                 hook.frame(t, sim)
         if hook is not None:
@@ -133,10 +144,10 @@ def run_episodes(sim_or_env, agent: Agent, seed: int, episodes: Sequence[int], s
     """One controller on all sub-environments: :func:`run_controllers`'s result for ``agent``.
 
     ``sim_or_env``: a :class:`~po4ncpa_cli.sim.simulator.Simulator` or an environment holding
-    one as ``.sim``. ``steps``: commands per episode (default ``cfg.sim.episode_steps``).
+    one as ``.sim``. ``steps``: commands per episode (default the simulator's ``episode_steps``).
     """
     sim = sim_or_env.sim if hasattr(sim_or_env, "sim") and not hasattr(sim_or_env, "reset_one") else sim_or_env
-    steps = int(sim.cfg.sim.episode_steps if steps is None else steps)
+    steps = int(sim.episode_steps if steps is None else steps)
     return run_controllers(sim, {"agent": agent}, seed, episodes, steps, keep_images=keep_images)["agent"]
 
 

@@ -253,7 +253,7 @@ def _mem(r: dict[str, Any]) -> str:
     return s
 
 
-def main(argv=None) -> int:
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m po4ncpa_cli.tools.bench", description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="short version (fewer frames, protocol extrapolated)")
     p.add_argument("--batch", type=int, default=64, help="torch sub-environments (default 64)")
@@ -268,7 +268,103 @@ def main(argv=None) -> int:
                    help="also time the torch engine's three methods (lowrank, dense, transforms) and HCIPy, engine only")
     p.add_argument("--json", default=None, help="also write all figures to this JSON file")
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
-    args = p.parse_args(argv)
+    return p
+
+
+def _bench_env(args, common: dict[str, Any], results: dict[str, Any]) -> None:
+    """1. Environment frames per second, HCIPy and torch (``results['env']``)."""
+    print("\n1. Environment frames per second (HCIPy: NcpaEnv, one wavefront at a time, resets included;"
+          f" torch: NcpaVectorEnv, {args.batch} sub-environments)")
+    print(f"  {'coronagraph':<11} {'NCPA':<8} {'HCIPy fps':>10} {'HCIPy steps/s':>14} {'torch fps':>10} {'ratio':>7}"
+          f"   peak memory (HCIPy | torch)")
+    ep_h, ep_t = (1, 1) if args.quick else (2, 2)
+    results["env"] = []
+    for cor in ("svc", "vvc"):
+        for mode in ("static", "dynamic"):
+            h = _run({"kind": "env", "engine": "hcipy", "coronagraph": cor, "ncpa": mode, "episodes": ep_h, **common}, 1800)
+            t = _run({"kind": "env", "engine": "torch", "coronagraph": cor, "ncpa": mode, "episodes": ep_t,
+                      "batch": args.batch, **common}, 1800)
+            row = {"coronagraph": cor, "ncpa": mode, "hcipy": h, "torch": t}
+            results["env"].append(row)
+            if "error" in h or "error" in t:
+                print(f"  {cor:<11} {mode:<8} failed: {h.get('error') or t.get('error')}")
+                continue
+            row["ratio"] = t["fps"] / h["fps"]
+            print(f"  {cor:<11} {mode:<8} {h['fps']:10.1f} {h['steps_per_s']:14.1f} {t['fps']:10.0f} {row['ratio']:7.1f}"
+                  f"   {_mem(h)} | {_mem(t)}", flush=True)
+    ranks = sorted({r["torch"].get("rank") for r in results["env"] if "rank" in r["torch"]})
+    print(f"  (torch: low-rank operator, rank {', '.join(map(str, ranks))} per charge; frames over "
+          f"{ep_t} x 21 steps of {args.batch} sub-environments after a warm-up episode. HCIPy: {ep_h} x 21 frames.)")
+    print("  Bar (issue 5): ratio >= 10 for SVC and VVC at batch 64.")
+
+
+def _bench_protocol(args, common: dict[str, Any], results: dict[str, Any]) -> None:
+    """2. Wall time of the evaluation protocol, torch engine (``results['protocol']``)."""
+    scale = 10 if args.quick else 1
+    eps = 500 // scale
+    nb = 16  # 4 controllers x 16 episodes = 64 sub-environments
+    dyn_steps = 1000 if args.quick else 5000
+    print(f"\n2. Evaluation protocol, torch engine (po4ncpa_cli.commands.evaluate.simulate; 4 controllers x {nb} episodes"
+          f" = {4 * nb} sub-environments per batch)")
+    results["protocol"] = {}
+    for cor in ("svc", "vvc"):
+        r = _run({"kind": "protocol", "coronagraph": cor, "ncpa": "static", "episodes": eps, "steps": 20,
+                  "discard": 3, "batch_episodes": nb, **common}, 3600)
+        results["protocol"][f"static_{cor}"] = r
+        if "error" in r:
+            print(f"  static {cor}: failed: {r['error']}")
+            continue
+        extra = f" (measured on {eps} episodes, x{scale} extrapolated)" if scale > 1 else ""
+        print(f"  static, {cor.upper()}: 500 episodes x 20 steps, controllers {', '.join(r['controllers'])}: "
+              f"{r['wall_s'] * scale:.0f} s{extra}; set-up {r['build_s']:.0f} s; {_mem(r)}", flush=True)
+    r = _run({"kind": "protocol", "coronagraph": "svc", "ncpa": "dynamic", "episodes": 1, "steps": dyn_steps,
+              "discard": 500, "batch_episodes": 1, **common}, 3600)
+    results["protocol"]["dynamic_svc"] = r
+    if "error" in r:
+        print(f"  dynamic: failed: {r['error']}")
+    else:
+        f = 5000 / dyn_steps
+        extra = f" (measured on {dyn_steps} steps, x{f:.0f} extrapolated)" if f > 1 else ""
+        print(f"  dynamic, SVC: one episode of 5000 steps for the 4 controllers at once: {r['wall_s'] * f:.0f} s{extra};"
+              f" set-up {r['build_s']:.0f} s; {_mem(r)}")
+        results["protocol"]["agent"] = r.get("agent")
+    print(f"  Agent: {results['protocol'].get('agent', 'po4ncpa_cli.agents.po4ncpa.Po4ncpaAgent')} (real networks,"
+          f" untrained weights). Bar (issue 5): static protocol < 300 s on this CPU.")
+
+
+def _bench_methods(args, common: dict[str, Any], results: dict[str, Any]) -> None:
+    """3. The torch engine's methods and HCIPy, engine only (``results['methods']``)."""
+    print(f"\n3. Engine only (science_images), ms per frame, batch {args.batch} (HCIPy: one at a time)")
+    results["methods"] = {}
+    for cor in ("svc", "vvc"):
+        cells = []
+        for method in ("hcipy", "transforms", "dense", "lowrank"):
+            r = _run({"kind": "method", "coronagraph": cor, "method": method, "batch": args.batch, **common}, 1800)
+            results["methods"][f"{cor}_{method}"] = r
+            cells.append(f"{method} " + (f"{r['ms_per_frame']:.3f} (build {r['build_s']:.0f} s, {_mem(r)})"
+                                         if "error" not in r else f"failed: {r['error']}"))
+        print(f"  {cor.upper()}: " + "; ".join(cells), flush=True)
+
+
+def _bench_phase_diversity(args, common: dict[str, Any], results: dict[str, Any]) -> None:
+    """4. The phase-diversity controller's time per frame (``results['phase_diversity']``)."""
+    nb = 4 if args.quick else 16
+    print(f"\n4. Phase-diversity controller (conf/agent/phase_diversity.yaml), {nb} static episodes x 20 frames at "
+          "once: ms per frame per episode")
+    results["phase_diversity"] = {}
+    for cor in ("svc", "vvc"):
+        r = _run({"kind": "phase_diversity", "coronagraph": cor, "batch": nb, **common}, 3600)
+        results["phase_diversity"][cor] = r
+        if "error" in r:
+            print(f"  {cor.upper()}: failed: {r['error']}")
+            continue
+        print(f"  {cor.upper()}: controller {r['agent_ms']:.1f} ms, engine (simulation) {r['sim_ms']:.2f} ms, ratio "
+              f"{r['agent_ms'] / r['sim_ms']:.0f}; set-up {r['build_s']:.0f} s; {_mem(r)}", flush=True)
+    print("  Goal (issue 21): controller <= 10 ms per frame per episode on one core.")
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
     if args.worker:
         job = json.loads(args.worker)
         print(json.dumps(WORKERS[job.pop("kind")](job)), flush=True)
@@ -292,86 +388,13 @@ def main(argv=None) -> int:
     results: dict[str, Any] = {"settings": vars(args) | {"load_average_start": os.getloadavg()[0]}}
 
     if not args.no_env:
-        print("\n1. Environment frames per second (HCIPy: NcpaEnv, one wavefront at a time, resets included;"
-              f" torch: NcpaVectorEnv, {args.batch} sub-environments)")
-        print(f"  {'coronagraph':<11} {'NCPA':<8} {'HCIPy fps':>10} {'HCIPy steps/s':>14} {'torch fps':>10} {'ratio':>7}"
-              f"   peak memory (HCIPy | torch)")
-        ep_h, ep_t = (1, 1) if args.quick else (2, 2)
-        results["env"] = []
-        for cor in ("svc", "vvc"):
-            for mode in ("static", "dynamic"):
-                h = _run({"kind": "env", "engine": "hcipy", "coronagraph": cor, "ncpa": mode, "episodes": ep_h, **common}, 1800)
-                t = _run({"kind": "env", "engine": "torch", "coronagraph": cor, "ncpa": mode, "episodes": ep_t,
-                          "batch": args.batch, **common}, 1800)
-                row = {"coronagraph": cor, "ncpa": mode, "hcipy": h, "torch": t}
-                results["env"].append(row)
-                if "error" in h or "error" in t:
-                    print(f"  {cor:<11} {mode:<8} failed: {h.get('error') or t.get('error')}")
-                    continue
-                row["ratio"] = t["fps"] / h["fps"]
-                print(f"  {cor:<11} {mode:<8} {h['fps']:10.1f} {h['steps_per_s']:14.1f} {t['fps']:10.0f} {row['ratio']:7.1f}"
-                      f"   {_mem(h)} | {_mem(t)}", flush=True)
-        ranks = sorted({r["torch"].get("rank") for r in results["env"] if "rank" in r["torch"]})
-        print(f"  (torch: low-rank operator, rank {', '.join(map(str, ranks))} per charge; frames over "
-              f"{ep_t} x 21 steps of {args.batch} sub-environments after a warm-up episode. HCIPy: {ep_h} x 21 frames.)")
-        print("  Bar (issue 5): ratio >= 10 for SVC and VVC at batch 64.")
-
+        _bench_env(args, common, results)
     if not args.no_protocol:
-        scale = 10 if args.quick else 1
-        eps = 500 // scale
-        nb = 16  # 4 controllers x 16 episodes = 64 sub-environments
-        dyn_steps = 1000 if args.quick else 5000
-        print(f"\n2. Evaluation protocol, torch engine (po4ncpa_cli.commands.evaluate.simulate; 4 controllers x {nb} episodes"
-              f" = {4 * nb} sub-environments per batch)")
-        results["protocol"] = {}
-        for cor in ("svc", "vvc"):
-            r = _run({"kind": "protocol", "coronagraph": cor, "ncpa": "static", "episodes": eps, "steps": 20,
-                      "discard": 3, "batch_episodes": nb, **common}, 3600)
-            results["protocol"][f"static_{cor}"] = r
-            if "error" in r:
-                print(f"  static {cor}: failed: {r['error']}")
-                continue
-            extra = f" (measured on {eps} episodes, x{scale} extrapolated)" if scale > 1 else ""
-            print(f"  static, {cor.upper()}: 500 episodes x 20 steps, controllers {', '.join(r['controllers'])}: "
-                  f"{r['wall_s'] * scale:.0f} s{extra}; set-up {r['build_s']:.0f} s; {_mem(r)}", flush=True)
-        r = _run({"kind": "protocol", "coronagraph": "svc", "ncpa": "dynamic", "episodes": 1, "steps": dyn_steps,
-                  "discard": 500, "batch_episodes": 1, **common}, 3600)
-        results["protocol"]["dynamic_svc"] = r
-        if "error" in r:
-            print(f"  dynamic: failed: {r['error']}")
-        else:
-            f = 5000 / dyn_steps
-            extra = f" (measured on {dyn_steps} steps, x{f:.0f} extrapolated)" if f > 1 else ""
-            print(f"  dynamic, SVC: one episode of 5000 steps for the 4 controllers at once: {r['wall_s'] * f:.0f} s{extra};"
-                  f" set-up {r['build_s']:.0f} s; {_mem(r)}")
-            results["protocol"]["agent"] = r.get("agent")
-        print(f"  Agent: {results['protocol'].get('agent', 'po4ncpa_cli.agents.po4ncpa.Po4ncpaAgent')} (real networks,"
-              f" untrained weights). Bar (issue 5): static protocol < 300 s on this CPU.")
+        _bench_protocol(args, common, results)
     if args.methods:
-        print(f"\n3. Engine only (science_images), ms per frame, batch {args.batch} (HCIPy: one at a time)")
-        results["methods"] = {}
-        for cor in ("svc", "vvc"):
-            cells = []
-            for method in ("hcipy", "transforms", "dense", "lowrank"):
-                r = _run({"kind": "method", "coronagraph": cor, "method": method, "batch": args.batch, **common}, 1800)
-                results["methods"][f"{cor}_{method}"] = r
-                cells.append(f"{method} " + (f"{r['ms_per_frame']:.3f} (build {r['build_s']:.0f} s, {_mem(r)})"
-                                             if "error" not in r else f"failed: {r['error']}"))
-            print(f"  {cor.upper()}: " + "; ".join(cells), flush=True)
+        _bench_methods(args, common, results)
     if not args.no_phase_diversity:
-        nb = 4 if args.quick else 16
-        print(f"\n4. Phase-diversity controller (conf/agent/phase_diversity.yaml), {nb} static episodes x 20 frames at "
-              "once: ms per frame per episode")
-        results["phase_diversity"] = {}
-        for cor in ("svc", "vvc"):
-            r = _run({"kind": "phase_diversity", "coronagraph": cor, "batch": nb, **common}, 3600)
-            results["phase_diversity"][cor] = r
-            if "error" in r:
-                print(f"  {cor.upper()}: failed: {r['error']}")
-                continue
-            print(f"  {cor.upper()}: controller {r['agent_ms']:.1f} ms, engine (simulation) {r['sim_ms']:.2f} ms, ratio "
-                  f"{r['agent_ms'] / r['sim_ms']:.0f}; set-up {r['build_s']:.0f} s; {_mem(r)}", flush=True)
-        print("  Goal (issue 21): controller <= 10 ms per frame per episode on one core.")
+        _bench_phase_diversity(args, common, results)
     print(f"\nbench finished in {time.perf_counter() - t_bench:.0f} s; load average now {os.getloadavg()[0]:.1f}")
     if args.json:
         with open(args.json, "w") as fh:
