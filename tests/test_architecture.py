@@ -92,3 +92,61 @@ def test_the_console_script_and_the_subcommands_are_imported_by_nobody_below():
     wrong = [f"{p.relative_to(PACKAGE)}:{line} imports {name}" for p in _modules() for name, line in _imports(p)
              if wrong_import(_part(".".join(p.relative_to(PACKAGE.parent).parts)), name)]
     assert not wrong, "\n".join(wrong)
+
+
+def _module_name(path: Path) -> str:
+    """``po4ncpa_cli/sim/env.py`` -> ``po4ncpa_cli.sim.env``; a package's ``__init__.py`` -> the package."""
+    return ".".join(path.relative_to(PACKAGE.parent).with_suffix("").parts).removesuffix(".__init__")
+
+
+def test_no_import_cycle():
+    """No module imports, directly or through others, a module that imports it back (module-level
+    and in-function imports alike, as parsed by :func:`_imports`; ``from package import name``
+    counts as importing the package)."""
+    modules = {_module_name(p): p for p in _modules()}
+
+    def module_of(name: str) -> str:
+        while name not in modules and "." in name:
+            name = name.rsplit(".", 1)[0]
+        return name if name in modules else ""
+
+    graph = {m: sorted({module_of(n) for n, _ in _imports(p) if n != "importlib"} - {m, ""})
+             for m, p in modules.items()}
+    cycles, done = [], set()
+    for start in sorted(graph):  # depth-first from every module; a path back to a module on it is a cycle
+        stack, on_path = [(start, iter(graph[start]))], [start]
+        while stack:
+            node, children = stack[-1]
+            child = next(children, None)
+            if child is None:
+                stack.pop()
+                on_path.pop()
+                done.add(node)
+            elif child in on_path:
+                cycles.append(" -> ".join(on_path[on_path.index(child):] + [child]))
+            elif child not in done:
+                stack.append((child, iter(graph[child])))
+                on_path.append(child)
+    assert not cycles, "\n".join(cycles)
+
+
+#: Longest function (lines from ``def`` to its last line, docstring included).
+MAX_FUNCTION_LINES = 80
+#: Functions allowed over :data:`MAX_FUNCTION_LINES` for now (``"path/in/package.py:name"``), to be
+#: shortened and removed from here; empty when none is.
+LONG_FUNCTIONS_ALLOWED: set[str] = set()
+
+
+def test_no_function_over_80_lines():
+    long = {}
+    for path in _modules():
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                lines = node.end_lineno - node.lineno + 1
+                if lines > MAX_FUNCTION_LINES:
+                    long[f"{path.relative_to(PACKAGE).as_posix()}:{node.name}"] = lines
+    wrong = [f"{name} has {n} lines (at most {MAX_FUNCTION_LINES})" for name, n in sorted(long.items())
+             if name not in LONG_FUNCTIONS_ALLOWED]
+    assert not wrong, "\n".join(wrong)
+    stale = sorted(LONG_FUNCTIONS_ALLOWED - set(long))
+    assert not stale, f"no longer over {MAX_FUNCTION_LINES} lines, take off LONG_FUNCTIONS_ALLOWED: {stale}"
