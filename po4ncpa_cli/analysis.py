@@ -105,7 +105,7 @@ def step_response(sim, agent, amplitude_m: float = STEP_M, settle_fraction: floa
     n = sim.optics.n_modes
     if sim.num_envs != 2 * n:
         raise ValueError(f"the step-response simulator needs {2 * n} sub-environments, has {sim.num_envs}")
-    steps = int(sim.cfg.sim.episode_steps)
+    steps = int(sim.episode_steps)
     target = np.zeros((2 * n, n))
     for k in range(n):
         target[k, k], target[n + k, k] = amplitude_m, -amplitude_m
