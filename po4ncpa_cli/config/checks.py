@@ -15,7 +15,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from ..errors import ConfigError, first_line
-from .sections import SPECS
+from .sections import MAX_BATCH, MAX_EPISODES, SPECS, TRAIN_CHECKS, is_int, is_number  # noqa: F401 (re-exported)
 
 
 # Largest Noll index HCIPy's Zernike generator is used for here (radial order 20).
@@ -24,18 +24,12 @@ MAX_NOLL = 231
 MAX_SEED = 2 ** 63
 #: Floor of the Fried parameter (metres): far above where Cn^2 ~ r0^(-5/3) overflows a float.
 MIN_R0_M = 1e-6
-#: Most episodes simulated side by side (train.num_envs, evaluate.batch_episodes): 1e6 asked for
-#: 7 and 28 GB before allocating anything useful.
-MAX_BATCH = 4096
 #: Photons per pixel NumPy's Poisson sampler takes (it refuses lam > ~9.2e18).
 MAX_PHOTONS = 1e18
 #: N-band magnitudes taken (-17.5 would pass the Poisson sampler's 1e18 photons; 30 is no photon at all).
 MIN_MAGNITUDE, MAX_MAGNITUDE = -15.0, 30.0
 #: Frames per episode: 1e5 frames of a 33 x 33 image are 0.4 GB per episode on disk.
 MAX_STEPS = 100_000
-#: Episodes of one command (a training, an evaluation protocol, inspect's screens), and every
-#: period counted in episodes: 1e7 episodes of a second each are 4 months of one core.
-MAX_EPISODES = 10_000_000
 
 # (key, test, what is allowed). Tests take the value and the whole config.
 RANGE_CHECKS: list[tuple[str, Any, str]] = [
@@ -120,36 +114,10 @@ RANGE_CHECKS: list[tuple[str, Any, str]] = [
      "an integer in [0, 64], and 0 unless env.spaces=normalised"),
     # Subcommand sections (absent keys are skipped, so each applies where its section exists).
     ("inspect.screens", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
-    ("train.episodes", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
-    ("train.max_minutes", lambda v, c: v is None or (is_number(v) and v > 0), "null or > 0 minutes"),
-    ("train.keep_episode_files", lambda v, c: is_int(v) and 0 <= v <= MAX_EPISODES, f"an integer in [0, {MAX_EPISODES}]"),
-    ("train.episodes_per_file", lambda v, c: is_int(v) and 1 <= v <= MAX_BATCH, f"an integer in [1, {MAX_BATCH}]"),
-    ("train.checkpoint_every", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
-    ("train.num_envs", lambda v, c: is_int(v) and 1 <= v <= MAX_BATCH, f"an integer in [1, {MAX_BATCH}]"),
-    ("train.plot_every", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
-    ("train.best_window", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
-    ("train.validate_every", lambda v, c: is_int(v) and 0 <= v <= MAX_EPISODES,
-     f"an integer in [0, {MAX_EPISODES}] (0: no validation)"),
-    ("train.validate_episodes", lambda v, c: is_int(v) and 1 <= v <= 1000, "an integer in [1, 1000]"),
-    ("train.torch_threads", lambda v, c: v is None or (is_int(v) and 1 <= v <= 1024), "null or an integer in [1, 1024]"),
-    ("train.progress", lambda v, c: v in ("auto", "bar", "lines", "none"), "one of auto, bar, lines, none"),
-    ("train.tensorboard", lambda v, c: isinstance(v, bool), "true or false"),
-    ("train.progress_every", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
-    ("train.init_checkpoint", lambda v, c: v in ("latest", "best"), "one of latest, best"),
-    ("train.init_replay", lambda v, c: isinstance(v, bool), "true or false"),
+    *TRAIN_CHECKS,  # the train record's own table (config/sections.py)
     ("init", lambda v, c: v is None or (isinstance(v, str) and v != ""), "null or a train run directory"),
     ("analyze.nperseg", lambda v, c: is_int(v) and 8 <= v <= 100_000, "an integer in [8, 100000] frames"),
 ]
-
-
-def is_int(v: Any) -> bool:
-    """An integer, not a bool (``true`` is no episode count)."""
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def is_number(v: Any) -> bool:
-    """An int or a float, not a bool."""
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
 def _non_finite_key(node: Any, prefix: str = "") -> Optional[tuple[str, float]]:

@@ -12,6 +12,11 @@ Each dataclass lists the keys of one config section (``telescope``, ``coronagrap
 Units are in the field names (``_m`` metres, ``_nm`` nanometres, ``_hz``, ``_deg``, ``_m_s``);
 ``lyot`` sizes and ``spider_oversize`` are in units of the telescope diameter D.
 
+The ``train`` section has a record too (:class:`TrainSpec`, frozen, built once by the training
+from the checked config); it is no physical section (not in :data:`SPECS`: a resumed run may change
+it) and carries its range table (:data:`TRAIN_CHECKS`, part of the common checks). Its defaults are
+in ``conf/train.yaml`` only.
+
 Keys added after runs were first recorded carry a default in their record (the value that
 reproduces what those runs did: the parts they switch are off), so a recorded config that lacks
 them reads as it always did; the ``aberrations`` section may be absent altogether.
@@ -21,7 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
-from typing import Any, Optional
+from typing import Any, ClassVar, Optional
 
 from omegaconf import DictConfig, OmegaConf, open_dict
 from omegaconf.errors import OmegaConfBaseException
@@ -225,6 +230,95 @@ class EnvSpec:
     obs_scale: float
     frames: int
     commands: int
+
+
+# ------------------------------------------------------------------------------------------------
+# The training's settings (``train``): a record of its own, with its range table
+# ------------------------------------------------------------------------------------------------
+#: Most episodes simulated side by side (train.num_envs, evaluate.batch_episodes): 1e6 asked for
+#: 7 and 28 GB before allocating anything useful.
+MAX_BATCH = 4096
+#: Episodes of one command (a training, an evaluation protocol, inspect's screens), and every
+#: period counted in episodes: 1e7 episodes of a second each are 4 months of one core.
+MAX_EPISODES = 10_000_000
+
+
+def is_int(v: Any) -> bool:
+    """An integer, not a bool (``true`` is no episode count)."""
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def is_number(v: Any) -> bool:
+    """An int or a float, not a bool."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+#: ``(key, test(value, cfg), what is allowed)`` for every key of ``train`` (the style of
+#: :data:`po4ncpa_cli.config.checks.RANGE_CHECKS`, which includes these rows).
+TRAIN_CHECKS: list[tuple[str, Any, str]] = [
+    ("train.episodes", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
+    ("train.max_minutes", lambda v, c: v is None or (is_number(v) and v > 0), "null or > 0 minutes"),
+    ("train.keep_episode_files", lambda v, c: is_int(v) and 0 <= v <= MAX_EPISODES,
+     f"an integer in [0, {MAX_EPISODES}]"),
+    ("train.episodes_per_file", lambda v, c: is_int(v) and 1 <= v <= MAX_BATCH, f"an integer in [1, {MAX_BATCH}]"),
+    ("train.checkpoint_every", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
+    ("train.num_envs", lambda v, c: is_int(v) and 1 <= v <= MAX_BATCH, f"an integer in [1, {MAX_BATCH}]"),
+    ("train.plot_every", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
+    ("train.best_window", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
+    ("train.validate_every", lambda v, c: is_int(v) and 0 <= v <= MAX_EPISODES,
+     f"an integer in [0, {MAX_EPISODES}] (0: no validation)"),
+    ("train.validate_episodes", lambda v, c: is_int(v) and 1 <= v <= 1000, "an integer in [1, 1000]"),
+    ("train.torch_threads", lambda v, c: v is None or (is_int(v) and 1 <= v <= 1024),
+     "null or an integer in [1, 1024]"),
+    ("train.progress", lambda v, c: v in ("auto", "bar", "lines", "none"), "one of auto, bar, lines, none"),
+    ("train.tensorboard", lambda v, c: isinstance(v, bool), "true or false"),
+    ("train.progress_every", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
+    ("train.init_checkpoint", lambda v, c: v in ("latest", "best"), "one of latest, best"),
+    ("train.init_replay", lambda v, c: isinstance(v, bool), "true or false"),
+]
+
+
+@dataclass(frozen=True)
+class TrainSpec:
+    """``po4ncpa train``'s budget, files, validation and progress (``conf/train.yaml`` documents
+    each key and holds every default): built once from a checked config (:meth:`from_config`),
+    plain Python values. Counts are in episodes; ``max_minutes`` is wall time (None: no limit)."""
+    episodes: int
+    max_minutes: Optional[float]
+    keep_episode_files: int
+    episodes_per_file: int
+    checkpoint_every: int
+    num_envs: int
+    plot_every: int
+    validate_every: int
+    validate_episodes: int
+    best_window: int
+    torch_threads: Optional[int]
+    progress: str
+    progress_every: int
+    tensorboard: bool
+    run_dir: Optional[str]
+    resume: Optional[str]
+    init_checkpoint: str
+    init_replay: bool
+
+    #: The range table of these keys (:data:`TRAIN_CHECKS`).
+    CHECKS: ClassVar[list[tuple[str, Any, str]]] = TRAIN_CHECKS
+
+    @property
+    def budget_s(self) -> Optional[float]:
+        """``max_minutes`` in seconds (None: no time limit)."""
+        return None if self.max_minutes is None else 60.0 * self.max_minutes
+
+    @classmethod
+    def from_config(cls, cfg: DictConfig) -> "TrainSpec":
+        """The record of ``cfg.train`` (checked first: :func:`po4ncpa_cli.config.checks.validate`);
+        one-line :class:`ConfigError` for a section that is missing, incomplete or of the wrong types."""
+        try:
+            values = OmegaConf.to_container(cfg.train, resolve=True)
+            return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(cls), values))
+        except (OmegaConfBaseException, KeyError, TypeError, ValueError) as exc:
+            raise ConfigError(f"train: {first_line(exc)}") from None
 
 
 #: The typed record of each physical config section.
