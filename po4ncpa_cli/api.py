@@ -3,7 +3,7 @@
 Each function is the console script's subcommand, through the same code: the config is composed
 from Hydra overrides exactly as ``po4ncpa <subcommand> <overrides>`` composes it (site configs
 and range checks included), and the job is the subcommand's own function
-(:func:`po4ncpa_cli.commands.train.run`, :func:`po4ncpa_cli.commands.evaluate.evaluate_run`,
+(:func:`po4ncpa_cli.commands.train.run`, :func:`po4ncpa_cli.evaluation.evaluate_run`,
 :func:`po4ncpa_cli.commands.report.write_reports`). Mistakes raise the package's one-line errors
 (:class:`~po4ncpa_cli.errors.ConfigError`, :class:`~po4ncpa_cli.errors.UserError`) instead of
 exiting::
@@ -79,7 +79,8 @@ def train(*overrides: str, run_dir: Optional[str | Path] = None) -> Path:
     Raises :class:`ConfigError` / :class:`UserError` (one line) for a wrong override or a
     directory that holds another run, :class:`~po4ncpa_cli.errors.RunFailure` if training diverges.
     """
-    from .commands.train import output_dir, run
+    from .commands.train import run
+    from .io.run_start import output_dir
 
     given = list(overrides)
     if run_dir is not None:
@@ -107,7 +108,7 @@ def evaluation_config(run: str | Path, *overrides: str) -> DictConfig:
     """The config ``po4ncpa evaluate run=<run> <overrides>`` will use (what its ``--cfg job``
     prints): the run's own system and agent with the evaluation's keys and the overrides.
     ``run``: a train run directory, ``"latest"`` or ``"none"`` (no trained run)."""
-    from .commands.evaluate import evaluation_job, run_target
+    from .evaluation import evaluation_job, run_target
 
     given = [f"run={hydra_quote(str(run))}", *overrides]
     composed = compose(*given, subcommand="evaluate")
@@ -124,10 +125,10 @@ def evaluate(run: str | Path, *overrides: str) -> Path:
     ``run``: a train run directory, ``"latest"`` (the newest under ``./outputs``) or ``"none"``
     (the composed system, no trained run). ``experiment=smoke`` as an override gives the smoke
     experiment's short protocol. An interrupt (Ctrl-C) raises
-    :class:`po4ncpa_cli.commands.evaluate.Interrupted` (its ``eval_dir`` holds the finished
+    :class:`po4ncpa_cli.evaluation.Interrupted` (its ``eval_dir`` holds the finished
     batches: the same call with ``evaluate.out_dir=<that dir>`` resumes it).
     """
-    from .commands.evaluate import evaluate_run, run_target
+    from .evaluation import evaluate_run, run_target
 
     given = [f"run={hydra_quote(str(run))}", *overrides]
     composed = compose(*given, subcommand="evaluate")

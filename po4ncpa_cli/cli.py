@@ -153,7 +153,7 @@ def _print_evaluation_config(overrides: list[str]) -> None:
     system and agent with the evaluation's keys), not the defaults Hydra would print; exits."""
     from omegaconf import OmegaConf
 
-    from .commands.evaluate import evaluation_job, run_target
+    from .evaluation import evaluation_job, run_target
 
     try:
         composed = compose("evaluate", overrides, extra_checks=subcommand_checks("evaluate"))
@@ -266,7 +266,7 @@ def _check_system(config_name: str, cfg) -> None:
     if cfg.reward.type == "dark_hole":
         dark_hole_region(OpticalSystem.from_config(cfg), section(cfg, "reward"))
     if config_name == "train" and cfg.get("init"):
-        from .commands.train import init_checkpoint
+        from .io.run_start import init_checkpoint
 
         init_checkpoint(Path(str(cfg.init)), str(cfg.train.init_checkpoint))
 

@@ -28,8 +28,10 @@ from __future__ import annotations
 
 import json
 import shutil
+import signal
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -40,16 +42,22 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from .agents import UNTRAINED, AgentSpec, make_agent, make_baseline
-from .config import recorded_config, to_yaml
+from .agents.phase_diversity import settings_checks
+from .config import compose, to_yaml, validate
+from .config.budget import check_memory
+from .config.checks import MAX_BATCH, MAX_EPISODES, MAX_SEED, MAX_STEPS, is_int
+from .config.sections import section
 from .devices import resolve_device
-from .errors import UserError, first_line
-from .io.checkpoint import checkpoint_dir, load_agent
+from .errors import ConfigError, UserError, first_line
+from .io.checkpoint import SYSTEM_SECTIONS, load_agent, load_checkpoint
 from .io import summary as summary_layout
-from .io.resume import config_differences
-from .io.storage import (package_versions, read_attrs, read_episodes, run_metadata,
+from .io.resume import config_differences, flock_dir, resolve_latest
+from .io.run_dir import RecordedConfigError, checkpoint_path, config_path, read_config
+from .io.storage import (file_sha256, package_versions, read_attrs, read_episodes, run_metadata,
                          write_episodes, write_json_atomic, write_text_atomic)
 from .metrics import radial_orders, raw_contrast, region_contrast, summarize_controller
 from .optics.system import OpticalSystem
+from .report.markdown import write_report
 from .runner import run_controllers
 from .sim.simulator import Simulator
 
@@ -80,13 +88,6 @@ class Protocol:
 # --------------------------------------------------------------------------------------------
 # Controllers
 # --------------------------------------------------------------------------------------------
-def checkpoint_path(run_dir: Path, which: str) -> Path:
-    """``best`` | ``latest`` -> ``<run>/checkpoints/<which>.pt``; anything else is a path."""
-    if which in ("best", "latest"):
-        return checkpoint_dir(run_dir) / f"{which}.pt"
-    return Path(which)
-
-
 def load_trained_agent(run_dir: Path, cfg: DictConfig, spec, device, which: str, run_cfg: DictConfig):
     """``(agent, checkpoint path or None)``: the run's trained agent (``agent.name`` of the run).
 
@@ -269,16 +270,18 @@ def episode_file_name(controller: str) -> str:
 
 #: The folder of an evaluation directory holding its finished batches until the end.
 PARTS_DIR = "partial"
-#: Keys of the evaluation config that may change when an interrupted evaluation is resumed (what
+#: Keys of the evaluation config that may change when an interrupted *evaluation* is resumed (what
 #: is printed and where it is written); everything else, the run and the device included, must
 #: be the same, and so must the checkpoint's content (its SHA-256, recorded in every batch file).
-RESUME_MAY_CHANGE = ("evaluate.report", "evaluate.progress_every_s", "evaluate.out_dir")
+#: (What a resumed training may change is :data:`po4ncpa_cli.io.resume.TRAINING_MAY_CHANGE_ON_RESUME`.)
+EVALUATION_MAY_CHANGE_ON_RESUME = ("evaluate.report", "evaluate.progress_every_s", "evaluate.out_dir")
 
 
 def evaluation_differences(saved: DictConfig, cfg: DictConfig) -> list[tuple[str, Any, Any]]:
-    """``(key, saved, new)`` for every key two evaluation configs differ in, :data:`RESUME_MAY_CHANGE` aside."""
+    """``(key, saved, new)`` for every key two evaluation configs differ in,
+    :data:`EVALUATION_MAY_CHANGE_ON_RESUME` aside."""
     return [d for d in config_differences(saved, cfg)
-            if not any(d[0] == k or d[0].startswith(k + ".") for k in RESUME_MAY_CHANGE)]
+            if not any(d[0] == k or d[0].startswith(k + ".") for k in EVALUATION_MAY_CHANGE_ON_RESUME)]
 
 
 def part_path(eval_dir: Path, batch: int, controller: str) -> Path:
@@ -288,7 +291,8 @@ def part_path(eval_dir: Path, batch: int, controller: str) -> Path:
 def check_batch(path: Path, record_yaml: str, controller: str, batch: int, episodes: Sequence[int],
                 checkpoint_sha256: str) -> None:
     """A finished batch file found on resume belongs to this evaluation: the same recorded config
-    (``config_yaml``; :data:`RESUME_MAY_CHANGE` aside), controller, batch index, episode indices and checkpoint (SHA-256). One-line
+    (``config_yaml``; :data:`EVALUATION_MAY_CHANGE_ON_RESUME` aside), controller, batch index, episode
+    indices and checkpoint (SHA-256). One-line
     :class:`UserError` naming the file, what differs and how to remove it otherwise (a batch copied
     in from another evaluation, another seed's, a duplicate under another index), so nothing foreign
     is ever merged."""
@@ -302,8 +306,9 @@ def check_batch(path: Path, record_yaml: str, controller: str, batch: int, episo
     what = next(((k, was, now) for k, was, now in found if str(was) != str(now)), None)
     if what is None:
         try:
-            diff = evaluation_differences(recorded_config(str(attrs.get("config_yaml"))), recorded_config(record_yaml))
-        except Exception:  # not a config at all
+            diff = evaluation_differences(read_config(str(attrs.get("config_yaml")), path, sections=()),
+                                          read_config(record_yaml, "this evaluation's config", sections=()))
+        except RecordedConfigError:  # not a config at all
             diff = [("config", "unreadable", "this evaluation's")]
         what = diff[0] if diff else None
     if what is None and str(attrs.get("checkpoint_sha256")) != checkpoint_sha256:
@@ -374,10 +379,7 @@ def prepare_eval_dir(eval_dir: Path, cfg: DictConfig, overrides: Sequence[str]) 
         write_text_atomic(eval_dir / "overrides.yaml", OmegaConf.to_yaml(OmegaConf.create(list(overrides))))
         write_text_atomic(recorded, to_yaml(cfg))
         return [], cfg
-    try:
-        saved = recorded_config(recorded)
-    except Exception as exc:  # YAML errors come in several types
-        raise UserError(f"{recorded}: unreadable config ({first_line(exc)})") from None
+    saved = read_config(recorded, recorded, sections=())
     diff = evaluation_differences(saved, cfg)
     if diff:
         key, was, now = diff[0]
@@ -391,19 +393,6 @@ def prepare_eval_dir(eval_dir: Path, cfg: DictConfig, overrides: Sequence[str]) 
                         "dither draws from one random stream across batches); evaluate again into another "
                         "evaluate.out_dir")
     return done, saved
-
-
-def file_sha256(path: Optional[Path]) -> str:
-    """SHA-256 of a file (a checkpoint), or ``"none"`` for a controller without one."""
-    import hashlib
-
-    if path is None:
-        return "none"
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def evaluate(cfg: DictConfig, run_cfg: DictConfig, run_dir: Path, eval_dir: Path, overrides: Sequence[str] = (),
@@ -467,3 +456,229 @@ def evaluate(cfg: DictConfig, run_cfg: DictConfig, run_dir: Path, eval_dir: Path
     write_json_atomic(eval_dir / "summary.json", summary)
     shutil.rmtree(eval_dir / PARTS_DIR, ignore_errors=True)
     return summary
+
+
+# --------------------------------------------------------------------------------------------
+# The evaluation of a run: its config, its directory (po4ncpa evaluate, and from Python)
+# --------------------------------------------------------------------------------------------
+#: Top-level keys of the evaluate config that are the evaluation's own, never the run's.
+EVAL_KEYS = ("run", "eval", "evaluate")
+
+
+#: ``run=none``: no trained run; the untrained controllers on the composed system, written under
+#: ``outputs/evaluate/<coronagraph>_<mode>/<time>/``.
+NO_RUN = "none"
+
+
+def is_no_run(value) -> bool:
+    """``run=none``: an evaluation of the composed system without a trained run."""
+    return value is not None and str(value).strip().lower() == NO_RUN
+
+
+def new_eval_dir(parent: Path) -> Path:
+    """A fresh ``<parent>/<time>`` (``_1``, ``_2``, ... appended if that second is taken), e.g.
+    ``<run>/eval/<time>``."""
+    base = Path(parent) / datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
+    path, k = base, 0
+    while True:
+        try:
+            path.mkdir(parents=True)
+            return path
+        except FileExistsError:
+            k += 1
+            path = base.with_name(f"{base.name}_{k}")
+
+
+# --------------------------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------------------------
+EXTRA_CHECKS = [
+    ("eval.static.episodes", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
+    ("eval.dynamic.episodes", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
+    ("eval.static.steps", lambda v, c: is_int(v) and 2 <= v <= MAX_STEPS, f"an integer in [2, {MAX_STEPS}]"),
+    ("eval.dynamic.steps", lambda v, c: is_int(v) and 2 <= v <= MAX_STEPS, f"an integer in [2, {MAX_STEPS}]"),
+    ("eval.static.discard", lambda v, c: is_int(v) and 0 <= v < c.eval.static.steps,
+     "an integer in [0, eval.static.steps)"),
+    ("eval.dynamic.discard", lambda v, c: is_int(v) and 0 <= v < c.eval.dynamic.steps,
+     "an integer in [0, eval.dynamic.steps)"),
+    ("eval.seed", lambda v, c: v is None or (is_int(v) and 0 <= v < MAX_SEED), "null or a non-negative integer below 2**63"),
+    ("eval.first_episode", lambda v, c: is_int(v) and 0 <= v < MAX_SEED, "a non-negative integer below 2**63"),
+    ("evaluate.batch_episodes", lambda v, c: is_int(v) and 1 <= v <= MAX_BATCH, f"an integer in [1, {MAX_BATCH}]"),
+    ("evaluate.out_dir", lambda v, c: v is None or (isinstance(v, (str, int)) and not isinstance(v, bool)
+                                                    and str(v).strip() != ""), "null or a directory path"),
+    ("evaluate.engine", lambda v, c: v in (None, "hcipy", "torch"), "null, hcipy or torch"),
+    ("evaluate.controllers", lambda v, c: len(v) >= 1 and len(set(v)) == len(v)
+     and all(x in ("agent", *UNTRAINED) for x in v),
+     f"a non-empty list of distinct names from: agent, {', '.join(UNTRAINED)}"),
+] + settings_checks("agent", lambda c: c.agent.name == "phase_diversity")
+
+
+def load_run_config(run_dir) -> DictConfig:
+    """The resolved config a train run saved; one-line :class:`UserError` otherwise.
+
+    ``<run>/.hydra/config.yaml`` (Hydra's record of the job), or, for a run written elsewhere
+    (``train.run_dir``), the config recorded in its checkpoint (``best.pt``, else ``latest.pt``),
+    read by :func:`~po4ncpa_cli.io.run_dir.read_config` (its errors). Each section of the system
+    (:data:`~po4ncpa_cli.io.checkpoint.SYSTEM_SECTIONS`) must be there, complete, resolvable and
+    of the right types.
+    """
+    if run_dir is None or str(run_dir) in ("", "???", "None"):
+        raise UserError("run= is required: the train run directory to evaluate, "
+                        "e.g. po4ncpa evaluate run=outputs/train/svc_static/<time>")
+    path = Path(str(run_dir))
+    if not path.is_dir():
+        raise UserError(f"run={run_dir}: no such directory")
+    cfg_path = config_path(path)
+    if cfg_path.is_file():
+        cfg = read_config(cfg_path, cfg_path)
+    else:
+        found = [p for p in (checkpoint_path(path, "best"), checkpoint_path(path, "latest")) if p.is_file()]
+        if not found:
+            raise UserError(f"run={run_dir}: not a train run directory (no .hydra/config.yaml)")
+        cfg_path = found[0]
+        cfg = read_config(load_checkpoint(cfg_path)["config_yaml"], f"{cfg_path} (its config)")
+    for name in SYSTEM_SECTIONS:
+        try:
+            section(cfg, name)
+        except ConfigError as exc:
+            raise UserError(f"{cfg_path}: section '{name}' is missing or malformed ({str(exc)[:200]})") from None
+    return cfg
+
+
+def evaluation_config(run_cfg: DictConfig, composed: DictConfig, overrides: Sequence[str] = ()) -> DictConfig:
+    """The config an evaluation runs with: the run's config, the command-line ``overrides``.
+
+    ``composed`` is the composed ``evaluate`` config (it holds the overridden values, typed, and
+    the ``eval`` / ``evaluate`` / ``run`` sections). A group override (``coronagraph=vvc``)
+    replaces the run's whole section; a key override (``sim.engine=torch``) that one key
+    (``~key`` deletions are refused). ``experiment=`` and ``hydra...`` overrides never touch the
+    run's system.
+    """
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    cfg = OmegaConf.create(OmegaConf.to_container(run_cfg, resolve=True))
+    try:
+        parsed = OverridesParser.create().parse_overrides(list(overrides))
+    except Exception as exc:
+        raise ConfigError(first_line(exc)) from None
+    for ov in parsed:
+        key = ov.key_or_group
+        top = key.split(".")[0].split("/")[0]
+        if top in EVAL_KEYS or top in ("hydra", "experiment") or key.startswith("hydra/"):
+            continue
+        if ov.is_delete():
+            raise ConfigError(f"~{key}: deleting keys of the run's config is not supported; override the value instead")
+        value = OmegaConf.select(composed, key.replace("/", "."), throw_on_missing=False)
+        if isinstance(value, DictConfig):
+            value = OmegaConf.to_container(value, resolve=True)
+        OmegaConf.update(cfg, key.replace("/", "."), value, merge=False, force_add=True)
+    for key in ("eval", "evaluate"):
+        cfg[key] = OmegaConf.to_container(composed[key], resolve=True)
+    run = OmegaConf.select(composed, "run", throw_on_missing=False)
+    cfg.run = None if run is None else str(run)
+    user_keys = {ov.key_or_group for ov in parsed}
+    if cfg.evaluate.get("engine") is not None and not ({"sim.engine", "sim"} & user_keys):
+        cfg.sim.engine = cfg.evaluate.engine  # an explicit sim.engine= wins
+    validate(cfg, EXTRA_CHECKS)
+    return cfg
+
+
+@contextmanager
+def terminate_as_interrupt() -> Iterator[None]:
+    """Turn SIGTERM into ``KeyboardInterrupt`` so temporary files are cleaned up on the way out."""
+    def handler(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread (e.g. some launchers): leave signals alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def run_target(cfg: DictConfig) -> str:
+    """The ``run=`` of a composed ``evaluate`` config, ``latest`` resolved to the newest train run."""
+    return resolve_latest(OmegaConf.select(cfg, "run", throw_on_missing=False), "checkpoints/latest.pt", "train run")
+
+
+def evaluation_job(run_dir, overrides: Sequence[str] = (), composed: Optional[DictConfig] = None
+                   ) -> tuple[DictConfig, DictConfig, Path, bool]:
+    """What ``po4ncpa evaluate run=<run_dir> <overrides>`` will use: ``(config, run config, run
+    directory, no run)``, the config being the run's own system and agent (the run config) with
+    the evaluation's keys and the overrides (``run=none``: the composed system; the run directory
+    is then where its evaluations go). ``composed``: the composed ``evaluate`` config, if the
+    caller has it."""
+    no_run = is_no_run(run_dir)
+    if composed is None:
+        composed = compose("evaluate", [o for o in overrides if not o.startswith("run=")]
+                           + [f"run={NO_RUN if no_run else run_dir}"])
+    if no_run:
+        # No trained run: the system is the composed one, and the agent is evaluated only if it
+        # needs no training (agent=phase_diversity, a baseline).
+        run_cfg = OmegaConf.create({k: v for k, v in OmegaConf.to_container(composed, resolve=True).items()
+                                    if k not in EVAL_KEYS})
+        cfg = evaluation_config(run_cfg, composed, overrides)
+        cfg.run = None
+        return cfg, run_cfg, Path("outputs") / "evaluate" / f"{cfg.coronagraph.type}_{cfg.ncpa.mode}", True
+    run_cfg = load_run_config(run_dir)
+    cfg = evaluation_config(run_cfg, composed, overrides)
+    cfg.run = str(Path(str(run_dir)).resolve())  # the run itself, not `latest` (which may later name another run)
+    return cfg, run_cfg, Path(str(run_dir)), False
+
+
+def evaluate_run(run_dir, overrides: Sequence[str] = (), composed: Optional[DictConfig] = None,
+                 log=print) -> tuple[Path, dict[str, Any]]:
+    """``po4ncpa evaluate run=<run_dir> <overrides>`` from Python: ``(eval_dir, summary)``.
+
+    ``composed``: the composed ``evaluate`` config when the caller has it (the CLI); otherwise it
+    is composed here from ``overrides`` exactly as the CLI does. Writes the report unless
+    ``evaluate.report=false``. An interrupt (Ctrl-C, SIGTERM) keeps the finished batches for a
+    resume; an eval directory still empty is removed.
+    """
+    cfg, run_cfg, run_dir, no_run = evaluation_job(run_dir, overrides, composed)
+    check_memory(cfg, len(controller_labels(cfg)) * batch_episodes(cfg, Protocol.from_config(cfg)),
+                 "evaluate.batch_episodes (times the controllers)")
+    out_dir = cfg.evaluate.get("out_dir")
+    if out_dir is not None:
+        eval_dir = Path(str(out_dir)).expanduser()
+    else:
+        eval_dir = new_eval_dir(run_dir if no_run else run_dir / "eval")
+    try:
+        eval_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"evaluate.out_dir={eval_dir}: cannot create it ({exc.strerror})") from None
+    lock = flock_dir(eval_dir, "eval.lock", "po4ncpa evaluate")
+    try:
+        try:
+            with terminate_as_interrupt():
+                summary = evaluate(cfg, run_cfg, run_dir, eval_dir, overrides=overrides, log=log)
+        finally:
+            (eval_dir / "eval.lock").unlink(missing_ok=True)
+            lock.close()
+    except BaseException as exc:
+        # <run>/eval/<time>, then <run>/eval, if left empty (never a folder of the user's own)
+        for d in (eval_dir,) if out_dir is not None or no_run else (eval_dir, eval_dir.parent):
+            if d.is_dir() and not any(d.iterdir()):
+                d.rmdir()
+        if isinstance(exc, KeyboardInterrupt) and eval_dir.is_dir():
+            raise Interrupted(eval_dir) from None
+        raise
+    if cfg.evaluate.report:
+        try:
+            write_report(eval_dir)
+        except KeyboardInterrupt:
+            raise Interrupted(eval_dir, finished=True) from None
+    return eval_dir, summary
+
+
+class Interrupted(KeyboardInterrupt):
+    """An evaluation stopped by Ctrl-C or SIGTERM; ``eval_dir`` holds its finished batches, or
+    (``finished``) the whole evaluation, stopped while its report was drawn."""
+
+    def __init__(self, eval_dir: Path, finished: bool = False):
+        super().__init__(str(eval_dir))
+        self.eval_dir, self.finished = eval_dir, finished

@@ -82,8 +82,8 @@ def test_nothing_imports_what_sits_above_it():
 
 
 def test_the_console_script_and_the_subcommands_are_imported_by_nobody_below():
-    """Nobody imports the console script; the subcommands are imported by it, the API, the tools
-    and each other only."""
+    """Nobody imports the console script; the subcommands are imported by it, the API and the
+    tools only (and by no other subcommand: :func:`test_no_subcommand_imports_another`)."""
     def wrong_import(here: str, name: str) -> bool:
         there = _part(name)
         return (there == "cli" and here != "cli") or \
@@ -91,4 +91,19 @@ def test_the_console_script_and_the_subcommands_are_imported_by_nobody_below():
 
     wrong = [f"{p.relative_to(PACKAGE)}:{line} imports {name}" for p in _modules() for name, line in _imports(p)
              if wrong_import(_part(".".join(p.relative_to(PACKAGE.parent).parts)), name)]
+    assert not wrong, "\n".join(wrong)
+
+
+def test_no_subcommand_imports_another():
+    """A subcommand (``commands/<name>.py``) imports no other subcommand: what two of them share
+    lives on a floor below (``evaluation.py``, ``io/``, ...). The package itself (``commands/__init__.py``:
+    ``subcommand_checks``, which the console script and the API call) imports no subcommand either,
+    and may be imported by them."""
+    wrong = []
+    for path in sorted((PACKAGE / "commands").glob("*.py")):
+        here = ".".join(path.relative_to(PACKAGE.parent).with_suffix("").parts).removesuffix(".__init__")
+        for name, line in _imports(path):
+            parts = name.split(".")
+            if len(parts) > 2 and parts[1] == "commands" and ".".join(parts[:3]) != here:
+                wrong.append(f"{path.relative_to(PACKAGE)}:{line} imports {name}")
     assert not wrong, "\n".join(wrong)

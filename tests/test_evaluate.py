@@ -16,8 +16,10 @@ import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
+from po4ncpa_cli import evaluation
 from po4ncpa_cli.commands import evaluate as ev
 from po4ncpa_cli.config import compose, recorded_config, to_yaml
+from po4ncpa_cli.errors import UserError
 from po4ncpa_cli.io.storage import read_attrs, read_episodes
 
 #: A tiny system: 48-pixel pupil, 6 modes; fast enough for the default test run.
@@ -190,7 +192,7 @@ def test_evaluation_config_merges_overrides_into_the_run_config():
     overrides = ["run=/somewhere", "coronagraph=vvc", "camera.noise=false", "eval=paper", "experiment=paper_svc_static",
                  "evaluate.batch_episodes=7", "ncpa.target_rms_nm=266"]
     composed = compose("evaluate", overrides)
-    cfg = ev.evaluation_config(run_cfg, composed, overrides)
+    cfg = evaluation.evaluation_config(run_cfg, composed, overrides)
     assert cfg.coronagraph.type == "vvc" and cfg.camera.noise is False
     assert cfg.telescope.pupil_pixels == 48 and cfg.dm.n_modes == 6  # the run's, not evaluate's defaults
     assert cfg.agent.name == "fitting" and cfg.eval.static.episodes == 500 and cfg.evaluate.batch_episodes == 7
@@ -198,7 +200,7 @@ def test_evaluation_config_merges_overrides_into_the_run_config():
     # The evaluation's engine (evaluate.engine, torch by default) unless sim.engine is given.
     assert run_cfg.sim.engine == "hcipy" and cfg.sim.engine == "torch"
     for given, expected in ((["sim.engine=hcipy"], "hcipy"), (["evaluate.engine=null"], "hcipy")):
-        assert ev.evaluation_config(run_cfg, compose("evaluate", given), given).sim.engine == expected
+        assert evaluation.evaluation_config(run_cfg, compose("evaluate", given), given).sim.engine == expected
 
 
 @pytest.mark.parametrize("make,args,message", [
@@ -286,14 +288,14 @@ def test_failure_while_writing_keeps_finished_batches_and_resumes(tmp_path, monk
     episodes, _ = read_episodes(eval_dir / "partial" / "batch_00000_open_loop.h5")  # complete and readable
     assert [e["episode"] for e in episodes] == [100000, 100001]
     # Another config into that directory is refused; the same one resumes.
-    with pytest.raises(ev.UserError, match="interrupted evaluation with eval.static.steps=8, not 9"):
+    with pytest.raises(UserError, match="interrupted evaluation with eval.static.steps=8, not 9"):
         ev.evaluate_run(run, [*args, "eval.static.steps=9", f"evaluate.out_dir={eval_dir}"], log=lambda *a: None)
     # Batches evaluated with another checkpoint (here: a recorded SHA-256 that is not this run's) are refused.
     part = eval_dir / "partial" / "batch_00000_open_loop.h5"
     with h5py.File(part, "r+") as f:
         assert f.attrs["checkpoint_sha256"] == "none"  # a baseline agent has no checkpoint
         f.attrs["checkpoint_sha256"] = "0" * 64
-    with pytest.raises(ev.UserError, match="another checkpoint"):
+    with pytest.raises(UserError, match="another checkpoint"):
         ev.evaluate_run(run, [*args, f"evaluate.out_dir={eval_dir}"], log=lambda *a: None)
     with h5py.File(part, "r+") as f:
         f.attrs["checkpoint_sha256"] = "none"
@@ -303,7 +305,7 @@ def test_failure_while_writing_keeps_finished_batches_and_resumes(tmp_path, monk
     assert not (eval_dir / "partial").exists() and not (eval_dir / "eval.lock").exists()
     fresh, _ = ev.evaluate_run(run, [*args, f"evaluate.out_dir={tmp_path / 'fresh'}"], log=lambda *a: None)
     _same_files(eval_dir, fresh)
-    with pytest.raises(ev.UserError, match="holds a finished evaluation"):
+    with pytest.raises(UserError, match="holds a finished evaluation"):
         ev.evaluate_run(run, [*args, f"evaluate.out_dir={eval_dir}"], log=lambda *a: None)
 
 
@@ -343,11 +345,11 @@ def test_foreign_or_duplicated_batch_file_is_refused_and_after_removal_resumes_t
     resume = [*args, f"evaluate.out_dir={eval_dir}"]
     own = part0.read_bytes()
     part0.write_bytes((other / "partial" / part0.name).read_bytes())
-    with pytest.raises(ev.UserError, match=rf"^{part0} is not a batch of this evaluation \(seed 1, here 0\): remove it"):
+    with pytest.raises(UserError, match=rf"^{part0} is not a batch of this evaluation \(seed 1, here 0\): remove it"):
         ev.evaluate_run(run, resume, log=lambda *a: None)
     part0.write_bytes(own)
     part1.write_bytes(own)  # batch 0 duplicated as batch 1
-    with pytest.raises(ev.UserError, match=rf"^{part1} is not a batch of this evaluation \(batch 0, here 1\)"):
+    with pytest.raises(UserError, match=rf"^{part1} is not a batch of this evaluation \(batch 0, here 1\)"):
         ev.evaluate_run(run, resume, log=lambda *a: None)
     part1.unlink()
     ev.evaluate_run(run, resume, log=lambda *a: None)

@@ -12,7 +12,7 @@ def subcommand_checks(config_name: str) -> list:
 
         return list(AGENT_CHECKS)
     if config_name == "evaluate":
-        from .evaluate import EXTRA_CHECKS
+        from ..evaluation import EXTRA_CHECKS
 
         return list(EXTRA_CHECKS)
     return []

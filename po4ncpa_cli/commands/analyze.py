@@ -20,13 +20,12 @@ from ..config.budget import check_memory
 from ..config.sections import section
 from ..devices import resolve_device
 from ..errors import ConfigError, UserError, exit_on_error
-from ..evaluation import load_trained_agent
+from ..evaluation import load_run_config, load_trained_agent
 from ..io.checkpoint import SYSTEM_SECTIONS
 from ..io.resume import evaluation_target
 from ..report.figures import controller_order
 from ..report.markdown import is_eval_dir, latest_eval_dir, load_summary, train_run_of, write_analysis, write_report
 from ..sim.simulator import Simulator
-from .evaluate import load_run_config
 
 #: Controllers whose step response is measured: the run's agent and the integrator beside it.
 STEP_CONTROLLERS = ("fitting_delay",)

@@ -19,7 +19,8 @@ and is read back with ``torch.load(weights_only=True)``, whose unpickler refuses
 The simulator needs no RNG state: every episode's screen and noise are seeded by
 ``(seed, episode)``, so resuming at episode ``k`` replays exactly what an uninterrupted run sees.
 
-Files: ``<run>/checkpoints/latest.pt`` and ``<run>/checkpoints/best.pt``.
+Files: ``<run>/checkpoints/latest.pt`` and ``<run>/checkpoints/best.pt``
+(:func:`po4ncpa_cli.io.run_dir.checkpoint_path`).
 """
 
 from __future__ import annotations
@@ -33,15 +34,13 @@ from typing import Any, Optional
 
 from omegaconf import DictConfig
 
-from ..config.compose import recorded_config
 from ..config.sections import canonical_section, flatten
 from ..errors import ConfigError, UserError, first_line
+from .run_dir import RecordedConfigError, checkpoint_path, read_config
 from .storage import package_versions, write_bytes_atomic
 
 FORMAT = "po4ncpa-checkpoint"
 VERSION = 1
-LATEST = "latest.pt"
-BEST = "best.pt"
 #: Top-level fields every checkpoint holds, with their types.
 REQUIRED_FIELDS = {"kind": str, "config_yaml": str, "agent": dict, "trainer": dict, "rng": dict}
 #: Config sections that make the system an agent was trained on (its checkpoint must match them).
@@ -52,10 +51,6 @@ MALFORMED = (KeyError, IndexError, TypeError, ValueError, AttributeError, Runtim
 
 class CheckpointError(UserError):
     """A checkpoint that is missing, truncated, corrupt, foreign or unsafe (one-line message)."""
-
-
-def checkpoint_dir(run_dir: Path | str) -> Path:
-    return Path(run_dir) / "checkpoints"
 
 
 def save_checkpoint(path: Path | str, kind: str, config_yaml: str, agent_state: dict[str, Any],
@@ -75,7 +70,7 @@ def load_checkpoint(path: Path | str) -> dict[str, Any]:
     """Read a checkpoint with ``weights_only=True`` onto the CPU; :class:`CheckpointError` on any problem."""
     path = Path(path)
     if path.is_dir():
-        candidate = checkpoint_dir(path) / LATEST
+        candidate = checkpoint_path(path, "latest")
         if not candidate.is_file():
             raise CheckpointError(f"{path}: no checkpoint found (expected {candidate})")
         path = candidate
@@ -124,12 +119,14 @@ def load_agent(path: Path | str, spec, device=None, system: Optional[DictConfig]
     payload = load_checkpoint(path)
     state = payload["agent"]
     try:
-        cfg = recorded_config(payload["config_yaml"])
-        agent_cfg = recorded_config(state["agent_config_yaml"])
+        cfg = read_config(payload["config_yaml"], f"{path} (its config)", sections=())
+        agent_cfg = read_config(state["agent_config_yaml"], f"{path} (its agent's config)", sections=())
         if agent_cfg.get("name") != "po4ncpa":
             raise ValueError(f"its agent is {str(agent_cfg.get('name'))[:40]!r}, not po4ncpa")
         agent = make_agent(agent_cfg, spec, device=device, seed=int(cfg.seed))
-    except Exception as exc:  # YAML, OmegaConf and construction errors of a malformed file
+    except RecordedConfigError:
+        raise
+    except Exception as exc:  # OmegaConf and construction errors of a malformed file
         raise CheckpointError(f"{path}: incomplete or malformed po4ncpa checkpoint ({first_line(exc)[:200]})") from None
     try:
         difference = None if system is None else system_difference(cfg, system)

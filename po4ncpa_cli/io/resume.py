@@ -21,17 +21,18 @@ from typing import Any, Optional
 
 from omegaconf import DictConfig, OmegaConf
 
-from ..config.compose import recorded_config
 from ..config.sections import canonical, flatten
 from ..errors import ConfigError, UserError, first_line
-from .checkpoint import LATEST, CheckpointError, checkpoint_dir
+from .run_dir import (RecordedConfigError, checkpoint_dir, checkpoint_path, config_path, episodes_dir,
+                      overrides_path, read_config)
 
 #: The two keys naming the run to resume (the same setting).
 RESUME_KEYS = ("resume", "train.resume")
-#: Top-level sections a resumed training may change: its budget and progress (train), where it
+#: Top-level sections a resumed *training* may change: its budget and progress (train), where it
 #: runs (device), the resume key itself, Hydra's settings, and the Gymnasium environments'
-#: spaces (env: training never reads them).
-RESUME_MAY_CHANGE = ("train", "device", "resume", "hydra", "env")
+#: spaces (env: training never reads them). (What a resumed evaluation may change is
+#: :data:`po4ncpa_cli.evaluation.EVALUATION_MAY_CHANGE_ON_RESUME`.)
+TRAINING_MAY_CHANGE_ON_RESUME = ("train", "device", "resume", "hydra", "env")
 #: Keys whose default changed after runs were recorded with the old one (sim.engine: hcipy ->
 #: torch for po4ncpa train, 2026-12-17): ``resume=`` pins the run's own value unless it is given.
 MOVED_DEFAULTS = ("sim.engine",)
@@ -48,7 +49,7 @@ def check_resume_dir(run: Path, shown: str) -> Path:
     directory that is absent or holds no checkpoint."""
     if not run.is_dir():
         raise UserError(f"resume={shown}: no such directory")
-    latest = checkpoint_dir(run) / LATEST
+    latest = checkpoint_path(run, "latest")
     if not latest.is_file():
         raise UserError(f"resume={shown}: no checkpoint to resume from ({latest} is missing)")
     return latest
@@ -58,7 +59,8 @@ def check_resume_dir(run: Path, shown: str) -> Path:
 # Is it the same run?
 # ------------------------------------------------------------------------------------------------
 def config_differences(saved: DictConfig, cfg: DictConfig) -> list[tuple[str, Any, Any]]:
-    """``(key, saved value, new value)`` for every key outside :data:`RESUME_MAY_CHANGE` that differs.
+    """``(key, saved value, new value)`` for every key outside :data:`TRAINING_MAY_CHANGE_ON_RESUME`
+    that differs (the top-level sections a resumed training may change).
 
     The physical sections are compared as records (:func:`~po4ncpa_cli.config.sections.canonical`):
     a key added since ``saved`` was written counts as its default, the star's flux as photons; a
@@ -67,7 +69,7 @@ def config_differences(saved: DictConfig, cfg: DictConfig) -> list[tuple[str, An
 
     def flat(c: DictConfig) -> dict[str, Any]:
         c = canonical(c)
-        c = OmegaConf.masked_copy(c, [k for k in c.keys() if k not in RESUME_MAY_CHANGE])
+        c = OmegaConf.masked_copy(c, [k for k in c.keys() if k not in TRAINING_MAY_CHANGE_ON_RESUME])
         return flatten(OmegaConf.to_container(c, resolve=True))
 
     a, b = flat(saved), flat(cfg)
@@ -98,7 +100,7 @@ def _recorded_site_config(run_dir: Path) -> Optional[str]:
     import yaml
 
     try:
-        saved = yaml.safe_load((run_dir / ".hydra" / "overrides.yaml").read_text())
+        saved = yaml.safe_load(overrides_path(run_dir).read_text())
     except (OSError, UnicodeDecodeError, yaml.YAMLError):
         return None
     names = [o.split("=", 1)[1] for o in saved if isinstance(o, str) and override_key(o) == "local" and "=" in o] \
@@ -107,12 +109,9 @@ def _recorded_site_config(run_dir: Path) -> Optional[str]:
 
 
 def check_same_run(payload: dict[str, Any], cfg: DictConfig, run_dir: Path) -> None:
-    """:class:`ConfigError` (one line) unless ``cfg`` is the config the checkpoint was trained with."""
-    try:
-        saved = recorded_config(payload["config_yaml"])
-    except Exception as exc:  # a checkpoint whose config does not parse
-        raise CheckpointError(f"{checkpoint_dir(run_dir) / LATEST}: unreadable config in checkpoint "
-                              f"({first_line(exc)})") from None
+    """:class:`ConfigError` (one line) unless ``cfg`` is the config the checkpoint was trained with;
+    :class:`~po4ncpa_cli.io.run_dir.RecordedConfigError` if the checkpoint's config does not read."""
+    saved = read_config(payload["config_yaml"], f"{checkpoint_path(run_dir, 'latest')} (its config)", sections=())
     _refuse_other_run(run_dir, saved, cfg)
 
 
@@ -120,7 +119,8 @@ def check_existing_run(cfg: DictConfig, multirun: bool) -> None:
     """A training aimed at a directory that holds a run (a resume, a relaunch, a rerun sweep) must
     have that run's config; checked by the CLI before Hydra overwrites the run's ``.hydra/``. The
     run's config is read from its ``.hydra/config.yaml`` (plain YAML); the training checks it
-    again against the checkpoint (:func:`check_same_run`)."""
+    again against the checkpoint (:func:`check_same_run`).
+    :class:`~po4ncpa_cli.io.run_dir.RecordedConfigError` for a record that does not read."""
     try:
         target = resume_target(cfg)
         if target:
@@ -131,14 +131,10 @@ def check_existing_run(cfg: DictConfig, multirun: bool) -> None:
             run_dir = Path(str(cfg.hydra.run.dir))
     except Exception:  # a directory that needs run-time values: the training checks it
         return
-    saved_path = run_dir / ".hydra" / "config.yaml"
-    if not (checkpoint_dir(run_dir) / LATEST).is_file() or not saved_path.is_file():
+    saved_path = config_path(run_dir)
+    if not checkpoint_path(run_dir, "latest").is_file() or not saved_path.is_file():
         return
-    try:
-        saved = recorded_config(saved_path)
-    except Exception as exc:  # YAML errors come in several types
-        raise ConfigError(f"{saved_path}: unreadable config ({first_line(exc)})") from None
-    _refuse_other_run(run_dir, saved, cfg)
+    _refuse_other_run(run_dir, read_config(saved_path, saved_path, sections=()), cfg)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -186,7 +182,7 @@ def expand_resume(rest: list[str], overrides: list[str], multirun: bool) -> list
     run = Path(target).expanduser()
     check_resume_dir(run, target)
     saved: list = []
-    saved_path = run / ".hydra" / "overrides.yaml"
+    saved_path = overrides_path(run)
     if saved_path.is_file():
         import yaml
 
@@ -202,11 +198,11 @@ def expand_resume(rest: list[str], overrides: list[str], multirun: bool) -> list
     keep = [o for o in saved if override_key(o) not in given | set(RESUME_KEYS) | {"local"}
             and not override_key(o).startswith("hydra")]
     pinned = []
-    recorded = run / ".hydra" / "config.yaml"
+    recorded = config_path(run)
     if recorded.is_file():
         try:
-            recorded_cfg = recorded_config(recorded)
-        except Exception:  # an unreadable record: check_existing_run reports it with one line
+            recorded_cfg = read_config(recorded, recorded, sections=())
+        except RecordedConfigError:  # an unreadable record: check_existing_run reports it with one line
             recorded_cfg = None
         for key in MOVED_DEFAULTS:
             value = None if recorded_cfg is None else OmegaConf.select(recorded_cfg, key, default=None)
@@ -286,9 +282,9 @@ def remove_stale_files(run_dir: Path, keep_episode_files: list[str]) -> list[Pat
     """Temporary files of a killed writer, and episode files the checkpoint does not list (written
     after it, so written again by the resumed run); returns what was removed."""
     removed = []
-    for folder in (run_dir, checkpoint_dir(run_dir), run_dir / "episodes"):
+    for folder in (run_dir, checkpoint_dir(run_dir), episodes_dir(run_dir)):
         removed += [p for p in folder.glob("*.tmp-*") if p.is_file()]
-    removed += [p for p in (run_dir / "episodes").glob("train_*.h5") if p.name not in keep_episode_files]
+    removed += [p for p in episodes_dir(run_dir).glob("train_*.h5") if p.name not in keep_episode_files]
     for p in removed:
         p.unlink(missing_ok=True)
     return removed

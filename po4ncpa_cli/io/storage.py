@@ -484,3 +484,16 @@ def run_metadata(cfg, optics) -> dict[str, Any]:
     from ..config import to_yaml
 
     return {"config_yaml": to_yaml(cfg), "seed": int(cfg.seed), **episode_file_metadata(optics)}
+
+
+def file_sha256(path: Optional[Path]) -> str:
+    """SHA-256 of a file (a checkpoint), or ``"none"`` for a controller without one."""
+    import hashlib
+
+    if path is None:
+        return "none"
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

@@ -27,6 +27,27 @@ LOG_COLUMNS = ("episode", "frames", "phase", "mean_strehl", "mean_reward", "mean
                "episode_dynamics_s", "episode_policy_s", "val_strehl", "val_modal_rmse_nm", "val_reward")
 
 
+def batch_rows(res: dict[str, Any], episodes: Sequence[int], phase: str, losses: dict[str, float],
+               update_s: dict[str, float], train_s: float, frames: int) -> list[dict[str, Any]]:
+    """The rows of a batch of training ``episodes`` (``res``: their results, :func:`~po4ncpa_cli.runner.run_episodes`;
+    ``update_s``: the learning's ``dynamics_s`` and ``policy_s``; ``frames``: frames before the
+    batch). Times are the episode's share of the batch; ``wall_time_s`` and ``episode_io_s`` are
+    filled in once the batch is saved."""
+    n = len(episodes)
+    rows = []
+    for i, k in enumerate(episodes):
+        frames += int(res["strehl"].shape[1] - 1)
+        rows.append({"episode": k, "frames": frames, "phase": phase,
+                     "mean_strehl": float(res["strehl"][i, 1:].mean()),
+                     "mean_reward": float(res["reward"][i, 1:].mean()),
+                     "mean_residual_rms_nm": float(res["residual_rms"][i, 1:].mean() * 1e9), **losses,
+                     "wall_time_s": 0.0, "episode_sim_s": res["timing"]["simulation_s"] / n,
+                     "episode_agent_s": res["timing"]["agent_s"] / n, "episode_train_s": train_s / n,
+                     "episode_io_s": 0.0, "episode_dynamics_s": update_s["dynamics_s"] / n,
+                     "episode_policy_s": update_s["policy_s"] / n})
+    return rows
+
+
 def write_log(path: Path, rows: Sequence[dict[str, Any]]) -> Path:
     """The whole log, atomically (floats with 6 significant digits)."""
     buf = io.StringIO()

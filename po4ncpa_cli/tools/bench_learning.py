@@ -35,11 +35,12 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from ..commands.evaluate import evaluate_run as po4ncpa_evaluate
-from ..commands.evaluate import load_run_config
-from ..config import compose, recorded_config
+from ..config import compose
 from ..errors import ConfigError, UserError
-from ..io.checkpoint import BEST, LATEST, checkpoint_dir, load_checkpoint
+from ..evaluation import evaluate_run as po4ncpa_evaluate
+from ..evaluation import load_run_config
+from ..io.checkpoint import load_checkpoint
+from ..io.run_dir import checkpoint_path, read_config
 from ..io.storage import read_episodes, write_json_atomic
 from ..io.train_log import read_csv_columns
 from ..metrics import NM, mode_class_rms, modal_errors, retained
@@ -80,10 +81,10 @@ def time_split(log_path: Path) -> dict[str, float]:
     return out
 
 
-def evaluate_run(run_dir: Path, episodes: int, seed: int, checkpoint: str = LATEST, num_envs: Optional[int] = None,
+def evaluate_run(run_dir: Path, episodes: int, seed: int, checkpoint: str = "latest", num_envs: Optional[int] = None,
                  engine: Optional[str] = None, steps: Optional[int] = None) -> dict:
     """``po4ncpa evaluate`` of the run's agent and the baselines on episodes ``0 .. episodes - 1``
-    of seed ``seed``, each of ``steps`` commands (default: the training episodes' length;
+    of seed ``seed`` (``checkpoint``: latest | best), each of ``steps`` commands (default: the training episodes' length;
     ``DYNAMIC_EVAL_STEPS`` for dynamic NCPA), frames ``t < FIRST_KEPT_FRAME`` left out; the
     figures of each controller (:func:`controller_row`) and of the training."""
     run_dir = Path(run_dir)
@@ -93,13 +94,14 @@ def evaluate_run(run_dir: Path, episodes: int, seed: int, checkpoint: str = LATE
         steps = DYNAMIC_EVAL_STEPS if mode == "dynamic" else int(run_cfg.sim.episode_steps)
     overrides = [f"eval.{mode}.episodes={episodes}", f"eval.{mode}.steps={int(steps) + 1}",
                  f"eval.{mode}.discard={FIRST_KEPT_FRAME}", f"eval.seed={seed}", "eval.first_episode=0",
-                 f"evaluate.checkpoint={'latest' if checkpoint == LATEST else 'best'}", "evaluate.report=false",
+                 f"evaluate.checkpoint={checkpoint}", "evaluate.report=false",
                  "evaluate.progress_every_s=0"]
     overrides += [f"evaluate.batch_episodes={num_envs}"] if num_envs else []
     overrides += [f"evaluate.engine={engine}"] if engine else []
     eval_dir, summary = po4ncpa_evaluate(run_dir, overrides, log=lambda *a, **k: None)
-    payload = load_checkpoint(checkpoint_dir(run_dir) / checkpoint)
-    agent_cfg = recorded_config(payload["agent"]["agent_config_yaml"])
+    path = checkpoint_path(run_dir, checkpoint)
+    payload = load_checkpoint(path)
+    agent_cfg = read_config(payload["agent"]["agent_config_yaml"], f"{path} (its agent's config)", sections=())
     clip_m = float(agent_cfg.max_command) * payload["agent"]["action_scale"].numpy()
     noll = summary["noll_indices"]
     table = {}
@@ -108,7 +110,7 @@ def evaluate_run(run_dir: Path, episodes: int, seed: int, checkpoint: str = LATE
         table[name] = controller_row(summary["controllers"][name], eps, noll, clip_m if name == "po4ncpa" else None)
     trainer = payload["trainer"]
     log_path = run_dir / "train_log.csv"
-    return {"run": str(run_dir), "eval_dir": str(eval_dir), "checkpoint": checkpoint, "eval_seed": seed,
+    return {"run": str(run_dir), "eval_dir": str(eval_dir), "checkpoint": path.name, "eval_seed": seed,
             "eval_episodes": episodes, "eval_steps": int(steps), "eval_wall_s": float(summary["wall_time_s"]),
             "train_episodes": int(trainer.get("episode", 0)), "train_frames": int(trainer.get("frames", 0)),
             "train_wall_s": float(trainer.get("elapsed_s", 0.0)), "coronagraph": str(run_cfg.coronagraph.type),
@@ -195,7 +197,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             print(f"po4ncpa: error: {exc}", file=sys.stderr)
             return 2
         return 0
-    ckpt = LATEST if args.checkpoint == "latest" else BEST
     try:
         if args.run is None:
             from ..commands import train
@@ -213,7 +214,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             run_dir = train.run(cfg)
         else:
             run_dir = args.run
-        result = evaluate_run(run_dir, args.eval_episodes, args.eval_seed, ckpt, steps=args.eval_steps)
+        result = evaluate_run(run_dir, args.eval_episodes, args.eval_seed, args.checkpoint, steps=args.eval_steps)
     except (ConfigError, UserError) as exc:
         print(f"po4ncpa: error: {exc}", file=sys.stderr)
         return 2

@@ -35,8 +35,9 @@ from typing import Optional, Sequence
 
 import gymnasium as gym
 import numpy as np
-from ..config import recorded_config, validate
-from ..errors import UserError
+from ..config import validate
+from ..errors import ConfigError, UserError, first_line
+from ..io.run_dir import read_config
 from ..io.storage import read_episodes
 from ..sim.env import recorded_spec
 
@@ -80,10 +81,11 @@ def episode_buffers(paths: Sequence[Path | str]):
                 infos={k: np.asarray(ep[k]) for k in INFO_KEYS if k in ep}))
     if not buffers:
         raise ValueError("no episodes in the given files")
+    recorded = read_config(config, f"{paths[0]} (its config_yaml)")  # RecordedConfigError: unreadable, not po4ncpa's
     try:
-        validate(recorded_config(config))
-    except Exception as exc:  # YAML errors come in several types; ConfigError for a config that is not po4ncpa's
-        raise ValueError(f"{paths[0]}: its config_yaml is not a po4ncpa config ({str(exc).splitlines()[0]})") from None
+        validate(recorded)
+    except ConfigError as exc:
+        raise ValueError(f"{paths[0]}: its config_yaml is not a po4ncpa config ({first_line(exc)})") from None
     return buffers, recorded_spec(config, steps_per_episode), config
 
 
