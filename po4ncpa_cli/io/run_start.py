@@ -113,9 +113,7 @@ def find_start(cfg: DictConfig, train: TrainSpec, run_dir: Optional[Path] = None
     run_dir = _directory(target, train, run_dir)
     if target:
         check_resume_dir(run_dir, str(run_dir))
-    start = {"run_dir": run_dir, "episodes": train.episodes, "seed": int(cfg.seed),
-             "n_frames": section(cfg, "sim").episode_steps + 1,
-             "action_scale_screens": int(cfg.agent.action_scale_screens)}
+    start = {"run_dir": run_dir, "episodes": train.episodes, "seed": int(cfg.seed)}
     latest = checkpoint_path(run_dir, "latest")
     if latest.is_file():
         payload = load_checkpoint(latest)
@@ -124,8 +122,8 @@ def find_start(cfg: DictConfig, train: TrainSpec, run_dir: Optional[Path] = None
     if cfg.get("init"):
         init = Path(str(cfg.init))
         return RunStart(**start, init=init, init_path=init_checkpoint(init, train.init_checkpoint),
-                        init_replay=train.init_replay)
-    return RunStart(**start)
+                        init_replay=train.init_replay, n_frames=section(cfg, "sim").episode_steps + 1)
+    return RunStart(**start, action_scale_screens=int(cfg.agent.action_scale_screens))
 
 
 def restore(agent, payload: dict[str, Any], path: Path) -> TrainState:
