@@ -27,9 +27,12 @@ FLOORS = {
 
 
 def _part(module: str) -> str:
-    """``po4ncpa_cli.optics.system`` -> ``optics``; the package itself -> ``""``."""
+    """``po4ncpa_cli.optics.system`` -> ``optics``; the package itself, or a name it defines
+    (``from .. import __version__``), -> ``""``."""
     parts = module.split(".")
-    return parts[1] if len(parts) > 1 else ""
+    if len(parts) < 2 or not ((PACKAGE / parts[1]).is_dir() or (PACKAGE / f"{parts[1]}.py").is_file()):
+        return ""
+    return parts[1]
 
 
 def _imports(path: Path) -> list[tuple[str, int]]:
@@ -82,8 +85,8 @@ def test_nothing_imports_what_sits_above_it():
 
 
 def test_the_console_script_and_the_subcommands_are_imported_by_nobody_below():
-    """Nobody imports the console script; the subcommands are imported by it, the API, the tools
-    and each other only."""
+    """Nobody imports the console script; the subcommands are imported by it, the API and the
+    tools only (and by no other subcommand: :func:`test_no_subcommand_imports_another`)."""
     def wrong_import(here: str, name: str) -> bool:
         there = _part(name)
         return (there == "cli" and here != "cli") or \
@@ -150,3 +153,18 @@ def test_no_function_over_80_lines():
     assert not wrong, "\n".join(wrong)
     stale = sorted(LONG_FUNCTIONS_ALLOWED - set(long))
     assert not stale, f"no longer over {MAX_FUNCTION_LINES} lines, take off LONG_FUNCTIONS_ALLOWED: {stale}"
+
+
+def test_no_subcommand_imports_another():
+    """A subcommand (``commands/<name>.py``) imports no other subcommand: what two of them share
+    lives on a floor below (``evaluation.py``, ``io/``, ...). The package itself (``commands/__init__.py``:
+    ``subcommand_checks``, which the console script and the API call) imports no subcommand either,
+    and may be imported by them."""
+    wrong = []
+    for path in sorted((PACKAGE / "commands").glob("*.py")):
+        here = ".".join(path.relative_to(PACKAGE.parent).with_suffix("").parts).removesuffix(".__init__")
+        for name, line in _imports(path):
+            parts = name.split(".")
+            if len(parts) > 2 and parts[1] == "commands" and ".".join(parts[:3]) != here:
+                wrong.append(f"{path.relative_to(PACKAGE)}:{line} imports {name}")
+    assert not wrong, "\n".join(wrong)
