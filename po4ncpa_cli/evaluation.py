@@ -40,9 +40,11 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from .agents import UNTRAINED, AgentSpec, make_agent, make_baseline
+from .agents.settings import Po4ncpaSettings
 from .config import recorded_config, to_yaml
 from .devices import resolve_device
 from .errors import UserError, first_line
+from .evaluation_settings import EvalSettings, EvaluateSettings
 from .io.checkpoint import checkpoint_dir, load_agent
 from .io import summary as summary_layout
 from .io.resume import config_differences
@@ -68,13 +70,19 @@ class Protocol:
     @classmethod
     def from_config(cls, cfg: DictConfig) -> "Protocol":
         mode = str(cfg.ncpa.mode)
-        p = cfg.eval[mode]
-        seed = int(cfg.seed if cfg.eval.seed is None else cfg.eval.seed)
-        return cls(mode, int(p.episodes), int(p.steps), int(p.discard), seed, int(cfg.eval.first_episode))
+        ev = EvalSettings.from_config(cfg.eval, "eval")
+        p = ev.dynamic if mode == "dynamic" else ev.static
+        seed = int(cfg.seed) if ev.seed is None else ev.seed
+        return cls(mode, p.episodes, p.steps, p.discard, seed, ev.first_episode)
 
     @property
     def episode_indices(self) -> list[int]:
         return [self.first_episode + k for k in range(self.episodes)]
+
+
+def evaluate_settings(cfg: DictConfig) -> EvaluateSettings:
+    """The ``evaluate`` section of an evaluation's config as its typed record."""
+    return EvaluateSettings.from_config(cfg.evaluate, "evaluate")
 
 
 # --------------------------------------------------------------------------------------------
@@ -118,7 +126,7 @@ def controller_labels(cfg: DictConfig) -> list[str]:
     run (``run=none``, ``cfg.run`` None) ``agent`` is left out unless it needs no training.
     """
     labels: list[str] = []
-    for name in cfg.evaluate.controllers:
+    for name in evaluate_settings(cfg).controllers:
         if name == "agent" and cfg.get("run") is None and str(cfg.agent.name) not in UNTRAINED:
             continue
         label = str(cfg.agent.name) if name == "agent" else str(name)
@@ -134,9 +142,10 @@ def build_controllers(run_dir: Path, cfg: DictConfig, spec, device,
     with its own ``conf/agent/<name>.yaml``."""
     out: dict[str, Any] = {}
     checkpoint = None
+    settings = evaluate_settings(cfg)
     for label in controller_labels(cfg):
-        if label == str(cfg.agent.name) and "agent" in cfg.evaluate.controllers:
-            out[label], checkpoint = load_trained_agent(run_dir, cfg, spec, device, str(cfg.evaluate.checkpoint), run_cfg)
+        if label == str(cfg.agent.name) and "agent" in settings.controllers:
+            out[label], checkpoint = load_trained_agent(run_dir, cfg, spec, device, settings.checkpoint, run_cfg)
         else:
             out[label] = make_baseline(label, spec, device=device, seed=int(cfg.seed))
     return out, checkpoint
@@ -147,7 +156,7 @@ def build_controllers(run_dir: Path, cfg: DictConfig, spec, device,
 # --------------------------------------------------------------------------------------------
 def batch_episodes(cfg: DictConfig, protocol: Protocol) -> int:
     """Episodes simulated at once per controller."""
-    return min(int(cfg.evaluate.batch_episodes), protocol.episodes)
+    return min(evaluate_settings(cfg).batch_episodes, protocol.episodes)
 
 
 def _numpy(x) -> np.ndarray:
@@ -227,7 +236,7 @@ def simulate_batches(cfg: DictConfig, controllers: dict[str, Any], protocol: Pro
     if sim.num_envs != nc * nb:
         raise ValueError(f"simulator has {sim.num_envs} sub-environments; expected {nc} controllers x {nb} episodes")
     batches = episode_batches(cfg, protocol)
-    hook = NoiselessImages(protocol.discard, protocol.steps, nc, log, float(cfg.evaluate.get("progress_every_s", 60) or 0))
+    hook = NoiselessImages(protocol.discard, protocol.steps, nc, log, evaluate_settings(cfg).progress_every_s or 0.0)
     for bi, batch in enumerate(batches):
         if bi in skip:
             continue
@@ -386,7 +395,8 @@ def prepare_eval_dir(eval_dir: Path, cfg: DictConfig, overrides: Sequence[str]) 
     names = controller_labels(cfg)
     n_batches = len(episode_batches(cfg, Protocol.from_config(cfg)))
     done = [i for i in range(n_batches) if all(part_path(eval_dir, i, name).is_file() for name in names)]
-    if done and "agent" in cfg.evaluate.controllers and float(cfg.agent.get("dither_std", 0) or 0) > 0:
+    if (done and "agent" in evaluate_settings(cfg).controllers and cfg.agent.name == "po4ncpa"
+            and Po4ncpaSettings.from_config(cfg.agent, "agent").dither_std > 0):
         raise UserError(f"{eval_dir}: an evaluation of an agent with agent.dither_std > 0 cannot be resumed (its "
                         "dither draws from one random stream across batches); evaluate again into another "
                         "evaluate.out_dir")

@@ -19,7 +19,7 @@ FLOORS = {
     "sim": 4,
     "agents": 5,
     "runner": 6, "io": 6,
-    "evaluation": 7, "report": 7, "analysis": 7,
+    "evaluation": 7, "evaluation_settings": 7, "report": 7, "analysis": 7,
     "commands": 8,
     "tools": 9,
     "cli": 10, "api": 10,

@@ -6,6 +6,7 @@ from __future__ import annotations
 from ..errors import ConfigError
 from .base import Agent, AgentSpec
 from .baselines import Fitting, FittingDelay, OpenLoop
+from .settings import Po4ncpaSettings
 
 #: The baselines, by ``agent.name`` (each configured by ``conf/agent/<name>.yaml``).
 BASELINES = {"open_loop": OpenLoop, "fitting": Fitting, "fitting_delay": FittingDelay}
@@ -24,7 +25,7 @@ def make_agent(agent_cfg, spec: AgentSpec, device=None, seed: int = 0) -> Agent:
 
         return PhaseDiversity(spec, agent_cfg, device=device, seed=seed)
     if name == "po4ncpa":
-        if agent_cfg.get("dynamics", "cnn") == "optical":
+        if agent_cfg.get("dynamics", Po4ncpaSettings.RECORDED_BEFORE["dynamics"]) == "optical":
             from .po4ncpa_optical import OpticalPo4ncpa
 
             return OpticalPo4ncpa(spec, agent_cfg, device=device, seed=seed)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from .base import Agent
+from .settings import FittingDelaySettings
 
 
 class OpenLoop(Agent):
@@ -33,13 +34,16 @@ class FittingDelay(Agent):
     """Oracle integrator one frame late: ``a_t = a_{t-1} + gain (c_t - a_{t-1})``.
 
     ``c_t`` is the projection of the NCPA of the last observed frame and ``a_{t-1}`` the command
-    now on the DM; gain 1 (default) commands ``c_t`` (the paper's "fitting + delay").
+    now on the DM; gain 1 (``conf/agent/fitting_delay.yaml``) commands ``c_t`` (the paper's "fitting + delay").
     """
 
     name = "fitting_delay"
     oracle = True
 
+    def __init__(self, spec, cfg):
+        super().__init__(spec, cfg)
+        self.settings = FittingDelaySettings.from_config(cfg, "agent")
+
     def act(self, obs, info):
-        gain = float(self.cfg.gain) if self.cfg is not None and "gain" in self.cfg else 1.0
         dm = np.asarray(info["dm_coeffs"], dtype=float)
-        return dm + gain * (np.asarray(info["ncpa_coeffs"], dtype=float) - dm)
+        return dm + self.settings.gain * (np.asarray(info["ncpa_coeffs"], dtype=float) - dm)

@@ -50,71 +50,12 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from ..config.checks import MAX_STEPS, is_int
-from ..config.compose import close_key, leaf_paths
+from ..config.compose import leaf_paths
 from ..config.sections import section
 from ..errors import ConfigError
 from ..metrics import mode_classes
-from ..optics.model import FIELD_MODELS
 from .base import Agent, AgentSpec
-
-PREDICTIONS = ("auto", "none", "linear", "motion")
-
-
-def _int_in(lo: int, hi: int) -> tuple:
-    return (lambda v: is_int(v) and lo <= v <= hi), f"an integer in [{lo}, {hi}]"
-
-
-def _number_in(lo: float, hi: float, open_low: bool = False) -> tuple:
-    def ok(v) -> bool:
-        return isinstance(v, (int, float)) and not isinstance(v, bool) and (lo < v if open_low else lo <= v) and v <= hi
-    return ok, f"a number in {'(' if open_low else '['}{lo:g}, {hi:g}]"
-
-
-#: Every setting of ``conf/agent/phase_diversity.yaml`` (but ``name``) and what it may be:
-#: ``{key: (test(value), allowed)}``, read by :func:`settings_checks`.
-SETTINGS = {
-    "window": _int_in(0, 64),
-    "frame_decay": _number_in(0.0, 1.0, open_low=True),
-    "history": ((lambda v: isinstance(v, bool) or v == "auto"), "true, false or auto"),
-    "process_noise_scale": _number_in(0.0, 1e6),
-    "extra_modes": _int_in(0, 1000),
-    "field_model": ((lambda v: v in FIELD_MODELS), f"one of {', '.join(FIELD_MODELS)}"),
-    "outer_iterations": _int_in(1, 1000),
-    "iterations": _int_in(0, 1000),
-    "first_outer_iterations": _int_in(1, 1000),
-    "first_iterations": _int_in(0, 1000),
-    "first_starts": _int_in(1, 256),
-    "flip_restart": ((lambda v: isinstance(v, bool)), "true or false"),
-    "restart_chi2": _number_in(0.0, 1e12),
-    "prior_screens": _int_in(1, 100_000),
-    "prior_scale": _number_in(0.0, 1e6, open_low=True),
-    "probe_nm": _number_in(0.0, 1e4),
-    "gain": _number_in(0.0, 2.0, open_low=True),
-    "prediction": ((lambda v: v in PREDICTIONS), f"one of {', '.join(PREDICTIONS)}"),
-    "prediction_frames": _int_in(2, MAX_STEPS),
-    "motion_sequences": _int_in(1, 1000),
-    "motion_frames": _int_in(2, MAX_STEPS),
-    "model_system": ((lambda v: isinstance(v, (dict, DictConfig))), "a mapping of system keys, e.g. {dm: {gain: 1.0}}"),
-}
-
-
-def settings_checks(prefix: str, applies) -> list[tuple[str, object, str]]:
-    """Rows for :func:`po4ncpa_cli.config.checks.validate` of the phase-diversity settings under
-    ``prefix`` (``agent`` or ``agent.optical.observer``) when ``applies(cfg)``: one per setting, and
-    one for the mapping itself (its keys those of :data:`SETTINGS`, each misspelling named)."""
-    def known(mapping) -> bool:
-        unknown = [k for k in mapping if k not in SETTINGS and k != "name"]
-        if unknown:
-            guess = close_key(unknown[0], OmegaConf.create(dict.fromkeys(SETTINGS, 0)))
-            raise ConfigError(f"{prefix}.{unknown[0]} is not a setting of agent=phase_diversity ("
-                              + (f"did you mean {guess}? " if guess else "") + f"the settings: {', '.join(SETTINGS)})")
-        return True
-
-    rows = [(prefix, lambda v, c: not applies(c) or (isinstance(v, (dict, DictConfig)) and known(v)),
-             "a mapping of agent=phase_diversity settings")]
-    return rows + [(f"{prefix}.{key}", (lambda t: lambda v, c: not applies(c) or t(v))(test), allowed)
-                   for key, (test, allowed) in SETTINGS.items()]
+from .settings import PhaseDiversitySettings
 
 
 #: The sections of the system a controller's model may change (``agent.model_system``).
@@ -140,7 +81,8 @@ def model_system_config(system: DictConfig, overrides) -> DictConfig:
 
 
 class PhaseDiversity(Agent):
-    """Sequential phase-diversity controller; see the module docstring. ``cfg``: ``conf/agent/phase_diversity.yaml``."""
+    """Sequential phase-diversity controller; see the module docstring. ``cfg``: ``conf/agent/phase_diversity.yaml``,
+    read once into :attr:`settings` (:class:`~.settings.PhaseDiversitySettings`)."""
 
     name = "phase_diversity"
 
@@ -153,48 +95,47 @@ class PhaseDiversity(Agent):
 
         if spec.system is None:
             raise ConfigError("agent=phase_diversity needs the system's config (AgentSpec.system)")
-        self.window = int(cfg.window)
-        self.outer_iterations, self.iterations = int(cfg.outer_iterations), int(cfg.iterations)
-        self.first_outer_iterations, self.first_iterations = int(cfg.first_outer_iterations), int(cfg.first_iterations)
-        self.first_starts = int(cfg.first_starts)
-        self.flip_restart = bool(cfg.flip_restart)
-        self.gain = float(cfg.gain)
-        model_cfg = model_system_config(spec.system, cfg.get("model_system"))
+        self.settings = st = PhaseDiversitySettings.from_config(cfg, "agent")
+        self.window = st.window
+        self.outer_iterations, self.iterations = st.outer_iterations, st.iterations
+        self.first_outer_iterations, self.first_iterations = st.first_outer_iterations, st.first_iterations
+        self.first_starts = st.first_starts
+        self.flip_restart = st.flip_restart
+        self.gain = st.gain
+        model_cfg = model_system_config(spec.system, st.model_system)
         optics = OpticalSystem.from_config(model_cfg)
         if optics.n_modes != spec.n_modes or optics.image_shape != tuple(spec.image_shape):
             raise ConfigError(f"agent.model_system: the model has {optics.n_modes} modes and images "
                               f"{optics.image_shape}; the system {spec.n_modes} and {tuple(spec.image_shape)}")
-        self.model = OpticalModel(optics, n_extra=int(cfg.extra_modes), field=str(cfg.field_model),
+        self.model = OpticalModel(optics, n_extra=st.extra_modes, field=st.field_model,
                                   device="cpu" if device is None else device)
         m = self.model
         ncpa = section(model_cfg, "ncpa")
-        prediction = str(cfg.prediction)
         # auto: the motion model for dynamic NCPA (it needs a window), else the linear extrapolation
         auto = ("motion" if self.window >= 1 else "linear") if ncpa.mode == "dynamic" else "none"
-        self.prediction = auto if prediction == "auto" else prediction
-        self.prediction_frames = int(cfg.prediction_frames)
+        self.prediction = auto if st.prediction == "auto" else st.prediction
+        self.prediction_frames = st.prediction_frames
         #: ``prediction: motion``: the NCPA's motion model (forward ``(n, n)``, backward ``(window, n, n)``).
         self.forward = self.backward = None
         if self.prediction == "motion":
-            self._build_motion(optics, ncpa, cfg, seed)
-        self.frame_decay = float(cfg.frame_decay)
-        self.restart_chi2 = float(cfg.restart_chi2)
+            self._build_motion(optics, ncpa, seed)
+        self.frame_decay = st.frame_decay
+        self.restart_chi2 = st.restart_chi2
         camera = optics.camera
         self.background = float(camera.background_photons)
         self.offset = 0.0 if bool(camera.subtract_background) else self.background
         self.peak = m.peak_photons
-        std = estimate_mode_std(optics, ncpa, int(cfg.prior_screens), int(seed), modes=m.modes, stream=STREAM_PRIOR)
+        std = estimate_mode_std(optics, ncpa, st.prior_screens, int(seed), modes=m.modes, stream=STREAM_PRIOR)
         #: Prior RMS per modelled mode ``(n_total,)`` radians.
-        self.prior_std = torch.as_tensor(std * m.phase_per_m * float(cfg.prior_scale), dtype=torch.float64,
+        self.prior_std = torch.as_tensor(std * m.phase_per_m * st.prior_scale, dtype=torch.float64,
                                          device=m.device).clamp(min=1e-12)
         #: ``history``: frames that left the window are kept as linearised information (else forgotten).
-        history = cfg.history
-        self.history = self.prediction == "motion" if str(history) == "auto" else bool(history)
+        self.history = self.prediction == "motion" if st.history == "auto" else bool(st.history)
         self.change_var = self.rho = None
         if self.history and ncpa.mode == "dynamic" and self.forward is None:  # else the motion model moves it
-            change = estimate_mode_std(optics, ncpa, int(cfg.prior_screens), int(seed), modes=m.modes,
+            change = estimate_mode_std(optics, ncpa, st.prior_screens, int(seed), modes=m.modes,
                                        stream=STREAM_PRIOR, one_frame_change=True)
-            delta2 = torch.as_tensor((change * m.phase_per_m) ** 2 * float(cfg.process_noise_scale),
+            delta2 = torch.as_tensor((change * m.phase_per_m) ** 2 * st.process_noise_scale,
                                      dtype=torch.float64, device=m.device)
             self.change_var = delta2.clamp(min=1e-12)
             self.rho = (1 - delta2 / (2 * self.prior_std ** 2)).clamp(0.0, 1.0)
@@ -203,18 +144,18 @@ class PhaseDiversity(Agent):
         #: A known probe ``(n_modes,)`` metres on the commanded even modes (random signs, RMS
         #: ``probe_nm`` over them), added with alternating sign: diversity when the DM barely moves.
         self.probe = None
-        if float(cfg.probe_nm) > 0:
+        if st.probe_nm > 0:
             even_cmd = even[:m.n_commanded]
             signs = np.random.default_rng(np.random.SeedSequence([int(seed), STREAM_PRIOR, 2])).choice([-1.0, 1.0],
                                                                                                           m.n_commanded)
-            self.probe = np.where(even_cmd, signs, 0.0) * float(cfg.probe_nm) * 1e-9 / np.sqrt(even_cmd.sum())
+            self.probe = np.where(even_cmd, signs, 0.0) * st.probe_nm * 1e-9 / np.sqrt(even_cmd.sum())
         self.dm_gains = np.asarray(optics.dm_gains, dtype=float)
         self.seed = int(seed)
         #: Lost estimates replaced by a restart (since the controller was built).
         self.restarts = 0
         self.begin_episode(None, None)
 
-    def _build_motion(self, optics, ncpa, cfg, seed: int) -> None:
+    def _build_motion(self, optics, ncpa, seed: int) -> None:
         """The NCPA's motion as modal linear maps fitted on the model system's own frozen-flow
         sequences (:func:`~po4ncpa_cli.ncpa.statistics.estimate_motion`, a stream of their own)."""
         from ..ncpa.screens import STREAM_MOTION
@@ -225,17 +166,17 @@ class PhaseDiversity(Agent):
         if self.window < 1:
             raise ConfigError(f"agent.prediction=motion needs agent.window >= 1 (got {self.window}): the motion "
                               "model maps each frame of the window to the newest")
-        if int(cfg.motion_sequences) < 1 or int(cfg.motion_frames) <= self.window:
-            raise ConfigError(f"agent.motion_sequences={cfg.motion_sequences}, agent.motion_frames={cfg.motion_frames} "
+        st = self.settings
+        if st.motion_frames <= self.window:  # (at least one sequence: the range table's)
+            raise ConfigError(f"agent.motion_sequences={st.motion_sequences}, agent.motion_frames={st.motion_frames} "
                               f"are not allowed: at least 1 sequence of more than agent.window={self.window} frames")
         m = self.model
         # The maps act on radians: the same linear maps (the coefficients' units cancel).
         forward, backward, process = estimate_motion(optics, ncpa, m.modes, int(seed), STREAM_MOTION,
-                                                     int(cfg.motion_sequences), int(cfg.motion_frames),
-                                                     self.window - 1)
+                                                     st.motion_sequences, st.motion_frames, self.window - 1)
         self.forward = torch.as_tensor(forward, dtype=torch.float64, device=m.device)
         #: Covariance ``(n, n)`` radians^2 of the motion model's one-frame error (``history``'s process noise).
-        self.process = torch.as_tensor(process * m.phase_per_m ** 2 * float(cfg.process_noise_scale),
+        self.process = torch.as_tensor(process * m.phase_per_m ** 2 * st.process_noise_scale,
                                        dtype=torch.float64, device=m.device)
         #: Oldest first, as the window's frames: ``phi_s = backward_[k] phi_t`` for frame ``k`` of ``K``.
         self.backward = torch.as_tensor(backward[::-1].copy(), dtype=torch.float64, device=m.device)

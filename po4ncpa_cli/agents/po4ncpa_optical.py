@@ -42,6 +42,7 @@ Warm-up (``warmup_episodes``) and exploration noise on the increment are the CNN
 
 from __future__ import annotations
 
+import copy
 import json
 import time
 from typing import Any, Optional
@@ -58,6 +59,7 @@ from .calibration import fit_calibration, fit_registration
 from .imagination import Rollout, clip_command, member_disagreement, other_member, rollout_loss
 from .phase_diversity import PhaseDiversity
 from .po4ncpa import STREAM_AGENT, ScaledAgent, focal_mask, reward_region
+from .settings import Po4ncpaSettings
 
 #: Static NCPA: the mean of an episode's last this many estimates is taken as its NCPA.
 LATE_ESTIMATES = 5
@@ -97,7 +99,8 @@ def estimate_changes(u: torch.Tensor, k: int) -> torch.Tensor:
 
 class OpticalPo4ncpa(ScaledAgent):
     """PO4NCPA on the calibrated optical model; see the module docstring. ``cfg``: the ``agent``
-    config (``conf/agent/po4ncpa.yaml`` with ``dynamics: optical``); ``spec.system`` is needed."""
+    config (``conf/agent/po4ncpa.yaml`` with ``dynamics: optical``), read once into :attr:`settings`
+    (:class:`~.settings.Po4ncpaSettings`, its ``optical`` section); ``spec.system`` is needed."""
 
     name = "po4ncpa"
 
@@ -105,22 +108,22 @@ class OpticalPo4ncpa(ScaledAgent):
         super().__init__(spec, cfg)
         if spec.system is None:
             raise ValueError("agent.dynamics=optical needs the system's config (AgentSpec.system)")
+        self.settings = st = Po4ncpaSettings.from_config(cfg, "agent")
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.seed = int(seed)
         self.n_modes = int(spec.n_modes)
-        oc = cfg.optical
-        self.k = int(oc.policy_estimates)
-        self.leak = float(cfg.leak)
-        self.mask = focal_mask(tuple(spec.image_shape), None if cfg.obs_mask_radius is None else float(cfg.obs_mask_radius))
+        self.k = st.optical.policy_estimates
+        self.leak = st.leak
+        self.mask = focal_mask(tuple(spec.image_shape), st.obs_mask_radius)
         self.region = reward_region(spec, self.device)
         self.registration = None  # (rotation_deg, (shift_x, shift_y)) once fitted
         self._build_observer()
-        members = int(cfg.ensemble_size)
+        members = st.ensemble_size
         #: Calibrated DM gain per member and mode ``(members, n_modes)`` and flux ``(members,)``.
         self.gains = np.tile(self.nominal_gains, (members, 1))
         self.flux = np.ones(members)
         self.policy = EstimatePolicy(self.n_modes, self.k).to(self.device)
-        self.pol_opt = torch.optim.Adam(self.policy.parameters(), lr=float(cfg.policy_lr))
+        self.pol_opt = torch.optim.Adam(self.policy.parameters(), lr=st.policy_lr)
         self.rng = np.random.default_rng(np.random.SeedSequence([self.seed, STREAM_AGENT]))
         self.n_frames = n_frames
         self.action_scale = np.ones(self.n_modes) * float(spec.max_command_m) / 10.0
@@ -139,8 +142,8 @@ class OpticalPo4ncpa(ScaledAgent):
 
     # ---- the model and its observer ------------------------------------------------------------
     def _build_observer(self) -> None:
-        pd_cfg = OmegaConf.merge(agent_config("phase_diversity"), self.cfg.optical.observer, OBSERVER_FIXED)
-        model_system = OmegaConf.to_container(OmegaConf.create(self.cfg.get("model_system") or {}), resolve=True)
+        pd_cfg = OmegaConf.merge(agent_config("phase_diversity"), self.settings.optical.observer, OBSERVER_FIXED)
+        model_system = copy.deepcopy(self.settings.model_system)
         if self.registration is not None:
             rotation, shift = self.registration
             model_system.setdefault("coronagraph", {}).setdefault("lyot", {}).update(
@@ -150,7 +153,7 @@ class OpticalPo4ncpa(ScaledAgent):
         self.model = self.observer.model
         self.nominal_gains = np.asarray(self.observer.dm_gains, dtype=float).copy()
         self.nominal_peak = float(self.model.peak_photons)
-        window = int(pd_cfg.window)
+        window = self.observer.window
         #: The observer's motion model (``prediction: motion``, dynamic NCPA) or None.
         self.forward = None if self.observer.forward is None else self.observer.forward.float()
         # Frames between the newest frame and the NCPA an estimate is of: 0 with the motion model
@@ -188,13 +191,14 @@ class OpticalPo4ncpa(ScaledAgent):
         self._estimates.append(self.observer.c_hat.detach())
         dm = np.asarray(info["dm_coeffs"], dtype=float)
         b = len(dm)
-        max_command = float(self.cfg.max_command)
+        st = self.settings
+        max_command = st.max_command
         if self.in_warmup:
             # Probes for the calibration: warmup_std action-scale units per mode, at least
             # optical.warmup_floor_nm (a weak mode's gain is identifiable only from commands well
             # above the noise), not clipped to max_command (the DM's stroke still holds).
-            floor = float(self.cfg.optical.warmup_floor_nm) * 1e-9 / self.action_scale
-            a_norm = self.rng.normal(0.0, 1.0, (b, self.n_modes)) * np.maximum(float(self.cfg.warmup_std), floor)
+            floor = st.optical.warmup_floor_nm * 1e-9 / self.action_scale
+            a_norm = self.rng.normal(0.0, 1.0, (b, self.n_modes)) * np.maximum(st.warmup_std, floor)
             return np.clip(a_norm * self.action_scale, -self.spec.max_command_m, self.spec.max_command_m)
         a_prev = self._to_norm(dm).astype(np.float64)
         recent = torch.stack(self._estimates[-self.k:], 1)
@@ -223,7 +227,7 @@ class OpticalPo4ncpa(ScaledAgent):
                "estimates": torch.stack(self._estimates, 1)[:n].cpu().numpy().astype(np.float32)}
         if self.n_frames is None:
             self.n_frames = frames
-        cap = int(self.cfg.replay_capacity)
+        cap = self.settings.replay_capacity
         for key, value in new.items():
             held = self.replay.get(key)
             self.replay[key] = (value if held is None else np.concatenate([held, value]))[-cap:]
@@ -233,13 +237,13 @@ class OpticalPo4ncpa(ScaledAgent):
         """Fit the ensemble's calibrations (and, the first time with ``optical.registration``, the
         Lyot stop's registration) on the last ``optical.calibration_episodes`` episodes; returns the
         members' mean reduced chi-square."""
-        oc = self.cfg.optical
-        L = int(oc.calibration_episodes)
+        oc = self.settings.optical
+        L = oc.calibration_episodes
         frames, commands = self.replay["frames"][-L:], self.replay["commands"][-L:]
         estimates = self.replay["estimates"][-L:]
         background, offset = self.observer.background, self.observer.offset
-        iterations = int(oc.calibration_iterations)
-        if bool(oc.registration) and self.registration is None:
+        iterations = oc.calibration_iterations
+        if oc.registration and self.registration is None:
             reg = fit_registration(self.model.optics, frames, commands, background, offset, n_extra=self.model.n_extra,
                                    iterations=iterations, device=self.model.device)
             self.registration = (reg.rotation_deg, reg.shift)
@@ -250,7 +254,7 @@ class OpticalPo4ncpa(ScaledAgent):
             # absorbs any DM gain, a - g c = (a + d c) - (g + d) c)
             block = 4
         T1 = frames.shape[1]
-        size = T1 if block is None else int(block)
+        size = T1 if block is None else block
         n_blocks = -(-T1 // size)
         # With the motion model each frame of a block sees the block's last frame's aberration moved
         # back by the model, which starts at the observer's estimate of that frame; without it the
@@ -297,7 +301,7 @@ class OpticalPo4ncpa(ScaledAgent):
         """Member ``member``'s observation ``(B, ny, nx)`` of residuals ``(B, n_total)`` radians."""
         flux = float(self.flux[member])
         img = flux * (self.model.images(residual).float() - self.reference)
-        o = float(self.cfg.obs_scale) * img * self.mask_t
+        o = self.settings.obs_scale * img * self.mask_t
         return o.reshape((-1,) + tuple(self.spec.image_shape))
 
     def _truth(self, est: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
@@ -310,11 +314,11 @@ class OpticalPo4ncpa(ScaledAgent):
 
     def policy_step(self) -> tuple[float, Rollout]:
         """One Adam step of the policy through imagined rollouts of the calibrated model."""
-        cfg = self.cfg
-        horizon = int(self.rng.integers(int(cfg.h_min), int(cfg.h_max) + 1))
+        st = self.settings
+        horizon = int(self.rng.integers(st.h_min, st.h_max + 1))
         est_all, cmd_all = self.replay["estimates"], self.replay["commands"]
         T = est_all.shape[1]
-        B = int(cfg.minibatch)
+        B = st.minibatch
         ep = self.rng.integers(0, len(est_all), B)
         # Starts after the first frames' transient (the frames the metrics leave out, and the
         # policy's history of estimates inside them), early enough for the rollout's truth.
@@ -327,31 +331,30 @@ class OpticalPo4ncpa(ScaledAgent):
         members = len(self.gains)
         gains = torch.as_tensor(self.gains * self.action_scale * self.model.phase_per_m, dtype=torch.float32, device=dev)
         out = Rollout()
-        max_command = float(cfg.max_command)
-        straight = cfg.get("clip_gradient", "zero") == "straight_through"
+        straight = st.clip_gradient == "straight_through"
         for h in range(horizon):
             now = steps + h
             window = torch.stack([est[torch.arange(B), torch.clamp(now - j, min=0)] for j in range(self.k - 1, -1, -1)], 1)
             delta = self._delta(window, a)
-            a = clip_command(self.leak * a + delta, max_command, straight)
+            a = clip_command(self.leak * a + delta, st.max_command, straight)
             phi = self._truth(est, now + 1)
             member = int(self.rng.integers(members))
             extra = torch.zeros((B, self.model.n_extra), device=dev)
             shape = lambda g: torch.cat([a * g, extra], dim=1)  # noqa: E731
             o = self._images(phi - shape(gains[member]), member)
-            if float(cfg.disagreement_penalty) > 0 and members > 1:
+            if st.disagreement_penalty > 0 and members > 1:
                 other = other_member(self.rng, members, member)
                 out.disagreements.append(member_disagreement(o, self._images(phi - shape(gains[other]), other)))
             out.predictions.append(o)
             out.increments.append(delta)
             out.commands.append(a)
             out.members.append(member)
-        loss = rollout_loss(out, float(cfg.action_penalty), str(cfg.policy_objective), float(cfg.command_penalty),
-                            float(cfg.disagreement_penalty) if out.disagreements else 0.0, region=self.region)
+        loss = rollout_loss(out, st.action_penalty, st.policy_objective, st.command_penalty,
+                            st.disagreement_penalty if out.disagreements else 0.0, region=self.region)
         self.pol_opt.zero_grad(set_to_none=True)
         loss.backward()
-        if cfg.grad_clip:
-            torch.nn.utils.clip_grad_norm_(self.policy.parameters(), float(cfg.grad_clip))
+        if st.grad_clip:
+            torch.nn.utils.clip_grad_norm_(self.policy.parameters(), st.grad_clip)
         self.pol_opt.step()
         self.counters["policy_steps"] += 1
         return float(loss.detach()) / horizon, out
@@ -362,15 +365,15 @@ class OpticalPo4ncpa(ScaledAgent):
         ``dynamics_loss``: the last calibration's mean reduced chi-square (NaN before the first)."""
         if not self.replay:
             raise RuntimeError("update() before any episode was added")
-        warm = int(self.cfg.warmup_episodes)
-        every = int(self.cfg.optical.calibrate_every)
+        warm = self.settings.warmup_episodes
+        every = self.settings.optical.calibrate_every
         t0 = time.perf_counter()
         seen, before = self.episodes_seen, self.episodes_seen - n_episodes
         due = seen >= warm and (not self.calibrations or (every > 0 and seen // every > before // every))
         if due:
             self.calibrate()
         t1 = time.perf_counter()
-        pol = [self.policy_step()[0] for _ in range(int(self.cfg.policy_iters) * n_episodes)]
+        pol = [self.policy_step()[0] for _ in range(self.settings.policy_iters * n_episodes)]
         self.last_update_s = {"dynamics_s": t1 - t0, "policy_s": time.perf_counter() - t1}
         chi2 = float(np.mean(self.calibrations[-1]["reduced_chi2"])) if self.calibrations else float("nan")
         return {"dynamics_loss": chi2, "policy_loss": float(np.mean(pol)) if pol else float("nan")}

@@ -37,14 +37,13 @@ from typing import Any, Iterator, Optional, Sequence
 
 from omegaconf import DictConfig, OmegaConf
 
-from ..agents import UNTRAINED
-from ..agents.phase_diversity import settings_checks
+from ..agents.settings import PhaseDiversitySettings
 from ..config import compose, recorded_config, validate
 from ..config.budget import check_memory
-from ..config.checks import MAX_BATCH, MAX_EPISODES, MAX_SEED, MAX_STEPS, is_int
 from ..config.sections import section
 from ..errors import ConfigError, UserError, exit_on_error, first_line
 from ..evaluation import Protocol, batch_episodes, controller_labels, evaluate
+from ..evaluation_settings import EVALUATION_CHECKS
 from ..io.checkpoint import SYSTEM_SECTIONS, load_checkpoint
 from ..io.resume import flock_dir, hydra_quote, resolve_latest
 from ..report.markdown import find_training_log, worse_than_open_loop, write_report
@@ -80,25 +79,9 @@ def new_eval_dir(parent: Path) -> Path:
 # --------------------------------------------------------------------------------------------
 # Configuration
 # --------------------------------------------------------------------------------------------
-EXTRA_CHECKS = [
-    ("eval.static.episodes", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
-    ("eval.dynamic.episodes", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
-    ("eval.static.steps", lambda v, c: is_int(v) and 2 <= v <= MAX_STEPS, f"an integer in [2, {MAX_STEPS}]"),
-    ("eval.dynamic.steps", lambda v, c: is_int(v) and 2 <= v <= MAX_STEPS, f"an integer in [2, {MAX_STEPS}]"),
-    ("eval.static.discard", lambda v, c: is_int(v) and 0 <= v < c.eval.static.steps,
-     "an integer in [0, eval.static.steps)"),
-    ("eval.dynamic.discard", lambda v, c: is_int(v) and 0 <= v < c.eval.dynamic.steps,
-     "an integer in [0, eval.dynamic.steps)"),
-    ("eval.seed", lambda v, c: v is None or (is_int(v) and 0 <= v < MAX_SEED), "null or a non-negative integer below 2**63"),
-    ("eval.first_episode", lambda v, c: is_int(v) and 0 <= v < MAX_SEED, "a non-negative integer below 2**63"),
-    ("evaluate.batch_episodes", lambda v, c: is_int(v) and 1 <= v <= MAX_BATCH, f"an integer in [1, {MAX_BATCH}]"),
-    ("evaluate.out_dir", lambda v, c: v is None or (isinstance(v, (str, int)) and not isinstance(v, bool)
-                                                    and str(v).strip() != ""), "null or a directory path"),
-    ("evaluate.engine", lambda v, c: v in (None, "hcipy", "torch"), "null, hcipy or torch"),
-    ("evaluate.controllers", lambda v, c: len(v) >= 1 and len(set(v)) == len(v)
-     and all(x in ("agent", *UNTRAINED) for x in v),
-     f"a non-empty list of distinct names from: agent, {', '.join(UNTRAINED)}"),
-] + settings_checks("agent", lambda c: c.agent.name == "phase_diversity")
+#: The protocol's and the command's range rows, and the phase-diversity controller's settings
+#: when it is the agent (``agent=phase_diversity``).
+EXTRA_CHECKS = EVALUATION_CHECKS + PhaseDiversitySettings.checks("agent", lambda c: c.agent.name == "phase_diversity")
 
 
 def load_run_config(run_dir) -> DictConfig:
