@@ -111,7 +111,7 @@ class ScaledAgent(Agent):
     :class:`~.po4ncpa_optical.OpticalPo4ncpa`, the optical model): commands in action-scale
     units and the exploration schedule of the module docstring. Subclasses set ``settings``
     (their :class:`~.settings.Po4ncpaSettings`), ``n_modes``, ``rng``, ``explore``,
-    ``episodes_seen``, ``action_scale`` and ``scale_set``."""
+    ``episodes_seen``, ``action_scale``, ``scale_set``, ``policy``, ``pol_opt`` and ``counters``."""
 
     settings: Po4ncpaSettings
 
@@ -165,6 +165,14 @@ class ScaledAgent(Agent):
         self.episodes_seen = int(state["episodes_seen"])
         self.counters = {k: int(v) for k, v in state["counters"].items()}
         self.n_frames = None if int(state["n_frames"]) < 0 else int(state["n_frames"])
+
+    # ---- learning ------------------------------------------------------------------------------
+    def _step_policy(self) -> None:
+        """The policy's Adam step on its gradient (clipped to ``grad_clip`` if set), counted."""
+        if self.settings.grad_clip:
+            torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.settings.grad_clip)
+        self.pol_opt.step()
+        self.counters["policy_steps"] += 1
 
     # ---- exploration --------------------------------------------------------------------------------
     @property
@@ -327,10 +335,7 @@ class Po4ncpaAgent(ScaledAgent):
             loss.backward()
         finally:
             self.dynamics.requires_grad_(True)
-        if st.grad_clip:
-            torch.nn.utils.clip_grad_norm_(self.policy.parameters(), st.grad_clip)
-        self.pol_opt.step()
-        self.counters["policy_steps"] += 1
+        self._step_policy()
         return float(loss.detach()) / horizon, rollout
 
     def update(self, n_episodes: int = 1) -> dict[str, float]:

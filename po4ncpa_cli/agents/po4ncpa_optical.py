@@ -353,10 +353,7 @@ class OpticalPo4ncpa(ScaledAgent):
                             st.disagreement_penalty if out.disagreements else 0.0, region=self.region)
         self.pol_opt.zero_grad(set_to_none=True)
         loss.backward()
-        if st.grad_clip:
-            torch.nn.utils.clip_grad_norm_(self.policy.parameters(), st.grad_clip)
-        self.pol_opt.step()
-        self.counters["policy_steps"] += 1
+        self._step_policy()
         return float(loss.detach()) / horizon, out
 
     def update(self, n_episodes: int = 1) -> dict[str, float]:

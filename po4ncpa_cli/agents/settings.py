@@ -302,8 +302,8 @@ class Po4ncpaSettings(SettingsRecord):
 
     @classmethod
     def checks(cls, prefix: str = "agent", applies=None) -> list[Row]:
-        """The agent section's rows, applied when ``agent.name`` is po4ncpa (``applies`` is
-        theirs: this section is always ``agent``), then, under ``dynamics: optical``, those of
+        """The agent section's rows, applied when ``agent.name`` is po4ncpa (``applies`` is not
+        taken: these are the conditions), then, under ``dynamics: optical``, those of
         ``agent.optical`` and of its observer."""
         def po4ncpa(c) -> bool:
             return c.agent.name == "po4ncpa"
