@@ -167,7 +167,7 @@ class PhaseDiversity(Agent):
             raise ConfigError(f"agent.prediction=motion needs agent.window >= 1 (got {self.window}): the motion "
                               "model maps each frame of the window to the newest")
         st = self.settings
-        if st.motion_frames <= self.window:  # (at least one sequence: the range table's)
+        if st.motion_frames <= self.window:  # (motion_sequences >= 1: the range table checks it)
             raise ConfigError(f"agent.motion_sequences={st.motion_sequences}, agent.motion_frames={st.motion_frames} "
                               f"are not allowed: at least 1 sequence of more than agent.window={self.window} frames")
         m = self.model
