@@ -390,40 +390,51 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
         release_claim()  # main() may run again in this process (tests, scripts)
 
 
+def _without_subcommand(args: list[str]) -> None:
+    """``po4ncpa``, ``po4ncpa --help``, ``--version``, a shell-completion flag or an unknown
+    subcommand: the usage, the version or one line; exits."""
+    if args and args[0] in ("-h", "--help"):
+        print(usage())
+        sys.exit(0)
+    if args and args[0] == "--version":
+        from . import __version__
+
+        print(f"po4ncpa {__version__}")
+        sys.exit(0)
+    if args and args[0] in _COMPLETION_FLAGS:
+        fail(COMPLETION_REFUSED)
+    if args:
+        print(f"po4ncpa: error: unknown subcommand {args[0]!r}; choose one of: {', '.join(SUBCOMMANDS)}", file=sys.stderr)
+    print(usage(), file=sys.stderr)
+    sys.exit(EXIT_USAGE)
+
+
+def _subcommand_help(sub: str) -> None:
+    """``po4ncpa <sub> --help``, ours: the groups this subcommand reads, each key's documentation; exits."""
+    from .config.help import help_text
+
+    try:
+        print(help_text(sub, SUBCOMMANDS[sub]))
+    except BrokenPipeError:  # piped into `head`: stop quietly
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    except (ConfigError, UserError) as exc:  # e.g. a broken site config (conf/local/default.yaml)
+        fail(str(exc))
+    sys.exit(0)
+
+
 def _main(argv: Optional[Sequence[str]] = None) -> None:
     from .io.resume import check_existing_run, claim_run_dir, expand_resume, release_claim
 
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] not in SUBCOMMANDS:
-        if args and args[0] in ("-h", "--help"):
-            print(usage())
-            sys.exit(0)
-        if args and args[0] == "--version":
-            from importlib.metadata import version
-
-            print(f"po4ncpa {version('po4ncpa')}")
-            sys.exit(0)
-        if args and args[0] in _COMPLETION_FLAGS:
-            fail(COMPLETION_REFUSED)
-        if args:
-            print(f"po4ncpa: error: unknown subcommand {args[0]!r}; choose one of: {', '.join(SUBCOMMANDS)}", file=sys.stderr)
-        print(usage(), file=sys.stderr)
-        sys.exit(EXIT_USAGE)
+        _without_subcommand(args)
     sub, rest = args[0], args[1:]
     try:
         check_flags(rest)
     except UserError as exc:
         fail(str(exc))
-    if "--help" in rest or "-h" in rest:  # ours: the groups this subcommand reads, each key's documentation
-        from .config.help import help_text
-
-        try:
-            print(help_text(sub, SUBCOMMANDS[sub]))
-        except BrokenPipeError:  # piped into `head`: stop quietly
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        except (ConfigError, UserError) as exc:  # e.g. a broken site config (conf/local/default.yaml)
-            fail(str(exc))
-        sys.exit(0)
+    if "--help" in rest or "-h" in rest:
+        _subcommand_help(sub)
     overrides, multirun, runs_job = split_overrides(rest)
     if sub == "evaluate" and not multirun and _asks_job_config(rest):
         _print_evaluation_config(overrides)
