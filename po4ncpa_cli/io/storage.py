@@ -65,7 +65,7 @@ import os
 from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Iterator, Mapping, Optional, Sequence
+from typing import Any, Iterator, Mapping, NamedTuple, Optional, Sequence
 
 import h5py
 import numpy as np
@@ -84,58 +84,77 @@ LIBVER = ("v108", "v108")
 #: Milliarcseconds per radian (separations on sky).
 MAS_PER_RAD = 180 / np.pi * 3.6e6
 REQUIRED_DATASETS = ("images", "dm_coeffs", "ncpa_coeffs", "strehl", "reward")
-#: The ``units`` attribute of each dataset ("1": dimensionless), as in schema version 1.
-UNITS = {"images": "photons per pixel", "dm_coeffs": "m", "actions": "m", "ncpa_coeffs": "m", "strehl": "1",
-         "reward": "1", "residual_rms": "m", "time": "s", "mean_psf": "photons per pixel",
-         "mean_image_noiseless": "photons per pixel", "final_psf": "photons per pixel",
-         "final_image_noiseless": "photons per pixel", "noll_indices": "1", "separation_lambda_d": "lambda/D",
-         "x_lambda_d": "lambda/D", "y_lambda_d": "lambda/D", "x_mas": "mas", "y_mas": "mas", "modes": "1",
-         "pupil": "1", "lyot_stop": "1", "pupil_x_m": "m", "pupil_y_m": "m"}
+
+
+class DatasetSpec(NamedTuple):
+    """One dataset of the layout: ``units`` (this layout's form, "1" dimensionless), ``dims`` its
+    HDF5 dimension labels (one per axis), ``description`` its ``description`` attribute."""
+    units: str
+    dims: tuple[str, ...]
+    description: str
+
+
 #: ``units`` in the form ``astropy.units.Unit`` parses ("lambda/D" is written per file as the
 #: angle one lambda/D is, in mas: :func:`astropy_units`).
 ASTROPY_UNITS = {"photons per pixel": "ph / pix", "1": "", "m": "m", "s": "s", "mas": "mas", "": ""}
-#: The ``description`` attribute of each dataset.
-DESCRIPTIONS = {
-    "images": "observed frames: photons per pixel per frame; the known mean background subtracted when the "
-              "config_yaml's camera.subtract_background is true (the default), its shot noise kept",
-    "dm_coeffs": "the DM's shape during each frame, metres of RMS OPD per orthonormal mode (/system/modes); "
-                 "the commands times the DM gains (the commands themselves without a gain error)",
-    "actions": "the command computed from frame t, on the DM (clipped) during frame t + 1, metres per mode",
-    "ncpa_coeffs": "weighted least-squares projection of each frame's NCPA (plus the low-wind effect, if on) on "
-                   "/system/modes, metres per mode",
-    "strehl": "exact Strehl of each frame's whole residual phase, |sum A exp(i phi)|^2 / |sum A|^2",
-    "reward": "each frame's reward; reward[t + 1] is what actions[t] earned",
-    "residual_rms": "RMS OPD of each frame's whole residual (NCPA - DM, fitting error included, piston removed)",
-    "time": "time of each frame since the reset",
-    "mean_psf": "noise-free non-coronagraphic PSF, mean over the retained frames (t >= protocol discard)",
-    "mean_image_noiseless": "noise-free coronagraphic science image without background, mean over the retained "
-                            "frames (t >= protocol discard)",
-    "final_psf": "noise-free non-coronagraphic PSF of the last frame",
-    "final_image_noiseless": "noise-free coronagraphic science image of the last frame, without background",
-    "noll_indices": "Noll index of each mode: the mode axis of the *_coeffs datasets and of modes",
-    "separation_lambda_d": "distance of each detector pixel centre to the optical axis",
-    "x_lambda_d": "detector pixel-centre x coordinate (columns of the images), from the optical axis",
-    "y_lambda_d": "detector pixel-centre y coordinate (rows of the images), from the optical axis",
-    "x_mas": "detector pixel-centre x coordinate on sky, from the optical axis",
-    "y_mas": "detector pixel-centre y coordinate on sky, from the optical axis",
-    "modes": "orthonormal DM modes on the pupil grid (zero where the pupil transmits nothing): the OPD in metres "
-             "of coefficients c (n_modes,) in metres is c @ modes.reshape(n_modes, -1); orthonormal under the "
-             "weights pupil / pupil.sum()",
-    "pupil": "pupil amplitude transmission (grey edges, spiders): the weights of the modal projection",
-    "lyot_stop": "Lyot stop amplitude transmission",
-    "pupil_x_m": "pupil-grid pixel-centre x coordinate (columns of modes, pupil, lyot_stop)",
-    "pupil_y_m": "pupil-grid pixel-centre y coordinate (rows of modes, pupil, lyot_stop)",
-}
-#: HDF5 dimension labels of each dataset, one per axis.
-DIMENSIONS = {
-    "images": ("frame", "y", "x"), "dm_coeffs": ("frame", "mode"), "actions": ("frame", "mode"),
-    "ncpa_coeffs": ("frame", "mode"), "strehl": ("frame",), "reward": ("frame",), "residual_rms": ("frame",),
-    "time": ("frame",), "mean_psf": ("y", "x"), "mean_image_noiseless": ("y", "x"), "final_psf": ("y", "x"),
-    "final_image_noiseless": ("y", "x"), "noll_indices": ("mode",), "separation_lambda_d": ("y", "x"),
-    "x_lambda_d": ("x",), "y_lambda_d": ("y",), "x_mas": ("x",), "y_mas": ("y",),
-    "modes": ("mode", "pupil_y", "pupil_x"),
-    "pupil": ("pupil_y", "pupil_x"), "lyot_stop": ("pupil_y", "pupil_x"), "pupil_x_m": ("pupil_x",),
-    "pupil_y_m": ("pupil_y",),
+#: Every dataset of the layout: its ``units`` attribute ("1": dimensionless; as in schema version 1),
+#: its HDF5 dimension labels (one per axis) and its ``description`` attribute.
+DATASETS: dict[str, DatasetSpec] = {
+    "images": DatasetSpec("photons per pixel", ("frame", "y", "x"),
+                        "observed frames: photons per pixel per frame; the known mean background subtracted when "
+                        "the config_yaml's camera.subtract_background is true (the default), its shot noise kept"),
+    "dm_coeffs": DatasetSpec("m", ("frame", "mode"),
+                        "the DM's shape during each frame, metres of RMS OPD per orthonormal mode "
+                        "(/system/modes); the commands times the DM gains (the commands themselves without a gain "
+                        "error)"),
+    "actions": DatasetSpec("m", ("frame", "mode"),
+                        "the command computed from frame t, on the DM (clipped) during frame t + 1, metres per "
+                        "mode"),
+    "ncpa_coeffs": DatasetSpec("m", ("frame", "mode"),
+                        "weighted least-squares projection of each frame's NCPA (plus the low-wind effect, if on) "
+                        "on /system/modes, metres per mode"),
+    "strehl": DatasetSpec("1", ("frame",),
+                        "exact Strehl of each frame's whole residual phase, |sum A exp(i phi)|^2 / |sum A|^2"),
+    "reward": DatasetSpec("1", ("frame",),
+                        "each frame's reward; reward[t + 1] is what actions[t] earned"),
+    "residual_rms": DatasetSpec("m", ("frame",),
+                        "RMS OPD of each frame's whole residual (NCPA - DM, fitting error included, piston "
+                        "removed)"),
+    "time": DatasetSpec("s", ("frame",),
+                        "time of each frame since the reset"),
+    "mean_psf": DatasetSpec("photons per pixel", ("y", "x"),
+                        "noise-free non-coronagraphic PSF, mean over the retained frames (t >= protocol discard)"),
+    "mean_image_noiseless": DatasetSpec("photons per pixel", ("y", "x"),
+                        "noise-free coronagraphic science image without background, mean over the retained frames "
+                        "(t >= protocol discard)"),
+    "final_psf": DatasetSpec("photons per pixel", ("y", "x"),
+                        "noise-free non-coronagraphic PSF of the last frame"),
+    "final_image_noiseless": DatasetSpec("photons per pixel", ("y", "x"),
+                        "noise-free coronagraphic science image of the last frame, without background"),
+    "noll_indices": DatasetSpec("1", ("mode",),
+                        "Noll index of each mode: the mode axis of the *_coeffs datasets and of modes"),
+    "separation_lambda_d": DatasetSpec("lambda/D", ("y", "x"),
+                        "distance of each detector pixel centre to the optical axis"),
+    "x_lambda_d": DatasetSpec("lambda/D", ("x",),
+                        "detector pixel-centre x coordinate (columns of the images), from the optical axis"),
+    "y_lambda_d": DatasetSpec("lambda/D", ("y",),
+                        "detector pixel-centre y coordinate (rows of the images), from the optical axis"),
+    "x_mas": DatasetSpec("mas", ("x",),
+                        "detector pixel-centre x coordinate on sky, from the optical axis"),
+    "y_mas": DatasetSpec("mas", ("y",),
+                        "detector pixel-centre y coordinate on sky, from the optical axis"),
+    "modes": DatasetSpec("1", ("mode", "pupil_y", "pupil_x"),
+                        "orthonormal DM modes on the pupil grid (zero where the pupil transmits nothing): the OPD "
+                        "in metres of coefficients c (n_modes,) in metres is c @ modes.reshape(n_modes, -1); "
+                        "orthonormal under the weights pupil / pupil.sum()"),
+    "pupil": DatasetSpec("1", ("pupil_y", "pupil_x"),
+                        "pupil amplitude transmission (grey edges, spiders): the weights of the modal projection"),
+    "lyot_stop": DatasetSpec("1", ("pupil_y", "pupil_x"),
+                        "Lyot stop amplitude transmission"),
+    "pupil_x_m": DatasetSpec("m", ("pupil_x",),
+                        "pupil-grid pixel-centre x coordinate (columns of modes, pupil, lyot_stop)"),
+    "pupil_y_m": DatasetSpec("m", ("pupil_y",),
+                        "pupil-grid pixel-centre y coordinate (rows of modes, pupil, lyot_stop)"),
 }
 #: The /system datasets that are dimension scales, for each label (an evaluation episode's
 #: ``time`` is the scale of its own frame axis).
@@ -314,12 +333,16 @@ def _dataset(group, name: str, value, lambda_over_d_mas: Optional[float] = None)
         per_row = int(np.prod(array.shape[1:]))
         rows = max(1, min(array.shape[0], CHUNK_ELEMENTS // max(per_row, 1)))
         options = {"chunks": (rows, *array.shape[1:]), "compression": "gzip", "compression_opts": 4, "shuffle": True}
+    if name not in DATASETS:
+        raise ValueError(f"dataset {name!r} is not in the episode layout (io/storage.DATASETS): "
+                         "give it units, dimension labels and a description there")
+    spec = DATASETS[name]
     ds = group.create_dataset(name, data=array, **options)
-    units = UNITS.get(name, "")
+    units = spec.units
     ds.attrs["units"] = units
     ds.attrs["units_astropy"] = astropy_units(units, lambda_over_d_mas)
-    ds.attrs["description"] = DESCRIPTIONS.get(name, "")
-    labels = DIMENSIONS.get(name)
+    ds.attrs["description"] = spec.description
+    labels = spec.dims
     if labels is not None and len(labels) == array.ndim:
         for axis, label in enumerate(labels):
             ds.dims[axis].label = label
