@@ -42,9 +42,10 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from .agents import UNTRAINED, AgentSpec, make_agent, make_baseline
-from .agents.settings import PhaseDiversitySettings, Po4ncpaSettings
+from .agents.settings import AGENT_CHECKS, PhaseDiversitySettings, Po4ncpaSettings
 from .config import compose, to_yaml, validate
 from .config.budget import check_memory
+from .config.checks import check_rows
 from .config.sections import section
 from .devices import resolve_device
 from .errors import ConfigError, UserError, first_line
@@ -534,6 +535,11 @@ def load_run_config(run_dir) -> DictConfig:
             section(cfg, name)
         except ConfigError as exc:
             raise UserError(f"{cfg_path}: section '{name}' is missing or malformed ({str(exc)[:200]})") from None
+    if OmegaConf.select(cfg, "agent.name") == "po4ncpa":  # a received run's agent: its ranges, as at training
+        try:
+            check_rows(cfg, AGENT_CHECKS)
+        except ConfigError as exc:
+            raise UserError(f"{cfg_path}: {exc}") from None
     return cfg
 
 

@@ -17,8 +17,9 @@ from dataclasses import dataclass
 from typing import Optional
 
 from .agents import UNTRAINED
-from .config.checks import MAX_BATCH, MAX_EPISODES, MAX_SEED, MAX_STEPS, is_int
+from .config.limits import MAX_BATCH, MAX_EPISODES, MAX_SEED, MAX_STEPS, is_int
 from .config.records import Row, SettingsRecord
+from .config.sections import ENGINES
 
 
 @dataclass(frozen=True)
@@ -75,7 +76,7 @@ class EvaluateSettings(SettingsRecord):
         "batch_episodes": (lambda v, c: is_int(v) and 1 <= v <= MAX_BATCH, f"an integer in [1, {MAX_BATCH}]"),
         "out_dir": (lambda v, c: v is None or (isinstance(v, (str, int)) and not isinstance(v, bool)
                                                and str(v).strip() != ""), "null or a directory path"),
-        "engine": (lambda v, c: v in (None, "hcipy", "torch"), "null, hcipy or torch"),
+        "engine": (lambda v, c: v is None or v in ENGINES, f"null or one of {', '.join(ENGINES)}"),
         "controllers": (lambda v, c: len(v) >= 1 and len(set(v)) == len(v)
                         and all(x in ("agent", *UNTRAINED) for x in v),
                         f"a non-empty list of distinct names from: agent, {', '.join(UNTRAINED)}"),

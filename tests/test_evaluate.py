@@ -505,3 +505,16 @@ def test_printed_resume_command_reads_back_as_the_same_paths_in_the_shell_and_in
     values = {o.key_or_group: o.value() for o in parser.parse_overrides([words[2], words[-1]])}
     assert values == {"run": str(run.resolve()), "evaluate.out_dir": str(eval_dir)}
     assert shlex.split(ev.resume_command("none", [], eval_dir))[2] == "run=none"
+
+
+def test_a_received_runs_agent_settings_are_range_checked(tmp_path):
+    """A run directory from elsewhere whose recorded agent has a value the training would refuse
+    (``agent.obs_transform: foo``) is refused by ``po4ncpa evaluate`` in one line naming the file
+    and the key, not run with some other setting."""
+    cfg = compose("train", ["telescope=tiny"])
+    cfg.agent.obs_transform = "foo"
+    run = tmp_path / "run"
+    (run / ".hydra").mkdir(parents=True)
+    (run / ".hydra" / "config.yaml").write_text(to_yaml(cfg))
+    with pytest.raises(UserError, match=r"config\.yaml: agent\.obs_transform='foo' is not allowed: must be "):
+        evaluation.load_run_config(run)

@@ -54,7 +54,6 @@ from .base import Agent, AgentSpec
 from .imagination import Rollout, dynamics_inputs, imagine, policy_inputs, rollout_loss
 from .models import DynamicsEnsemble, Policy, per_member_clip_
 from .replay import EpisodeReplay
-from .settings import AGENT_CHECKS as AGENT_CHECKS  # the agent's range rows, read by po4ncpa train
 from .settings import Po4ncpaSettings
 
 # The agent's random stream, derived from the one user seed (the others: po4ncpa_cli.ncpa.screens).

@@ -23,7 +23,7 @@ from typing import Any, Optional
 
 from omegaconf import DictConfig, OmegaConf
 
-from ..config.checks import MAX_EPISODES, MAX_STEPS, is_int
+from ..config.limits import MAX_EPISODES, MAX_STEPS, is_int
 from ..config.compose import close_key
 from ..config.records import Row, SettingsRecord
 from ..errors import ConfigError

@@ -8,7 +8,7 @@ def subcommand_checks(config_name: str) -> list:
     """The range checks a subcommand's job adds to the common ones (``validate(cfg, extra)``):
     what the console script checks before Hydra starts, and the API before a job runs."""
     if config_name == "train":
-        from ..agents.po4ncpa import AGENT_CHECKS
+        from ..agents.settings import AGENT_CHECKS
 
         return list(AGENT_CHECKS)
     if config_name == "evaluate":

@@ -53,7 +53,7 @@ import torch
 from omegaconf import DictConfig
 
 from ..agents import AgentSpec, make_agent
-from ..agents.po4ncpa import AGENT_CHECKS
+from ..agents.settings import AGENT_CHECKS
 from ..config import validate
 from ..config.budget import check_memory
 from ..config.sections import TrainSpec

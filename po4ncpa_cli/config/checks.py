@@ -15,21 +15,18 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from ..errors import ConfigError, first_line
-from .sections import ENGINES, MAX_BATCH, MAX_EPISODES, SPECS, TRAIN_CHECKS, is_int, is_number  # noqa: F401 (re-exported)
+from .limits import MAX_EPISODES, MAX_SEED, MAX_STEPS, is_int
+from .sections import ENGINES, SPECS, TRAIN_CHECKS
 
 
 # Largest Noll index HCIPy's Zernike generator is used for here (radial order 20).
 MAX_NOLL = 231
-#: Seeds are stored as int64 (HDF5 attributes, checkpoints).
-MAX_SEED = 2 ** 63
 #: Floor of the Fried parameter (metres): far above where Cn^2 ~ r0^(-5/3) overflows a float.
 MIN_R0_M = 1e-6
 #: Photons per pixel NumPy's Poisson sampler takes (it refuses lam > ~9.2e18).
 MAX_PHOTONS = 1e18
 #: N-band magnitudes taken (-17.5 would pass the Poisson sampler's 1e18 photons; 30 is no photon at all).
 MIN_MAGNITUDE, MAX_MAGNITUDE = -15.0, 30.0
-#: Frames per episode: 1e5 frames of a 33 x 33 image are 0.4 GB per episode on disk.
-MAX_STEPS = 100_000
 
 #: The coronagraphs (``coronagraph.type``), each with the signs of its focal mask's vortex charges
 #: (times ``coronagraph.charge``): SVC one charge; VVC two, ``+l`` and ``-l`` (its two circular
@@ -169,7 +166,13 @@ def validate(cfg: DictConfig, extra_checks: Sequence[tuple[str, Any, str]] = ())
     bad = _non_finite_key(cfg)
     if bad:
         raise ConfigError(f"{bad[0]}={bad[1]!r} is not allowed: must be a finite number")
-    for key, test, allowed in list(RANGE_CHECKS) + list(extra_checks):
+    check_rows(cfg, list(RANGE_CHECKS) + list(extra_checks))
+
+
+def check_rows(cfg: DictConfig, rows: Sequence[tuple[str, Any, str]]) -> None:
+    """The range rows ``(key, test(value, cfg), allowed)`` on ``cfg`` (keys absent from it skipped):
+    :class:`ConfigError` ``<key>=<value> is not allowed: must be <allowed>`` at the first that fails."""
+    for key, test, allowed in rows:
         value = OmegaConf.select(cfg, key, default="__absent__")
         if isinstance(value, str) and value == "__absent__":
             continue

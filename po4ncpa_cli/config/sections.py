@@ -32,6 +32,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from omegaconf.errors import OmegaConfBaseException
 
 from ..errors import ConfigError, first_line
+from .limits import MAX_BATCH, MAX_EPISODES, is_int, is_number
 
 
 @dataclass
@@ -243,24 +244,6 @@ class EnvSpec:
 # ------------------------------------------------------------------------------------------------
 # The training's settings (``train``): a record of its own, with its range table
 # ------------------------------------------------------------------------------------------------
-#: Most episodes simulated side by side (train.num_envs, evaluate.batch_episodes): 1e6 asked for
-#: 7 and 28 GB before allocating anything useful.
-MAX_BATCH = 4096
-#: Episodes of one command (a training, an evaluation protocol, inspect's screens), and every
-#: period counted in episodes: 1e7 episodes of a second each are 4 months of one core.
-MAX_EPISODES = 10_000_000
-
-
-def is_int(v: Any) -> bool:
-    """An integer, not a bool (``true`` is no episode count)."""
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def is_number(v: Any) -> bool:
-    """An int or a float, not a bool."""
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
 #: ``(key, test(value, cfg), what is allowed)`` for every key of ``train`` (the style of
 #: :data:`po4ncpa_cli.config.checks.RANGE_CHECKS`, which includes these rows).
 TRAIN_CHECKS: list[tuple[str, Any, str]] = [

@@ -9,10 +9,12 @@ A train run directory holds (``po4ncpa train``; :mod:`po4ncpa_cli.commands.train
     episodes/train_<first>-<last>.h5   training episodes
 
 Every module that needs one of these paths asks here. A config recorded by a run (its
-``.hydra/config.yaml``, a checkpoint's, an episode file's, a summary's) is data from disk: it is
-read by :func:`read_config` only, which fails in one of three ways, each with one line
+``.hydra/config.yaml``, a checkpoint's, an episode file's) is data from disk: it is read by
+:func:`read_config`, which fails in one of three ways, each with one line
 (:class:`RecordedConfigError`): the record is missing, it is unreadable (not YAML, a YAML alias, not
-a mapping), or it is not a po4ncpa config (the sections asked for are not there).
+a mapping), or it is not a po4ncpa config (the sections asked for are not there). The config in a
+``summary.json``, checked with its summary (:mod:`po4ncpa_cli.io.summary`), is read by the same
+:func:`po4ncpa_cli.config.compose.recorded_config` that :func:`read_config` calls.
 """
 
 from __future__ import annotations

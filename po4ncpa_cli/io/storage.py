@@ -30,13 +30,12 @@ an example rebuilding an OPD from a file alone, is in docs/files.md)::
         reward       (T,)         float64 each frame's reward (-||o_t||^2, so reward[t + 1]
                                   is what actions[t] earned)
         residual_rms (T,)         float64 metres (whole residual, piston removed)
-        (optional extra (T, ...) datasets)
         evaluation files (po4ncpa evaluate; root attrs also controller, protocol JSON) add:
         time (T,) s, and noise-free images (ny, nx) float64 photons: mean_psf /
         mean_image_noiseless (non-coronagraphic PSF / science image, means over the retained
         frames t >= protocol discard), final_psf / final_image_noiseless (frame T - 1)
     Every dataset of the layout has a ``units`` attribute (as in version 1: "1" dimensionless,
-    "photons per pixel", "lambda/D"; "" for a caller's extra dataset the layout does not know),
+    "photons per pixel", "lambda/D"; the table :data:`DATASETS` holds every dataset's),
     ``units_astropy`` (the same unit as ``astropy.units.Unit`` parses it: "ph / pix", "" for
     dimensionless, one lambda/D as the angle it is, e.g. "57.73 mas") and a ``description``. Axes
     carry HDF5 dimension labels (frame, mode, y, x, pupil_y, pupil_x) and the dimension scales of
@@ -275,7 +274,7 @@ def episode_file_metadata(optics) -> dict[str, Any]:
 def write_episodes(path: Path | str, episodes: Sequence[Mapping[str, Any]], attrs: Mapping[str, Any]) -> Path:
     """Write ``episodes`` atomically to ``path``.
 
-    Each episode maps the datasets of the layout (``REQUIRED_DATASETS`` and optional extras) to
+    Each episode maps datasets of the layout (``REQUIRED_DATASETS`` and others of :data:`DATASETS`) to
     arrays with a leading time axis, plus the scalars ``episode`` (int), ``controller`` (str) and
     ``seed`` (int); ``actions`` is added from ``dm_coeffs``. ``attrs`` must hold ``config_yaml``
     and ``seed``; its ``system`` entry (a dict of arrays, :func:`episode_file_metadata`) becomes
@@ -337,15 +336,16 @@ def _dataset(group, name: str, value, lambda_over_d_mas: Optional[float] = None)
         raise ValueError(f"dataset {name!r} is not in the episode layout (io/storage.DATASETS): "
                          "give it units, dimension labels and a description there")
     spec = DATASETS[name]
+    if len(spec.dims) != array.ndim:
+        raise ValueError(f"dataset {name!r} has {array.ndim} axes, the layout's {len(spec.dims)}: "
+                         f"{', '.join(spec.dims)}")
     ds = group.create_dataset(name, data=array, **options)
     units = spec.units
     ds.attrs["units"] = units
     ds.attrs["units_astropy"] = astropy_units(units, lambda_over_d_mas)
     ds.attrs["description"] = spec.description
-    labels = spec.dims
-    if labels is not None and len(labels) == array.ndim:
-        for axis, label in enumerate(labels):
-            ds.dims[axis].label = label
+    for axis, label in enumerate(spec.dims):
+        ds.dims[axis].label = label
 
 
 def _attach_scales(f) -> None:

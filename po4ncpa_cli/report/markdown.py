@@ -28,8 +28,9 @@ from typing import Any, Optional, Sequence
 import numpy as np
 
 from ..config.compose import recorded_config
+from ..io.run_dir import RecordedConfigError, config_path, read_config
 from ..config.sections import magnitude_of_photons, section
-from ..errors import UserError
+from ..errors import ConfigError, UserError
 from ..io.checkpoint import system_difference
 from ..io.resume import config_differences
 from ..io.storage import write_json_atomic, write_text_atomic
@@ -111,12 +112,12 @@ def changed_system(summary: dict, log_path: Optional[Path]) -> Optional[str]:
     """The first system key on which the evaluation differs from the run it evaluates, as
     ``"key=<trained> (here <evaluated>)"`` (the run's ``.hydra/config.yaml`` beside its training log);
     None if the same, or if the run's config is not there."""
-    recorded = None if log_path is None else Path(log_path).parent / ".hydra" / "config.yaml"
+    recorded = None if log_path is None else config_path(Path(log_path).parent)
     if recorded is None or not recorded.is_file():
         return None
     try:
-        return system_difference(recorded_config(recorded), recorded_config(summary["config"]))
-    except Exception:  # an unreadable record: no reason given from it
+        return system_difference(read_config(recorded, recorded), recorded_config(summary["config"]))
+    except (RecordedConfigError, ConfigError):  # an unreadable or malformed record: no reason given from it
         return None
 
 

@@ -49,7 +49,7 @@ import numpy as np
 from omegaconf import DictConfig
 
 from ..config import compose
-from ..config.checks import MAX_STEPS
+from ..config.limits import MAX_STEPS
 from ..errors import ConfigError
 from .common import (ENV_EPISODE_STEPS, RENDER_LOG10_RANGE, RENDER_UPSAMPLE, check_render_mode,  # noqa: F401
                      fresh_seed, render_frame)

@@ -27,7 +27,7 @@ from typing import Optional
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from ..config.checks import MAX_BATCH
+from ..config.limits import MAX_BATCH
 from ..config.sections import section
 from ..errors import ConfigError
 from ..metrics import dark_hole_region

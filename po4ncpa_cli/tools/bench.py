@@ -9,7 +9,7 @@ Prints, in one run, at ``telescope.pupil_pixels`` = 128 (default):
    memory: resident set size of its own process (``resource.getrusage``) and, on a GPU,
    ``torch.cuda.max_memory_allocated``. Each figure is measured in a fresh subprocess.
 2. Wall time of the paper's static evaluation protocol (500 episodes x 20 steps, the PO4NCPA agent
-   and the three baselines on the same screens, ``po4ncpa_cli.commands.evaluate.simulate`` with the torch
+   and the three baselines on the same screens, ``po4ncpa_cli.evaluation.simulate`` with the torch
    engine) and of one dynamic episode of 5000 steps for the four controllers. The agent is the
    real ``Po4ncpaAgent`` (its configured networks, untrained weights: the cost of a forward
    pass does not depend on the weights).
@@ -304,7 +304,7 @@ def _bench_protocol(args, common: dict[str, Any], results: dict[str, Any]) -> No
     eps = 500 // scale
     nb = 16  # 4 controllers x 16 episodes = 64 sub-environments
     dyn_steps = 1000 if args.quick else 5000
-    print(f"\n2. Evaluation protocol, torch engine (po4ncpa_cli.commands.evaluate.simulate; 4 controllers x {nb} episodes"
+    print(f"\n2. Evaluation protocol, torch engine (po4ncpa_cli.evaluation.simulate; 4 controllers x {nb} episodes"
           f" = {4 * nb} sub-environments per batch)")
     results["protocol"] = {}
     for cor in ("svc", "vvc"):
