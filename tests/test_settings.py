@@ -13,6 +13,7 @@ from po4ncpa_cli.agents.settings import (FittingDelaySettings, NetworkSettings, 
                                          PhaseDiversitySettings, Po4ncpaSettings)
 from po4ncpa_cli.config import ConfigError, compose
 from po4ncpa_cli.config.compose import agent_config
+from po4ncpa_cli.config.sections import TrainSpec
 from po4ncpa_cli.evaluation_settings import EvalSettings, EvaluateSettings
 
 def _field_paths(record) -> set[str]:
@@ -39,6 +40,14 @@ def test_every_field_of_the_agent_record_is_in_its_yaml(agent):
         assert _missing(record, node) == [], record.__name__
     settings = Po4ncpaSettings.from_config(cfg.agent, "agent")
     assert isinstance(settings.network.channels, tuple) and isinstance(settings.obs_scale, float)
+
+
+def test_every_field_of_the_train_record_is_in_its_yaml_and_its_table_names_its_fields():
+    cfg = compose("train", [])
+    assert _missing(TrainSpec, cfg.train) == []
+    train = TrainSpec.from_config(cfg.train, "train")
+    assert train.episodes == cfg.train.episodes and train.budget_s is None
+    assert set(TrainSpec.RANGES) <= _field_paths(TrainSpec)
 
 
 @pytest.mark.parametrize("protocol", ["quick", "paper"])

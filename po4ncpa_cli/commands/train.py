@@ -88,7 +88,7 @@ def run(cfg: DictConfig, run_dir: Optional[Path] = None) -> Path:
     (:func:`po4ncpa_cli.io.run_start.output_dir`; ``run_dir``: where it goes when neither
     ``resume`` nor ``train.run_dir`` names one and no Hydra job runs)."""
     validate(cfg, AGENT_CHECKS)
-    tc = TrainSpec.from_config(cfg)
+    tc = TrainSpec.from_config(cfg.train, "train")
     check_memory(cfg, tc.num_envs, "train.num_envs")  # again on the node a launcher chose
     console_logging(LOG)
     if tc.tensorboard:

@@ -33,6 +33,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 from ..errors import ConfigError, first_line
 from .limits import MAX_BATCH, MAX_EPISODES, is_int, is_number
+from .records import SettingsRecord
 
 
 @dataclass
@@ -244,36 +245,12 @@ class EnvSpec:
 # ------------------------------------------------------------------------------------------------
 # The training's settings (``train``): a record of its own, with its range table
 # ------------------------------------------------------------------------------------------------
-#: ``(key, test(value, cfg), what is allowed)`` for every key of ``train`` (the style of
-#: :data:`po4ncpa_cli.config.checks.RANGE_CHECKS`, which includes these rows).
-TRAIN_CHECKS: list[tuple[str, Any, str]] = [
-    ("train.episodes", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
-    ("train.max_minutes", lambda v, c: v is None or (is_number(v) and v > 0), "null or > 0 minutes"),
-    ("train.keep_episode_files", lambda v, c: is_int(v) and 0 <= v <= MAX_EPISODES,
-     f"an integer in [0, {MAX_EPISODES}]"),
-    ("train.episodes_per_file", lambda v, c: is_int(v) and 1 <= v <= MAX_BATCH, f"an integer in [1, {MAX_BATCH}]"),
-    ("train.checkpoint_every", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
-    ("train.num_envs", lambda v, c: is_int(v) and 1 <= v <= MAX_BATCH, f"an integer in [1, {MAX_BATCH}]"),
-    ("train.plot_every", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
-    ("train.best_window", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
-    ("train.validate_every", lambda v, c: is_int(v) and 0 <= v <= MAX_EPISODES,
-     f"an integer in [0, {MAX_EPISODES}] (0: no validation)"),
-    ("train.validate_episodes", lambda v, c: is_int(v) and 1 <= v <= 1000, "an integer in [1, 1000]"),
-    ("train.torch_threads", lambda v, c: v is None or (is_int(v) and 1 <= v <= 1024),
-     "null or an integer in [1, 1024]"),
-    ("train.progress", lambda v, c: v in ("auto", "bar", "lines", "none"), "one of auto, bar, lines, none"),
-    ("train.tensorboard", lambda v, c: isinstance(v, bool), "true or false"),
-    ("train.progress_every", lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
-    ("train.init_checkpoint", lambda v, c: v in ("latest", "best"), "one of latest, best"),
-    ("train.init_replay", lambda v, c: isinstance(v, bool), "true or false"),
-]
-
-
 @dataclass(frozen=True)
-class TrainSpec:
+class TrainSpec(SettingsRecord):
     """``po4ncpa train``'s budget, files, validation and progress (``conf/train.yaml`` documents
-    each key and holds every default): built once from a checked config (:meth:`from_config`),
-    plain Python values. Counts are in episodes; ``max_minutes`` is wall time (None: no limit)."""
+    each key and holds every default), a settings record (:mod:`.records`) of ``cfg.train``:
+    ``TrainSpec.from_config(cfg.train, "train")``. Counts are in episodes; ``max_minutes`` is
+    wall time (None: no limit)."""
     episodes: int
     max_minutes: Optional[float]
     keep_episode_files: int
@@ -293,23 +270,35 @@ class TrainSpec:
     init_checkpoint: str
     init_replay: bool
 
-    #: The range table of these keys (:data:`TRAIN_CHECKS`).
-    CHECKS: ClassVar[list[tuple[str, Any, str]]] = TRAIN_CHECKS
+    RANGES: ClassVar[dict] = {
+        "episodes": (lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
+        "max_minutes": (lambda v, c: v is None or (is_number(v) and v > 0), "null or > 0 minutes"),
+        "keep_episode_files": (lambda v, c: is_int(v) and 0 <= v <= MAX_EPISODES, f"an integer in [0, {MAX_EPISODES}]"),
+        "episodes_per_file": (lambda v, c: is_int(v) and 1 <= v <= MAX_BATCH, f"an integer in [1, {MAX_BATCH}]"),
+        "checkpoint_every": (lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
+        "num_envs": (lambda v, c: is_int(v) and 1 <= v <= MAX_BATCH, f"an integer in [1, {MAX_BATCH}]"),
+        "plot_every": (lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
+        "best_window": (lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
+        "validate_every": (lambda v, c: is_int(v) and 0 <= v <= MAX_EPISODES,
+                           f"an integer in [0, {MAX_EPISODES}] (0: no validation)"),
+        "validate_episodes": (lambda v, c: is_int(v) and 1 <= v <= 1000, "an integer in [1, 1000]"),
+        "torch_threads": (lambda v, c: v is None or (is_int(v) and 1 <= v <= 1024), "null or an integer in [1, 1024]"),
+        "progress": (lambda v, c: v in ("auto", "bar", "lines", "none"), "one of auto, bar, lines, none"),
+        "tensorboard": (lambda v, c: isinstance(v, bool), "true or false"),
+        "progress_every": (lambda v, c: is_int(v) and 1 <= v <= MAX_EPISODES, f"an integer in [1, {MAX_EPISODES}]"),
+        "init_checkpoint": (lambda v, c: v in ("latest", "best"), "one of latest, best"),
+        "init_replay": (lambda v, c: isinstance(v, bool), "true or false"),
+    }
 
     @property
     def budget_s(self) -> Optional[float]:
         """``max_minutes`` in seconds (None: no time limit)."""
         return None if self.max_minutes is None else 60.0 * self.max_minutes
 
-    @classmethod
-    def from_config(cls, cfg: DictConfig) -> "TrainSpec":
-        """The record of ``cfg.train`` (checked first: :func:`po4ncpa_cli.config.checks.validate`);
-        one-line :class:`ConfigError` for a section that is missing, incomplete or of the wrong types."""
-        try:
-            values = OmegaConf.to_container(cfg.train, resolve=True)
-            return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(cls), values))
-        except (OmegaConfBaseException, KeyError, TypeError, ValueError) as exc:
-            raise ConfigError(f"train: {first_line(exc)}") from None
+
+#: The rows of :data:`TrainSpec.RANGES` under ``train.`` (part of
+#: :data:`po4ncpa_cli.config.checks.RANGE_CHECKS`).
+TRAIN_CHECKS = TrainSpec.checks("train")
 
 
 #: The typed record of each physical config section.

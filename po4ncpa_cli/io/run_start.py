@@ -40,7 +40,7 @@ INIT_KEYS = ("version", "n_modes", "image_shape", "action_scale", "scale_set", "
 def output_dir(cfg: DictConfig, run_dir: Optional[Path] = None) -> Path:
     """The run directory: ``resume`` if resuming, else ``train.run_dir``, else ``run_dir`` (the
     directory the Python API chose for the job, :func:`po4ncpa_cli.api.train`), else Hydra's."""
-    return _directory(resume_target(cfg), TrainSpec.from_config(cfg), run_dir)
+    return _directory(resume_target(cfg), TrainSpec.from_config(cfg.train, "train"), run_dir)
 
 
 def _directory(resume: Optional[str], train: TrainSpec, run_dir: Optional[Path]) -> Path:
