@@ -575,8 +575,9 @@ def evaluation_config(run_cfg: DictConfig, composed: DictConfig, overrides: Sequ
     run = OmegaConf.select(composed, "run", throw_on_missing=False)
     cfg.run = None if run is None else str(run)
     user_keys = {ov.key_or_group for ov in parsed}
-    if cfg.evaluate.get("engine") is not None and not ({"sim.engine", "sim"} & user_keys):
-        cfg.sim.engine = cfg.evaluate.engine  # an explicit sim.engine= wins
+    engine = evaluate_settings(cfg).engine
+    if engine is not None and not ({"sim.engine", "sim"} & user_keys):
+        cfg.sim.engine = engine  # an explicit sim.engine= wins
     validate(cfg, EXTRA_CHECKS)
     return cfg
 
@@ -640,7 +641,7 @@ def evaluate_run(run_dir, overrides: Sequence[str] = (), composed: Optional[Dict
     cfg, run_cfg, run_dir, no_run = evaluation_job(run_dir, overrides, composed)
     check_memory(cfg, len(controller_labels(cfg)) * batch_episodes(cfg, Protocol.from_config(cfg)),
                  "evaluate.batch_episodes (times the controllers)")
-    out_dir = cfg.evaluate.get("out_dir")
+    out_dir = evaluate_settings(cfg).out_dir
     if out_dir is not None:
         eval_dir = Path(str(out_dir)).expanduser()
     else:
@@ -665,7 +666,7 @@ def evaluate_run(run_dir, overrides: Sequence[str] = (), composed: Optional[Dict
         if isinstance(exc, KeyboardInterrupt) and eval_dir.is_dir():
             raise Interrupted(eval_dir) from None
         raise
-    if cfg.evaluate.report:
+    if evaluate_settings(cfg).report:
         try:
             write_report(eval_dir)
         except KeyboardInterrupt:
