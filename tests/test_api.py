@@ -53,6 +53,16 @@ def test_smoke_experiment_reaches_the_evaluation_protocol():
     assert api.compose("run=x", subcommand="evaluate").eval.static.episodes == 50  # eval=quick otherwise
 
 
+@pytest.mark.parametrize("agent", ["phase_diversity", "po4ncpa_optical"])
+def test_another_agent_replaces_the_smoke_experiments_whole(agent):
+    """experiment=smoke's small PO4NCPA is a group choice (agent=po4ncpa_smoke): agent=<another>
+    on the command line gets that agent's own settings, none of smoke's (phase diversity was
+    refused: 'agent.warmup_episodes is not a setting of agent=phase_diversity')."""
+    cfg = api.compose("run=none", "experiment=smoke", f"agent={agent}", subcommand="evaluate")
+    assert cfg.agent == api.compose("run=none", f"agent={agent}", subcommand="evaluate").agent
+    assert api.compose("experiment=smoke").agent.warmup_episodes == 2
+
+
 # --------------------------------------------------------------------------------------------
 # train, evaluate, report, load
 # --------------------------------------------------------------------------------------------

@@ -31,7 +31,7 @@ def _missing(record, node) -> list[str]:
     return [f.name for f in dataclasses.fields(record) if f.name not in node]
 
 
-@pytest.mark.parametrize("agent", ["po4ncpa", "po4ncpa_optical", "po4ncpa_paper", "po4ncpa_svc"])
+@pytest.mark.parametrize("agent", ["po4ncpa", "po4ncpa_optical", "po4ncpa_paper", "po4ncpa_svc", "po4ncpa_smoke"])
 def test_every_field_of_the_agent_record_is_in_its_yaml(agent):
     """The YAML holds every key (defaults live there only): nothing comes from ``RECORDED_BEFORE``."""
     cfg = compose("train", [f"agent={agent}"])

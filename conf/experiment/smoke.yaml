@@ -8,11 +8,14 @@
 #   from po4ncpa_cli import api
 #   run = api.train("experiment=smoke"); summary = api.load_summary(api.evaluate(run, "experiment=smoke"))
 # What makes it short: the tiny telescope (48 pupil pixels), 6 training episodes of 10 steps,
-# 2 side by side on the batched torch engine, small networks and few updates, and an evaluation
-# of 4 static episodes of 12 frames (or 1 dynamic one of 60). The system is otherwise the default
-# (SVC, static NCPA, 54 modes, photon noise), so any coronagraph=, ncpa=, ... override applies.
+# 2 side by side on the batched torch engine, small networks and few updates (agent=po4ncpa_smoke),
+# and an evaluation of 4 static episodes of 12 frames (or 1 dynamic one of 60). The system is
+# otherwise the default (SVC, static NCPA, 54 modes, photon noise), so any coronagraph=, ncpa=, ...
+# override applies.
 defaults:
   - override /telescope: tiny
+  # The agent at this size (conf/agent/po4ncpa_smoke.yaml); agent=<another> replaces it.
+  - override /agent: po4ncpa_smoke
 
 sim:
   engine: torch
@@ -27,19 +30,6 @@ train:
   plot_every: 6
   episodes_per_file: 6
   keep_episode_files: 1
-
-agent:
-  # Random warm-up for the first 2 episodes, then the policy.
-  warmup_episodes: 2
-  ensemble_size: 2
-  action_scale_screens: 8
-  dynamics_iters: 2
-  policy_iters: 2
-  minibatch: 16
-  network:
-    channels: [4]
-    strides: [2]
-    hidden: 32
 
 # Read by po4ncpa evaluate (experiment=smoke on its command line), never by the training.
 eval:
