@@ -20,7 +20,7 @@ from typing import Any, Callable, Optional
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from ..config.sections import TrainSpec, section
+from ..config.sections import TrainSpec
 from ..errors import UserError, first_line
 from ..ncpa.statistics import estimate_mode_std
 from .checkpoint import MALFORMED, CheckpointError, load_checkpoint
@@ -79,10 +79,6 @@ class RunStart:
     init: Optional[Path] = None
     init_path: Optional[Path] = None
     init_replay: bool = False
-    #: Frames of an episode (``sim.episode_steps + 1``): a kept replay must hold episodes of as many.
-    n_frames: int = 0
-    #: NCPA screens that estimate a new agent's per-mode action scale (``agent.action_scale_screens``).
-    action_scale_screens: int = 0
 
     def training_state(self, agent, sim, log: Callable[[str], None]) -> TrainState:
         """Give the built ``agent`` its start and return the trainer's state; ``log`` gets one line
@@ -93,13 +89,14 @@ class RunStart:
         else:
             state = TrainState()
             if self.init is not None:
-                origin = initialise_from(agent, self.init, self.init_path, self.init_replay, self.n_frames)
+                # a kept replay must hold episodes of as many frames as this run's (sim.episode_steps + 1)
+                origin = initialise_from(agent, self.init, self.init_path, self.init_replay, sim.episode_steps + 1)
                 write_json_atomic(self.run_dir / "init.json", origin)
                 log(f"po4ncpa train: fine-tuning from {origin['checkpoint']} (trained {origin['episodes_seen']} "
                     f"episodes; replay {'kept' if origin['replay'] else 'empty'})")
             else:
-                agent.set_action_scale(estimate_mode_std(sim.optics, sim.ncpa_spec, self.action_scale_screens,
-                                                         self.seed))
+                agent.set_action_scale(estimate_mode_std(sim.optics, sim.ncpa_spec,
+                                                         agent.settings.action_scale_screens, self.seed))
         remove_stale_files(self.run_dir, state.files)
         return state
 
@@ -122,8 +119,8 @@ def find_start(cfg: DictConfig, train: TrainSpec, run_dir: Optional[Path] = None
     if cfg.get("init"):
         init = Path(str(cfg.init))
         return RunStart(**start, init=init, init_path=init_checkpoint(init, train.init_checkpoint),
-                        init_replay=train.init_replay, n_frames=section(cfg, "sim").episode_steps + 1)
-    return RunStart(**start, action_scale_screens=int(cfg.agent.action_scale_screens))
+                        init_replay=train.init_replay)
+    return RunStart(**start)
 
 
 def restore(agent, payload: dict[str, Any], path: Path) -> TrainState:
