@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
+from po4ncpa_cli import api
 from po4ncpa_cli.agents import AgentSpec, make_agent
 from po4ncpa_cli.agents.phase_diversity import PhaseDiversity
 from po4ncpa_cli.agents.calibration import frames_to_block_end
 from po4ncpa_cli.agents.po4ncpa_optical import OBSERVER_FIXED, block_maps
-from po4ncpa_cli.config import compose
+from po4ncpa_cli.config import ConfigError, compose
 from po4ncpa_cli.config.compose import agent_config
 from po4ncpa_cli.ncpa.statistics import estimate_mode_std
 from po4ncpa_cli.runner import run_episodes
@@ -34,8 +35,10 @@ def build(overrides, num_envs=4, seed=0):
 def test_the_untrained_policy_commands_what_the_phase_diversity_controller_commands():
     """``W = 0``: the command is the observer's estimate over the (nominal) gain, i.e. the
     phase-diversity controller's with the same model and no prediction, frame after frame on the
-    same images (float32 arithmetic in the policy: 1e-5 relative)."""
-    cfg, sim, agent = build(["agent.warmup_episodes=0", "agent.explore_std=0", "agent.max_command=1000"], num_envs=2)
+    same images (float32 arithmetic in the policy: 1e-5 relative). The preset clips nothing but the
+    DM's stroke (``agent.max_command: null``), as the phase-diversity controller."""
+    cfg, sim, agent = build(["agent.warmup_episodes=0", "agent.explore_std=0"], num_envs=2)
+    assert cfg.agent.max_command is None
     pd_cfg = OmegaConf.merge(agent_config("phase_diversity"), cfg.agent.optical.observer, OBSERVER_FIXED)
     pd = PhaseDiversity(AgentSpec.from_simulator(sim), pd_cfg, seed=0)
     for b in range(2):
@@ -49,6 +52,26 @@ def test_the_untrained_policy_commands_what_the_phase_diversity_controller_comma
         sim.step_dm(a)
         obs, _, info = sim.observe()
     assert np.abs(p).max() > 10e-9  # it did command something
+
+
+def test_a_finite_max_command_clips_each_mode_at_that_many_action_scale_units():
+    """``agent.max_command=2``: each mode's command stays within 2 of its action scale (here 3 nm,
+    below the estimates), where with ``null`` the same frames give commands beyond it; the CNN
+    agent, whose policy can run the DM away, is refused ``null`` in one line."""
+    commands = {}
+    for clip in ("2", "null"):
+        cfg, sim, agent = build(["agent.warmup_episodes=0", "agent.explore_std=0", f"agent.max_command={clip}"],
+                                num_envs=2)
+        agent.set_action_scale(np.full(agent.n_modes, 3e-9))
+        for b in range(2):
+            sim.reset_one(b, 0, b)
+        obs, _, info = sim.observe()
+        agent.begin_episode(obs, info)
+        commands[clip] = agent.act(obs, info)
+    assert np.abs(commands["2"]).max() <= 6e-9 * (1 + 1e-6)
+    assert np.abs(commands["null"]).max() > 12e-9
+    with pytest.raises(ConfigError, match=r"^agent.max_command=None is not allowed: must be > 0 .*null with agent.dynamics=optical"):
+        api.compose("telescope=tiny", "agent=po4ncpa", "agent.max_command=null")
 
 
 def test_calibration_recovers_the_dm_gains_from_its_own_episodes_and_survives_a_checkpoint():

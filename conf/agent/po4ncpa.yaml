@@ -33,7 +33,8 @@ max_increment: 1.0
 leak: 1.0
 # Commands are clipped to +-max_command per mode (action-scale units) when acting and in imagined
 # rollouts: an NCPA mode beyond 2.5 standard deviations is rare (1 %), and the clip stops a policy that
-# exploits model errors from running the DM away.
+# exploits model errors from running the DM away. null (agent.dynamics=optical only): no clip but the
+# DM's stroke, dm.max_command_m.
 max_command: 2.5
 # DM commands the networks read: 1 = paper's state (o_t, o_{t-1}, a_{t-1}) and dynamics
 # inputs (a_t, a_{t-1}); 2 = also a_{t-2}, the command during o_{t-1} (as a_{t-1} - a_{t-2} with

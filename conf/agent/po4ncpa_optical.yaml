@@ -25,6 +25,8 @@ optical:
   # One calibration, on the warm-up's probes (closed-loop episodes barely move the DM, so a later
   # fit on them has little to tell the gains of the weak modes apart).
   calibrate_every: 0
-# Commands up to 5 action-scale units per mode (the CNN agent's 2.5 clips an NCPA mode beyond 2.5
-# standard deviations, ~40 % of the episodes in one of 54 modes; the estimate is not a runaway risk).
-max_command: 5.0
+# No clip of the command but the DM's stroke (dm.max_command_m), as the phase-diversity controller:
+# the command is the observer's estimate, not a runaway risk, and a clip in action-scale units
+# (the RMS of each mode's NCPA at frame 0) cuts a dynamic NCPA whose modes drift within one
+# 600-frame episode beyond 5 of them in 13 % of (screen, mode) pairs (docs/learning.md).
+max_command: null

@@ -201,13 +201,21 @@ class OpticalPo4ncpa(ScaledAgent):
         u = ahead[..., :self.n_modes] / self._units()
         return self.policy(u[:, -1] - a_prev, estimate_changes(u, self.k))
 
+    def command_clip(self) -> torch.Tensor:
+        """The command's clip per mode ``(n_modes,)`` in action-scale units: ``agent.max_command``,
+        or with ``null`` the DM's stroke alone (``dm.max_command_m`` over each mode's action scale;
+        a dynamic NCPA's modes drift beyond a few of their frame-0 standard deviations within one
+        episode)."""
+        stroke = self.spec.max_command_m / self.action_scale
+        clip = stroke if self.settings.max_command is None else np.full(self.n_modes, self.settings.max_command)
+        return torch.as_tensor(clip, dtype=torch.float32)
+
     def act(self, obs: np.ndarray, info: dict) -> np.ndarray:
         self.observer.act(obs, info)
         self._estimates.append(self.observer.c_hat.detach())
         dm = np.asarray(info["dm_coeffs"], dtype=float)
         b = len(dm)
         st = self.settings
-        max_command = st.max_command
         if self.in_warmup:
             # Probes for the calibration: warmup_std action-scale units per mode, at least
             # optical.warmup_floor_nm (a weak mode's gain is identifiable only from commands well
@@ -224,7 +232,8 @@ class OpticalPo4ncpa(ScaledAgent):
         if sigma > 0:
             delta = delta + self.rng.normal(0.0, sigma, delta.shape)
         a_norm = self.leak * a_prev + delta
-        a_norm = np.clip(a_norm, -max_command, max_command)
+        clip = self.command_clip().numpy()
+        a_norm = np.clip(a_norm, -clip, clip)
         return np.clip(a_norm * self.action_scale, -self.spec.max_command_m, self.spec.max_command_m)
 
     # ---- learning ------------------------------------------------------------------------------
@@ -342,11 +351,12 @@ class OpticalPo4ncpa(ScaledAgent):
         gains = torch.as_tensor(self.gains * self.action_scale * self.model.phase_per_m, dtype=torch.float32, device=dev)
         out = Rollout()
         straight = st.clip_gradient == "straight_through"
+        clip = self.command_clip().to(dev)
         for h in range(horizon):
             now = steps + h
             window = torch.stack([est[torch.arange(B), torch.clamp(now - j, min=0)] for j in range(self.k - 1, -1, -1)], 1)
             delta = self._delta(window, a)
-            a = clip_command(self.leak * a + delta, st.max_command, straight)
+            a = clip_command(self.leak * a + delta, clip, straight)
             phi = self._truth(est, now + 1)
             member = int(self.rng.integers(members))
             extra = torch.zeros((B, self.model.n_extra), device=dev)

@@ -214,7 +214,7 @@ class Po4ncpaSettings(SettingsRecord):
     action_scale_screens: int
     max_increment: float
     leak: float
-    max_command: float
+    max_command: Optional[float]
     action_history: int
     command_inputs: str
     warmup_episodes: int
@@ -263,7 +263,9 @@ class Po4ncpaSettings(SettingsRecord):
         "action_scale": (lambda v, c: v in ("per_mode", "uniform"), "one of per_mode, uniform"),
         "action_scale_screens": _int_in(2, 100_000),
         "max_increment": (lambda v, c: v > 0, "> 0 (action-scale units)"),
-        "max_command": (lambda v, c: v > 0, "> 0 (action-scale units)"),
+        "max_command": (lambda v, c: (v is None and c.agent.dynamics == "optical") or (v is not None and v > 0),
+                        "> 0 (action-scale units), or null with agent.dynamics=optical (no clip but the DM's "
+                        "stroke, dm.max_command_m)"),
         "leak": (lambda v, c: 0 < v <= 1, "in (0, 1]"),
         "action_history": (lambda v, c: is_int(v) and v in (1, 2), "1 or 2"),
         "command_inputs": (lambda v, c: v in ("relative", "absolute"), "one of relative, absolute"),

@@ -102,7 +102,9 @@ def evaluate_run(run_dir: Path, episodes: int, seed: int, checkpoint: str = "lat
     path = checkpoint_path(run_dir, checkpoint)
     payload = load_checkpoint(path)
     agent_cfg = read_config(payload["agent"]["agent_config_yaml"], f"{path} (its agent's config)", sections=())
-    clip_m = float(agent_cfg.max_command) * payload["agent"]["action_scale"].numpy()
+    stroke_m = np.full(len(payload["agent"]["action_scale"]), float(run_cfg.dm.max_command_m))
+    clip_m = stroke_m if agent_cfg.max_command is None else np.minimum(
+        float(agent_cfg.max_command) * payload["agent"]["action_scale"].numpy(), stroke_m)
     noll = summary["noll_indices"]
     table = {}
     for name in summary["controller_order"]:
