@@ -1,7 +1,7 @@
 # `po4ncpa train`: train an agent by interacting with the simulation.
 defaults:
   - system
-  - agent: po4ncpa
+  - agent: po4ncpa_optical
   # this file's own values, then the experiment's (so an experiment can set train.* budgets)
   - _self_
   - experiment: null

@@ -23,8 +23,10 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
 def tiny_training(noise: bool, *extra: str) -> list[str]:
     """Overrides of a po4ncpa training of about a second an episode (tiny pupil, 3 modes, 5-step
     episodes, one-layer networks, 2 models, 1 warm-up episode; one sub-environment on the HCIPy
-    reference engine, not the defaults' 8 on torch), then ``extra``."""
-    return ["telescope=tiny", "dm.n_modes=3", *([] if noise else ["camera.noise=false"]), "sim.episode_steps=5",
+    reference engine, not the defaults' 8 on torch), then ``extra``. The CNN agent (``agent=po4ncpa``,
+    not the default optical-model agent) unless ``extra`` names another."""
+    return ["agent=po4ncpa", "telescope=tiny", "dm.n_modes=3", *([] if noise else ["camera.noise=false"]),
+            "sim.episode_steps=5",
             "agent.network.channels=[4]", "agent.network.strides=[2]", "agent.network.hidden=16",
             "agent.ensemble_size=2", "agent.minibatch=8", "agent.action_scale_screens=4", "agent.warmup_episodes=1",
             "agent.dynamics_iters=2", "agent.policy_iters=1", "train.best_window=1", "train.torch_threads=1",

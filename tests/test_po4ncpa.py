@@ -23,7 +23,7 @@ from po4ncpa_cli.io.checkpoint import CheckpointError, load_agent, load_checkpoi
 from po4ncpa_cli.config import compose
 from po4ncpa_cli.sim.simulator import Simulator
 
-SMALL = ["telescope=tiny", "dm.n_modes=3", "camera.noise=false", "sim.episode_steps=6",
+SMALL = ["agent=po4ncpa", "telescope=tiny", "dm.n_modes=3", "camera.noise=false", "sim.episode_steps=6",
          "agent.network.channels=[4,8]", "agent.network.hidden=16", "agent.ensemble_size=3", "agent.minibatch=8",
          "agent.action_scale_screens=4", "agent.warmup_episodes=1"]
 

@@ -19,7 +19,7 @@ from po4ncpa_cli.tools.bench_learning import evaluate_run
 from po4ncpa_cli.config import compose
 from po4ncpa_cli.sim.simulator import Simulator
 
-TINY = ["telescope=tiny", "dm.n_modes=5", "camera.noise=false", "sim.engine=torch", "device=cpu", "train.num_envs=8",
+TINY = ["agent=po4ncpa", "telescope=tiny", "dm.n_modes=5", "camera.noise=false", "sim.engine=torch", "device=cpu", "train.num_envs=8",
         "train.progress=none", "train.torch_threads=1", "train.keep_episode_files=0",
         "agent.network.channels=[4,8]", "agent.network.hidden=32", "agent.action_scale_screens=16",
         "agent.warmup_episodes=16"]

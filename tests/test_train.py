@@ -18,7 +18,7 @@ from po4ncpa_cli.io.storage import read_episodes
 from po4ncpa_cli.commands.train import run
 from po4ncpa_cli.io.train_log import LOG_COLUMNS
 
-SMALL = ["telescope=tiny", "dm.n_modes=3", "camera.noise=false", "sim.episode_steps=5",
+SMALL = ["agent=po4ncpa", "telescope=tiny", "dm.n_modes=3", "camera.noise=false", "sim.episode_steps=5",
          "agent.network.channels=[4,8]", "agent.network.hidden=16", "agent.ensemble_size=2", "agent.minibatch=8",
          "agent.action_scale_screens=4", "agent.warmup_episodes=1", "agent.dynamics_iters=2", "agent.policy_iters=1",
          "train.best_window=1", "train.progress=none", "train.torch_threads=1", "train.num_envs=1", "sim.engine=hcipy"]

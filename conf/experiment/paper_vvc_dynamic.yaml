@@ -2,20 +2,23 @@
 # The paper's VVC experiment with dynamic NCPA (Sec. 3.2). For both subcommands:
 #   po4ncpa train experiment=paper_vvc_dynamic       # the run's config records the system
 #   po4ncpa evaluate run=<that run directory>          # rebuilt from the run, eval=quick | paper
-# `make paper-figures` trains, evaluates and reports all four experiments. The budget below is
-# the default scale: 20 minutes of training per experiment on any machine (fewer episodes where
-# it is slower or shared); SCALE=paper replaces it with a fixed episode count (Makefile).
+# `make paper-figures` trains, evaluates and reports all four experiments. The agent is PO4NCPA
+# on the calibrated optical model (conf/agent/po4ncpa_optical.yaml, the default agent), 96
+# training episodes (docs/learning.md); SCALE=paper replaces the count (Makefile). The CNN agent:
+#   po4ncpa train experiment=<this> agent=po4ncpa train.episodes=5000 train.max_minutes=20
 defaults:
   - override /coronagraph: vvc
   - override /ncpa: dynamic
 
 train:
-  # The default scale's budget: 20 minutes of wall time (the episode count is only a cap).
-  episodes: 5000
-  max_minutes: 20
+  # The default scale: 96 episodes (8 warm-up, the calibration, 88 closed loop) and a validation
+  # every 48, best.pt the better of the two; at most 30 minutes of wall time.
+  episodes: 96
+  max_minutes: 30
+  validate_every: 48
   # Episodes collected side by side (the batched torch engine simulates them at once).
   num_envs: 8
-  # latest.pt (~90 MB once the replay buffer is full) every 40 episodes, not after every batch.
+  # latest.pt every 40 episodes, not after every batch (~90 MB for the CNN agent's full replay).
   checkpoint_every: 40
 
 sim:
