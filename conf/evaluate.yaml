@@ -8,13 +8,14 @@
 # The system (telescope, coronagraph, NCPA, DM, camera, agent, seed) is the run's own, read back
 # from <run>/.hydra/config.yaml. Overrides given here replace the run's values key by key
 # (e.g. `sim.engine=torch`, `camera.noise=false`, `coronagraph=vvc`); the system defaults
-# composed below only make those overrides type-checked and are otherwise unused.
+# composed below only make those overrides type-checked and are otherwise unused. A trained
+# agent's settings are those of its checkpoint: `agent...` overrides of such a run are refused.
 # `experiment=...` is accepted (so one multirun can sweep the paper's experiments) but never
 # changes the run's system: it selects `run` through the sweep, and an experiment's own `eval`
 # block (e.g. experiment=smoke's short protocol) applies.
 defaults:
   - system
-  - agent: po4ncpa
+  - agent: po4ncpa_optical
   - eval: quick
   - experiment: null
   - override hydra/job_logging: stdout

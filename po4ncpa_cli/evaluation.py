@@ -582,6 +582,20 @@ def evaluation_config(run_cfg: DictConfig, composed: DictConfig, overrides: Sequ
     return cfg
 
 
+def refuse_agent_overrides(run_cfg: DictConfig, overrides: Sequence[str]) -> None:
+    """One-line :class:`ConfigError` for an ``agent=`` / ``agent.<key>=`` override of a run whose
+    agent is trained: its settings are those recorded in its checkpoint, which an evaluation does
+    not change (the override would be accepted and read by nothing)."""
+    if str(OmegaConf.select(run_cfg, "agent.name")) in UNTRAINED:
+        return
+    for line in overrides:
+        key = line.split("=")[0].lstrip("+~")
+        if key == "agent" or key.startswith(("agent.", "agent/")):
+            raise ConfigError(f"{line}: the run's agent is trained and evaluated with the settings recorded in its "
+                              "checkpoint, which an evaluation does not change; train (or fine-tune with init=<run>) "
+                              "with it instead")
+
+
 @contextmanager
 def terminate_as_interrupt() -> Iterator[None]:
     """Turn SIGTERM into ``KeyboardInterrupt`` so temporary files are cleaned up on the way out."""
@@ -624,6 +638,7 @@ def evaluation_job(run_dir, overrides: Sequence[str] = (), composed: Optional[Di
         cfg.run = None
         return cfg, run_cfg, Path("outputs") / "evaluate" / f"{cfg.coronagraph.type}_{cfg.ncpa.mode}", True
     run_cfg = load_run_config(run_dir)
+    refuse_agent_overrides(run_cfg, overrides)
     cfg = evaluation_config(run_cfg, composed, overrides)
     cfg.run = str(Path(str(run_dir)).resolve())  # the run itself, not `latest` (which may later name another run)
     return cfg, run_cfg, Path(str(run_dir)), False

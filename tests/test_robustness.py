@@ -775,6 +775,11 @@ CASES: list[Case] = [
          ["evaluate", "run={tmp}/run", "evaluate.batch_episodes=1000000"],
          "po4ncpa: error: evaluate.batch_episodes=1000000 is not allowed: must be an integer in [1, 4096]",
          setup=run_config_with(lambda c: None)),
+    Case("evaluate-agent-override", "an agent setting given to the evaluation of a trained run (its checkpoint's "
+         "settings are the ones used)", ["evaluate", "run={tmp}/run", "agent.max_command=10"],
+         "po4ncpa: error: agent.max_command=10: the run's agent is trained and evaluated with the settings recorded in "
+         "its checkpoint, which an evaluation does not change; train (or fine-tune with init=<run>) with it instead",
+         setup=run_config_with(lambda c: None)),
     Case("range-L0-overflow", "an outer scale so small that the von Karman spectrum overflows", ["inspect", "ncpa.L0_m=1e-300"],
          "po4ncpa: error: ncpa.L0_m=1e-300 is not allowed: must be > 0 metres (at least 1e-06 m: a smaller L0 "
          "overflows the von Karman spectrum)"),
