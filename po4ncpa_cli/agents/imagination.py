@@ -61,9 +61,10 @@ def policy_inputs(a_tm1: torch.Tensor, a_tm2: torch.Tensor, history: int, relati
 
 
 def clip_command(a: torch.Tensor, max_command, straight_through: bool) -> torch.Tensor:
-    """``a`` clipped to ``+-max_command`` (a float, or a tensor that broadcasts against ``a``: a clip per mode). ``straight_through``: the value is clipped, the gradient
-    passes as if it were not (a command on the clip still learns which way lowers the loss; with
-    the plain clip its gradient is zero, so nothing in training ever brings it back)."""
+    """``a`` clipped to ``+-max_command`` (a float, or a tensor that broadcasts against ``a``: a clip
+    per mode). ``straight_through``: the value is clipped, the gradient passes as if it were not (a
+    command on the clip still learns which way lowers the loss; with the plain clip its gradient
+    is zero, so nothing in training ever brings it back)."""
     clipped = torch.clamp(a, -max_command, max_command)
     return a + (clipped - a).detach() if straight_through else clipped
 
