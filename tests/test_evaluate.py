@@ -511,7 +511,7 @@ def test_a_received_runs_agent_settings_are_range_checked(tmp_path):
     """A run directory from elsewhere whose recorded agent has a value the training would refuse
     (``agent.obs_transform: foo``) is refused by ``po4ncpa evaluate`` in one line naming the file
     and the key, not run with some other setting."""
-    cfg = compose("train", ["telescope=tiny"])
+    cfg = compose("train", ["agent=po4ncpa", "telescope=tiny"])
     cfg.agent.obs_transform = "foo"
     run = tmp_path / "run"
     (run / ".hydra").mkdir(parents=True)

@@ -166,6 +166,7 @@ def test_experiment_sets_the_training_budget():
 TINY_EXPERIMENT = """# @package _global_
 defaults:
   - override /telescope: tiny
+  - override /agent: po4ncpa
 dm: {n_modes: 3}
 camera: {noise: false}
 sim: {episode_steps: 5, engine: hcipy}

@@ -311,6 +311,34 @@ def test_resume_pins_the_runs_own_value_of_a_default_that_moved(tmp_path):
     assert "sim.engine=torch" in out and "sim.engine=hcipy" not in out
 
 
+def test_resume_pins_the_runs_own_agent_where_the_default_agent_moved(tmp_path):
+    """A run recorded before the optical-model agent became the default (2026-12-21) without an
+    ``agent=`` of its own resumes with the agent Hydra recorded for it (``.hydra/hydra.yaml``),
+    or without that record the one its config's ``agent.dynamics`` names; an ``agent=`` in the
+    run's overrides or on the command line wins."""
+    from po4ncpa_cli.io.resume import expand_resume
+
+    run = tmp_path / "old"
+    (run / ".hydra").mkdir(parents=True)
+    (run / "checkpoints").mkdir()
+    (run / "checkpoints" / "latest.pt").write_bytes(b"")
+    (run / ".hydra" / "overrides.yaml").write_text("- experiment=paper_svc_static\n")
+    (run / ".hydra" / "config.yaml").write_text("agent:\n  dynamics: cnn\n")
+    (run / ".hydra" / "hydra.yaml").write_text("hydra:\n  runtime:\n    choices:\n      agent: po4ncpa_svc\n"
+                                                "      experiment: paper_svc_static\n")
+    args = [f"resume={run}"]
+    assert "agent=po4ncpa_svc" in expand_resume(args, args, False)
+    (run / ".hydra" / "hydra.yaml").unlink()
+    assert "agent=po4ncpa" in expand_resume(args, args, False)
+    (run / ".hydra" / "config.yaml").write_text("agent:\n  dynamics: optical\n")
+    assert "agent=po4ncpa_optical" in expand_resume(args, args, False)
+    args = [f"resume={run}", "agent=po4ncpa_paper"]
+    assert [a for a in expand_resume(args, args, False) if a.startswith("agent=")] == ["agent=po4ncpa_paper"]
+    (run / ".hydra" / "overrides.yaml").write_text("- agent=po4ncpa_smoke\n")
+    args = [f"resume={run}"]
+    assert [a for a in expand_resume(args, args, False) if a.startswith("agent=")] == ["agent=po4ncpa_smoke"]
+
+
 def test_resume_applies_only_the_site_config_named_on_its_own_command_line(tmp_path):
     """A run's recorded ``local=<name>`` (and Hydra's settings) are not replayed by ``resume=``: a
     received run cannot pull in a site config, with its Hydra callbacks, from the working directory."""

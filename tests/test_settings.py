@@ -76,7 +76,7 @@ def test_a_missing_key_is_an_error_not_a_default():
 def test_a_config_recorded_before_a_key_reads_as_that_run_did():
     """Keys added after runs were first recorded: absent, they take ``RECORDED_BEFORE`` (the
     paper's loss, additive conditioning, ...), not the YAML's default for a new run."""
-    cfg = OmegaConf.to_container(compose("train").agent)
+    cfg = OmegaConf.to_container(compose("train", ["agent=po4ncpa"]).agent)
     for key in Po4ncpaSettings.RECORDED_BEFORE:
         cfg.pop(key)
     for key in NetworkSettings.RECORDED_BEFORE:
@@ -85,7 +85,7 @@ def test_a_config_recorded_before_a_key_reads_as_that_run_did():
     assert (old.policy_objective, old.command_penalty, old.clip_gradient, old.dynamics, old.optical) == \
         ("squared", 0.0, "zero", "cnn", None)
     assert (old.network.conditioning, old.network.masked_output) == ("additive", False)
-    new = Po4ncpaSettings.from_config(compose("train").agent, "agent")
+    new = Po4ncpaSettings.from_config(compose("train", ["agent=po4ncpa"]).agent, "agent")
     assert new.policy_objective == "norm" and new.network.masked_output is True
 
 

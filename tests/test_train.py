@@ -103,7 +103,7 @@ def test_bad_train_and_agent_values_are_one_line_errors(tmp_path):
         run(small(tmp_path, "agent.h_max=1", "agent.h_min=2"))
     with pytest.raises(ConfigError, match="agent.rollout_model"):
         run(small(tmp_path, "agent.rollout_model=median"))
-    with pytest.raises(ConfigError, match="po4ncpa train needs agent=po4ncpa"):
+    with pytest.raises(ConfigError, match="po4ncpa train needs agent=po4ncpa_optical"):
         run(compose("train", ["agent=open_loop", f"train.run_dir={tmp_path / 'ol'}"]))
 
 
@@ -145,3 +145,7 @@ def test_init_fine_tunes_a_trained_run_on_a_changed_system(tmp_path):
         run(small(tmp_path, "train.episodes=1", "dm.n_modes=4", f"init={base}", name="bad"))
     with pytest.raises(Exception, match=r"init=.*: its networks do not fit this agent's"):
         run(small(tmp_path, "train.episodes=1", "agent.network.hidden=8", f"init={base}", name="bad2"))
+    # The default agent is the optical-model one: a CNN run is fine-tuned with agent=po4ncpa.
+    with pytest.raises(Exception, match=r"init=.*: its agent has agent.dynamics=cnn, not optical: fine-tune it with "
+                                        r"agent=po4ncpa"):
+        run(small(tmp_path, "train.episodes=1", "agent=po4ncpa_optical", f"init={base}", name="bad3"))

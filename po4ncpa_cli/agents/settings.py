@@ -263,7 +263,8 @@ class Po4ncpaSettings(SettingsRecord):
         "action_scale": (lambda v, c: v in ("per_mode", "uniform"), "one of per_mode, uniform"),
         "action_scale_screens": _int_in(2, 100_000),
         "max_increment": (lambda v, c: v > 0, "> 0 (action-scale units)"),
-        "max_command": (lambda v, c: (v is None and c.agent.dynamics != "cnn") or (v is not None and v > 0),
+        "max_command": (lambda v, c: (v is None and OmegaConf.select(c, "agent.dynamics", default="cnn") != "cnn")
+                        or (v is not None and v > 0),
                         "> 0 (action-scale units), or null with agent.dynamics=optical (no clip but the DM's "
                         "stroke, dm.max_command_m)"),
         "leak": (lambda v, c: 0 < v <= 1, "in (0, 1]"),

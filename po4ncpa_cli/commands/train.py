@@ -94,8 +94,9 @@ def run(cfg: DictConfig, run_dir: Optional[Path] = None) -> Path:
     if tc.tensorboard:
         summary_writer_class()  # installed, or one line before anything is built
     if cfg.agent.name != "po4ncpa":
-        raise ConfigError(f"agent={cfg.agent.name} does not learn: po4ncpa train needs agent=po4ncpa "
-                          "(baselines are run by po4ncpa evaluate)")
+        raise ConfigError(f"agent={cfg.agent.name} does not learn: po4ncpa train needs agent=po4ncpa_optical "
+                          "(the default) or another PO4NCPA agent (po4ncpa, po4ncpa_svc, po4ncpa_paper); baselines "
+                          "are run by po4ncpa evaluate")
     start = find_start(cfg, tc, run_dir)  # resumed, fine-tuned or new: decided before anything is built
     start.run_dir.mkdir(parents=True, exist_ok=True)
     with closing(lock_run_dir(start.run_dir)):  # held until run() ends (or the process dies)

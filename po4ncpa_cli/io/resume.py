@@ -24,7 +24,7 @@ from omegaconf import DictConfig, OmegaConf
 from ..config.sections import canonical, flatten
 from ..errors import ConfigError, UserError, first_line
 from .run_dir import (RecordedConfigError, checkpoint_dir, checkpoint_path, config_path, episodes_dir,
-                      overrides_path, read_config)
+                      hydra_dir, overrides_path, read_config)
 
 #: The two keys naming the run to resume (the same setting).
 RESUME_KEYS = ("resume", "train.resume")
@@ -36,6 +36,11 @@ TRAINING_MAY_CHANGE_ON_RESUME = ("train", "device", "resume", "hydra", "env")
 #: Keys whose default changed after runs were recorded with the old one (sim.engine: hcipy ->
 #: torch for po4ncpa train, 2026-12-17): ``resume=`` pins the run's own value unless it is given.
 MOVED_DEFAULTS = ("sim.engine",)
+#: Config groups whose default changed likewise (agent: po4ncpa -> po4ncpa_optical, 2026-12-21):
+#: ``resume=`` pins the run's own choice (Hydra's record, ``.hydra/hydra.yaml``; without it, the
+#: recorded agent's ``dynamics``) unless the run's overrides or the command line name one.
+MOVED_GROUP_DEFAULTS = {"agent": lambda cfg: "po4ncpa_optical" if OmegaConf.select(cfg, "agent.dynamics") == "optical"
+                        else "po4ncpa"}
 
 
 def resume_target(cfg: DictConfig) -> Optional[str]:
@@ -164,6 +169,19 @@ def _resume_target(override: str) -> str:
     return value if isinstance(value, str) else raw
 
 
+def _recorded_choices(run: Path) -> dict:
+    """The config-group choices Hydra recorded for the run (``.hydra/hydra.yaml``,
+    ``hydra.runtime.choices``); empty when there is no readable record (runs of the Python API)."""
+    path = hydra_dir(run) / "hydra.yaml"
+    try:
+        node = read_config(path, path, sections=()) if path.is_file() else None
+    except RecordedConfigError:
+        return {}
+    choices = None if node is None else OmegaConf.select(node, "hydra.runtime.choices", default=None)
+    return {} if choices is None else {str(k): v for k, v in OmegaConf.to_container(choices).items()
+                                       if isinstance(v, str)}
+
+
 def expand_resume(rest: list[str], overrides: list[str], multirun: bool) -> list[str]:
     """``po4ncpa train resume=<dir> [overrides]``: the run's own overrides (``<dir>/.hydra/
     overrides.yaml``; Hydra's and the site config, ``local=``, left out: those belong to the machine
@@ -204,10 +222,16 @@ def expand_resume(rest: list[str], overrides: list[str], multirun: bool) -> list
             recorded_cfg = read_config(recorded, recorded, sections=())
         except RecordedConfigError:  # an unreadable record: check_existing_run reports it with one line
             recorded_cfg = None
+        named = given | {override_key(o) for o in keep}
         for key in MOVED_DEFAULTS:
             value = None if recorded_cfg is None else OmegaConf.select(recorded_cfg, key, default=None)
-            if value is not None and key not in given and key not in {override_key(o) for o in keep}:
+            if value is not None and key not in named:
                 pinned.append(f"{key}={hydra_quote(str(value))}")
+        choices = _recorded_choices(run)
+        for group, from_config in MOVED_GROUP_DEFAULTS.items():
+            choice = choices.get(group) or (None if recorded_cfg is None else from_config(recorded_cfg))
+            if choice and group not in named:
+                pinned.append(f"{group}={hydra_quote(str(choice))}")
     run_dir = [] if "hydra.run.dir" in given else [f"hydra.run.dir={hydra_quote(str(run))}"]
     return keep + pinned + list(rest) + run_dir
 
