@@ -59,7 +59,7 @@ clean:
 # (experiment=paper_*, run directories $(PAPER_DIR)/paper_<cor>_<mode>), a second evaluates them
 # (each writes <run>/eval/<time>/ with summary.json and report.md), then `po4ncpa report` writes
 # $(PAPER_DIR)/index.md beside them, every figure next to the paper's.
-#   SCALE=default  the presets' budget, 20 min of training per experiment, eval=quick (measured time: README)
+#   SCALE=default  the presets' budget, 96 episodes of the optical-model agent, eval=quick (measured time: README)
 #   SCALE=paper    train.episodes=$(PAPER_TRAIN_EPISODES) per experiment and eval=paper (days on a CPU)
 #   LAUNCHER=joblib  run each multirun's jobs in parallel (hydra/launcher=<LAUNCHER>), one torch thread each
 #   PAPER_TRAIN_ARGS="..." / PAPER_EVAL_ARGS="sim.engine=torch ..."  more overrides for each step
@@ -91,7 +91,7 @@ paper-figures: install
 	echo "paper-figures: $(PAPER_DIR)/index.md ($$(( $$(date +%s) - start )) s, SCALE=$(SCALE))"
 
 # ---- make bench-learning: the learning laboratory ----------------------------------------------
-# Train PO4NCPA on the default configuration (N = 128, 54 modes, noise on) of CORONAGRAPH (svc |
+# Train PO4NCPA (the default agent; BENCH_ARGS="agent=po4ncpa" for the CNN) on the default configuration (N = 128, 54 modes, noise on) of CORONAGRAPH (svc |
 # vvc) and NCPA (static | dynamic), then evaluate the final policy and the three baselines on the
 # same BENCH_EVAL_EPISODES seeded screens and print residual RMS, Strehl, modal RMSE per mode
 # class (tip/tilt, odd, even), the share of commands on the clip, and the training wall time per

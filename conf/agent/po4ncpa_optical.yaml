@@ -25,8 +25,9 @@ optical:
   # One calibration, on the warm-up's probes (closed-loop episodes barely move the DM, so a later
   # fit on them has little to tell the gains of the weak modes apart).
   calibrate_every: 0
-# No clip of the command but the DM's stroke (dm.max_command_m), as the phase-diversity controller:
-# the command is the observer's estimate, not a runaway risk, and a clip in action-scale units
-# (the RMS of each mode's NCPA at frame 0) cuts a dynamic NCPA whose modes drift within one
-# 600-frame episode beyond 5 of them in 13 % of (screen, mode) pairs (docs/learning.md).
+# The command is clipped only by the DM's stroke (dm.max_command_m), like the phase-diversity
+# controller's: it is the observer's estimate, not a runaway risk, and a clip in action-scale
+# units (the RMS of each mode's NCPA at frame 0) cut a dynamic NCPA, whose modes drift beyond 5 of
+# those units (the former clip) within one 600-frame evaluation episode in 13 % of (screen, mode)
+# pairs (docs/learning.md).
 max_command: null

@@ -1,4 +1,4 @@
-# PO4NCPA at the size of experiment=smoke (conf/experiment/smoke.yaml): the default agent
+# PO4NCPA at the size of experiment=smoke (conf/experiment/smoke.yaml): the CNN agent
 # (po4ncpa.yaml) with a random warm-up of 2 episodes, 2 dynamics models and small networks with
 # few updates, so that the whole chain runs in well under a minute. Its figures mean nothing.
 # experiment=smoke selects it; agent=<another> on the command line replaces it whole (e.g.

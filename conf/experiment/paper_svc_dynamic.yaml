@@ -5,7 +5,7 @@
 # `make paper-figures` trains, evaluates and reports all four experiments. The agent is PO4NCPA
 # on the calibrated optical model (conf/agent/po4ncpa_optical.yaml, the default agent), 96
 # training episodes (docs/learning.md); SCALE=paper replaces the count (Makefile). The CNN agent:
-#   po4ncpa train experiment=<this> agent=po4ncpa_svc train.episodes=5000 train.max_minutes=20
+#   po4ncpa train experiment=<this> agent=po4ncpa_svc train.episodes=5000 train.max_minutes=20 train.validate_every=40
 defaults:
   - override /coronagraph: svc
   - override /ncpa: dynamic

@@ -18,7 +18,8 @@ episode (:data:`po4ncpa_cli.runner.FIRST_KEPT_FRAME`; the paper drops the first 
   very figures ``po4ncpa evaluate`` reports for the same run and screens;
 * the mean residual RMS (nm, whole residual) and the modal residual of each mode class
   (tip/tilt, other odd radial orders, even radial orders; :func:`po4ncpa_cli.metrics.mode_class_rms`);
-* the share of PO4NCPA's commands on the +-``agent.max_command`` clip;
+* the share of PO4NCPA's commands on its clip (``agent.max_command`` action-scale units or the DM's
+  stroke, whichever is smaller; the stroke alone with ``agent.max_command: null``);
 * the training wall time per episode, split into simulation, acting, dynamics training, policy
   training and I/O (mean over the run, from ``train_log.csv``).
 
