@@ -9,9 +9,10 @@ defaults:
   - override hydra/job_logging: po4ncpa
 
 train:
-  # Training budget: stop after this many episodes ... (300 x 20 steps: ~10 min on a 2-core CPU
-  # with the defaults below, enough for PO4NCPA to beat open loop; the first agent.warmup_episodes
-  # are random commands, so a budget inside them gives an agent that has not learnt anything)
+  # Training budget: stop after this many episodes ... (300 x 20 steps: 562 s on a 2-core CPU with
+  # the defaults, the optical-model agent, 2026-12-21; the CNN agent (agent=po4ncpa) needs about
+  # that many to beat open loop; the first agent.warmup_episodes are random commands, so a budget
+  # inside them gives an agent that has not learnt anything)
   episodes: 300
   # ... or after this wall time in minutes (null: no time limit), whichever comes first.
   max_minutes: null

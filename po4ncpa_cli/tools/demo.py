@@ -1,11 +1,11 @@
 """``make demo``: the main job on the default (small, CPU-friendly) configuration.
 
-Trains PO4NCPA with ``po4ncpa train`` on its default config (300 episodes on the batched torch
-engine, 8 side by side, about 10 min on a 2-core CPU (README), enough for the agent to beat open
-loop), into ``outputs/demo/<time>/`` (the only thing the demo changes; overrides given on the
-command line are passed on), evaluates it against the baselines with ``po4ncpa evaluate`` (which
-writes the report) and prints where the report is. Each step is the real console script, run as
-a user would.
+Trains PO4NCPA (the default agent, on the calibrated optical model) with ``po4ncpa train`` on its
+default config (300 episodes on the batched torch engine, 8 side by side, about 10 min on a
+2-core CPU (README)), into ``outputs/demo/<time>/`` (the only thing the demo changes; overrides
+given on the command line are passed on), evaluates it against the baselines with ``po4ncpa
+evaluate`` (which writes the report) and prints where the report is. Each step is the real
+console script, run as a user would.
 """
 
 from __future__ import annotations
