@@ -35,10 +35,9 @@ def build(overrides, num_envs=4, seed=0):
 def test_the_untrained_policy_commands_what_the_phase_diversity_controller_commands():
     """``W = 0``: the command is the observer's estimate over the (nominal) gain, i.e. the
     phase-diversity controller's with the same model and no prediction, frame after frame on the
-    same images (float32 arithmetic in the policy: 1e-5 relative). The preset clips nothing but the
-    DM's stroke (``agent.max_command: null``), as the phase-diversity controller."""
-    cfg, sim, agent = build(["agent.warmup_episodes=0", "agent.explore_std=0"], num_envs=2)
-    assert cfg.agent.max_command is None
+    same images (float32 arithmetic in the policy: 1e-5 relative), with no clip but the DM's
+    stroke (``agent.max_command=null``), like the phase-diversity controller."""
+    cfg, sim, agent = build(["agent.warmup_episodes=0", "agent.explore_std=0", "agent.max_command=null"], num_envs=2)
     pd_cfg = OmegaConf.merge(agent_config("phase_diversity"), cfg.agent.optical.observer, OBSERVER_FIXED)
     pd = PhaseDiversity(AgentSpec.from_simulator(sim), pd_cfg, seed=0)
     for b in range(2):
@@ -54,21 +53,27 @@ def test_the_untrained_policy_commands_what_the_phase_diversity_controller_comma
     assert np.abs(p).max() > 10e-9  # it did command something
 
 
-def test_a_finite_max_command_clips_each_mode_at_that_many_action_scale_units():
+@pytest.mark.parametrize("ncpa", ["static", "dynamic"])
+def test_a_finite_max_command_clips_each_mode_at_that_many_action_scale_units(ncpa):
     """``agent.max_command=2``: each mode's command stays within 2 of its action scale (here 3 nm,
-    below the estimates), where with ``null`` the same frames give commands beyond it; the CNN
-    agent, whose policy can run the DM away, is refused ``null`` in one line."""
+    below the estimates), where with ``null`` the same frames give commands beyond it, and so does
+    dynamic NCPA with ``optical.stroke_clip_dynamic`` (the preset's), whatever ``max_command``; the
+    CNN agent, whose policy can run the DM away, is refused ``null`` in one line."""
     commands = {}
     for clip in ("2", "null"):
-        cfg, sim, agent = build(["agent.warmup_episodes=0", "agent.explore_std=0", f"agent.max_command={clip}"],
-                                num_envs=2)
+        cfg, sim, agent = build(["agent.warmup_episodes=0", "agent.explore_std=0", f"agent.max_command={clip}",
+                                 f"ncpa={ncpa}"], num_envs=2)
+        assert cfg.agent.optical.stroke_clip_dynamic is True
         agent.set_action_scale(np.full(agent.n_modes, 3e-9))
         for b in range(2):
             sim.reset_one(b, 0, b)
         obs, _, info = sim.observe()
         agent.begin_episode(obs, info)
         commands[clip] = agent.act(obs, info)
-    assert np.abs(commands["2"]).max() <= 6e-9 * (1 + 1e-6)
+    if ncpa == "static":
+        assert np.abs(commands["2"]).max() <= 6e-9 * (1 + 1e-6)
+    else:
+        np.testing.assert_array_equal(commands["2"], commands["null"])
     assert np.abs(commands["null"]).max() > 12e-9
     with pytest.raises(ConfigError, match=r"^agent.max_command=None is not allowed: must be > 0 .*null with agent.dynamics=optical"):
         api.compose("telescope=tiny", "agent=po4ncpa", "agent.max_command=null")

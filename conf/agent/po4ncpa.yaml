@@ -151,6 +151,10 @@ optical:
   warmup_floor_nm: 0.0
   # Also fit the Lyot stop's rotation and shift, once, at the first calibration (minutes).
   registration: false
+  # Dynamic NCPA: clip the command by the DM's stroke alone (dm.max_command_m), not max_command:
+  # the action scale is each mode's RMS at frame 0, and a frozen flow carries modes beyond 5 of
+  # those units within one 600-frame episode (docs/learning.md).
+  stroke_clip_dynamic: false
   # The observer's settings (keys of conf/agent/phase_diversity.yaml; it never commands: the policy
   # does; for dynamic NCPA its motion model predicts the NCPA the command will meet).
   observer: {}

@@ -25,9 +25,10 @@ optical:
   # One calibration, on the warm-up's probes (closed-loop episodes barely move the DM, so a later
   # fit on them has little to tell the gains of the weak modes apart).
   calibrate_every: 0
-# The command is clipped only by the DM's stroke (dm.max_command_m), like the phase-diversity
-# controller's: it is the observer's estimate, not a runaway risk, and a clip in action-scale
-# units (the RMS of each mode's NCPA at frame 0) cut a dynamic NCPA, whose modes drift beyond 5 of
-# those units (the former clip) within one 600-frame evaluation episode in 13 % of (screen, mode)
-# pairs (docs/learning.md).
-max_command: null
+  # Dynamic NCPA: the DM's stroke alone clips the command (a frozen flow carries a mode beyond 5
+  # of its frame-0 RMS within one 600-frame episode in 13 % of (screen, mode) pairs).
+  stroke_clip_dynamic: true
+# Commands up to 5 action-scale units per mode in static NCPA (the CNN agent's 2.5 clips an NCPA
+# mode beyond 2.5 standard deviations, ~40 % of the episodes in one of 54 modes; behind the VVC the
+# DM's stroke alone gave 99.31 % against 99.40 %, docs/learning.md). null: the stroke alone.
+max_command: 5.0

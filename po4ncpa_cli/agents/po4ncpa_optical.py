@@ -203,11 +203,13 @@ class OpticalPo4ncpa(ScaledAgent):
 
     def command_clip(self) -> torch.Tensor:
         """The command's clip per mode ``(n_modes,)`` in action-scale units: ``agent.max_command``,
-        or with ``null`` the DM's stroke alone (``dm.max_command_m`` over each mode's action scale;
-        a dynamic NCPA's modes drift beyond a few of their frame-0 standard deviations within one
-        episode)."""
+        or the DM's stroke alone (``dm.max_command_m`` over each mode's action scale) with ``null``
+        or, in dynamic NCPA, with ``optical.stroke_clip_dynamic`` (a dynamic NCPA's modes drift
+        beyond a few of their frame-0 standard deviations within one episode)."""
         stroke = self.spec.max_command_m / self.action_scale
-        clip = stroke if self.settings.max_command is None else np.full(self.n_modes, self.settings.max_command)
+        stroke_only = self.settings.max_command is None or (self.settings.optical.stroke_clip_dynamic
+                                                            and not self.static)
+        clip = stroke if stroke_only else np.full(self.n_modes, self.settings.max_command)
         return torch.as_tensor(clip, dtype=torch.float32)
 
     def act(self, obs: np.ndarray, info: dict) -> np.ndarray:

@@ -165,7 +165,8 @@ class OpticalSettings(SettingsRecord):
     """``agent.optical`` (``dynamics: optical``, :mod:`.po4ncpa_optical`): estimates the policy
     reads, the calibration's episodes, period (episodes; 0: once) and L-BFGS iterations, frames per
     aberration block (None: the episode for static NCPA, 4 for dynamic), the warm-up's floor
-    (``warmup_floor_nm`` RMS per mode), the Lyot stop's ``registration``, and the ``observer``'s
+    (``warmup_floor_nm`` RMS per mode), the Lyot stop's ``registration``, whether dynamic NCPA
+    clips the command by the DM's stroke alone (``stroke_clip_dynamic``), and the ``observer``'s
     settings (keys of :class:`PhaseDiversitySettings` replacing ``conf/agent/phase_diversity.yaml``'s)."""
 
     policy_estimates: int
@@ -175,7 +176,11 @@ class OpticalSettings(SettingsRecord):
     frames_per_aberration: Optional[int]
     warmup_floor_nm: float
     registration: bool
+    stroke_clip_dynamic: bool
     observer: dict
+
+    #: Runs recorded before the key: ``agent.max_command`` clipped dynamic NCPA too.
+    RECORDED_BEFORE = {"stroke_clip_dynamic": False}
 
     RANGES = {
         "policy_estimates": _int_in(1, 16),
@@ -188,6 +193,7 @@ class OpticalSettings(SettingsRecord):
                                   "fitted)"),
         "warmup_floor_nm": (lambda v, c: 0 <= v <= 1e4, "in [0, 1e4] nm"),
         "registration": (lambda v, c: isinstance(v, bool), "true or false"),
+        "stroke_clip_dynamic": (lambda v, c: isinstance(v, bool), "true or false"),
     }
 
 
