@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 import numpy as np
+from omegaconf import OmegaConf
 
 from ..config import compose
 from ..errors import ConfigError, UserError
@@ -104,7 +105,9 @@ def evaluate_run(run_dir: Path, episodes: int, seed: int, checkpoint: str = "lat
     payload = load_checkpoint(path)
     agent_cfg = read_config(payload["agent"]["agent_config_yaml"], f"{path} (its agent's config)", sections=())
     stroke_m = np.full(len(payload["agent"]["action_scale"]), float(run_cfg.dm.max_command_m))
-    clip_m = stroke_m if agent_cfg.max_command is None else np.minimum(
+    stroke_only = agent_cfg.max_command is None or (
+        mode == "dynamic" and bool(OmegaConf.select(agent_cfg, "optical.stroke_clip_dynamic", default=False)))
+    clip_m = stroke_m if stroke_only else np.minimum(
         float(agent_cfg.max_command) * payload["agent"]["action_scale"].numpy(), stroke_m)
     noll = summary["noll_indices"]
     table = {}
