@@ -293,17 +293,23 @@ def test_two_launches_at_one_directory_leave_the_first_run_intact(tmp_path):
     assert summary["coronagraph"] == winner
 
 
+def recorded_run(run: Path, overrides_yaml: str, config_yaml: str) -> Path:
+    """A run directory holding only Hydra's record (``overrides.yaml``, ``config.yaml``) and an
+    empty ``latest.pt``: what :func:`expand_resume` reads."""
+    (run / ".hydra").mkdir(parents=True)
+    (run / "checkpoints").mkdir()
+    (run / "checkpoints" / "latest.pt").write_bytes(b"")
+    (run / ".hydra" / "overrides.yaml").write_text(overrides_yaml)
+    (run / ".hydra" / "config.yaml").write_text(config_yaml)
+    return run
+
+
 def test_resume_pins_the_runs_own_value_of_a_default_that_moved(tmp_path):
     """A run recorded with sim.engine=hcipy (the training default before 2026-12-17) resumes on
     hcipy, not on today's torch default; a sim.engine given on the command line still wins."""
     from po4ncpa_cli.io.resume import expand_resume
 
-    run = tmp_path / "old"
-    (run / ".hydra").mkdir(parents=True)
-    (run / "checkpoints").mkdir()
-    (run / "checkpoints" / "latest.pt").write_bytes(b"")
-    (run / ".hydra" / "overrides.yaml").write_text("- coronagraph=vvc\n")
-    (run / ".hydra" / "config.yaml").write_text("sim:\n  engine: hcipy\n")
+    run = recorded_run(tmp_path / "old", "- coronagraph=vvc\n", "sim:\n  engine: hcipy\n")
     args = [f"resume={run}"]
     assert "sim.engine=hcipy" in expand_resume(args, args, False)
     args = [f"resume={run}", "sim.engine=torch"]
@@ -318,12 +324,7 @@ def test_resume_pins_the_runs_own_agent_where_the_default_agent_moved(tmp_path):
     run's overrides or on the command line wins."""
     from po4ncpa_cli.io.resume import expand_resume
 
-    run = tmp_path / "old"
-    (run / ".hydra").mkdir(parents=True)
-    (run / "checkpoints").mkdir()
-    (run / "checkpoints" / "latest.pt").write_bytes(b"")
-    (run / ".hydra" / "overrides.yaml").write_text("- experiment=paper_svc_static\n")
-    (run / ".hydra" / "config.yaml").write_text("agent:\n  dynamics: cnn\n")
+    run = recorded_run(tmp_path / "old", "- experiment=paper_svc_static\n", "agent:\n  dynamics: cnn\n")
     (run / ".hydra" / "hydra.yaml").write_text("hydra:\n  runtime:\n    choices:\n      agent: po4ncpa_svc\n"
                                                 "      experiment: paper_svc_static\n")
     args = [f"resume={run}"]
