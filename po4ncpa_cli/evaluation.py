@@ -52,7 +52,7 @@ from .errors import ConfigError, UserError, first_line
 from .evaluation_settings import EVALUATION_CHECKS, EvalSettings, EvaluateSettings
 from .io.checkpoint import SYSTEM_SECTIONS, load_agent, load_checkpoint
 from .io import summary as summary_layout
-from .io.resume import config_differences, flock_dir, resolve_latest
+from .io.resume import config_differences, flock_dir, override_key, resolve_latest
 from .io.run_dir import RecordedConfigError, checkpoint_path, config_path, read_config
 from .io.storage import (file_sha256, package_versions, read_attrs, read_episodes, run_metadata,
                          write_episodes, write_json_atomic, write_text_atomic)
@@ -589,7 +589,7 @@ def refuse_agent_overrides(run_cfg: DictConfig, overrides: Sequence[str]) -> Non
     if str(OmegaConf.select(run_cfg, "agent.name")) in UNTRAINED:
         return
     for line in overrides:
-        key = line.split("=")[0].lstrip("+~")
+        key = override_key(line)
         if key == "agent" or key.startswith(("agent.", "agent/")):
             raise ConfigError(f"{line}: the run's agent is trained and evaluated with the settings recorded in its "
                               "checkpoint, which an evaluation does not change; train (or fine-tune with init=<run>) "

@@ -207,9 +207,7 @@ class OpticalPo4ncpa(ScaledAgent):
         or, in dynamic NCPA, with ``optical.stroke_clip_dynamic`` (a dynamic NCPA's modes drift
         beyond a few of their frame-0 standard deviations within one episode)."""
         stroke = self.spec.max_command_m / self.action_scale
-        stroke_only = self.settings.max_command is None or (self.settings.optical.stroke_clip_dynamic
-                                                            and not self.static)
-        clip = stroke if stroke_only else np.full(self.n_modes, self.settings.max_command)
+        clip = stroke if self.settings.clips_by_stroke_alone(self.static) else np.full(self.n_modes, self.settings.max_command)
         return torch.as_tensor(clip, dtype=torch.float32)
 
     def act(self, obs: np.ndarray, info: dict) -> np.ndarray:

@@ -247,6 +247,12 @@ class Po4ncpaSettings(SettingsRecord):
     model_system: dict
     optical: Optional[OpticalSettings]
 
+    def clips_by_stroke_alone(self, static_ncpa: bool) -> bool:
+        """Whether the command is clipped by the DM's stroke alone, not ``max_command``: with
+        ``max_command: null``, or in dynamic NCPA with ``optical.stroke_clip_dynamic``."""
+        return self.max_command is None or (not static_ncpa and self.optical is not None
+                                            and self.optical.stroke_clip_dynamic)
+
     #: Runs recorded before these keys: the paper's loss, no dither, the CNN dynamics (and no
     #: ``optical`` section, which only ``dynamics: optical`` reads).
     RECORDED_BEFORE = {"policy_objective": "squared", "command_penalty": 0.0, "disagreement_penalty": 0.0,

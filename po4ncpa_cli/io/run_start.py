@@ -156,11 +156,10 @@ def initialise_from(agent, run: Path, path: Path, with_replay: bool, n_frames: i
                         f"{agent.n_modes} modes and {agent.spec.image_shape[0]} x {agent.spec.image_shape[1]} "
                         "(dm.n_modes, camera.* must match)")
     old = read_config(state.get("agent_config_yaml", "{}"), f"{path} (its agent's config)", sections=())
-    was = OmegaConf.select(old, "dynamics", default="cnn")
-    if was != OmegaConf.select(agent.cfg, "dynamics", default="cnn"):
+    was, now = (OmegaConf.select(c, "dynamics", default="cnn") for c in (old, agent.cfg))
+    if was != now:
         agent_group = "agent=po4ncpa_optical" if was == "optical" else "agent=po4ncpa (or the run's own CNN preset)"
-        raise UserError(f"init={run}: its agent has agent.dynamics={was}, not "
-                        f"{OmegaConf.select(agent.cfg, 'dynamics', default='cnn')}: fine-tune it with {agent_group}")
+        raise UserError(f"init={run}: its agent has agent.dynamics={was}, not {now}: fine-tune it with {agent_group}")
     for key in INIT_SAME_MEANING:
         was, now = OmegaConf.select(old, key, default=None), OmegaConf.select(agent.cfg, key, default=None)
         if was != now:

@@ -35,8 +35,8 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 import numpy as np
-from omegaconf import OmegaConf
 
+from ..agents.settings import Po4ncpaSettings
 from ..config import compose
 from ..errors import ConfigError, UserError
 from ..evaluation import evaluate_run as po4ncpa_evaluate
@@ -105,9 +105,8 @@ def evaluate_run(run_dir: Path, episodes: int, seed: int, checkpoint: str = "lat
     payload = load_checkpoint(path)
     agent_cfg = read_config(payload["agent"]["agent_config_yaml"], f"{path} (its agent's config)", sections=())
     stroke_m = np.full(len(payload["agent"]["action_scale"]), float(run_cfg.dm.max_command_m))
-    stroke_only = agent_cfg.max_command is None or (
-        mode == "dynamic" and bool(OmegaConf.select(agent_cfg, "optical.stroke_clip_dynamic", default=False)))
-    clip_m = stroke_m if stroke_only else np.minimum(
+    settings = Po4ncpaSettings.from_config(agent_cfg, "agent")
+    clip_m = stroke_m if settings.clips_by_stroke_alone(mode == "static") else np.minimum(
         float(agent_cfg.max_command) * payload["agent"]["action_scale"].numpy(), stroke_m)
     noll = summary["noll_indices"]
     table = {}
