@@ -16,7 +16,7 @@ FLOORS = {
     "config": 1, "devices": 1, "metrics": 1,
     "optics": 2,
     "ncpa": 3,
-    "sim": 4,
+    "sim": 4, "estimation": 4,
     "agents": 5,
     "runner": 6, "io": 6,
     "evaluation": 7, "evaluation_settings": 7, "report": 7, "analysis": 7,

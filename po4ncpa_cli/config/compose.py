@@ -61,7 +61,7 @@ def _translate_hydra_error(exc: BaseException) -> ConfigError:
 LOCAL_CONF_ENV = "PO4NCPA_CONF_DIR"
 #: The configs whose defaults list holds the ``local`` group (through ``system.yaml``); report and
 #: analyze read files, not a system, and take no site config (tests/test_launchers.py checks this).
-SITE_CONFIG_USERS = ("system", "train", "evaluate", "inspect")
+SITE_CONFIG_USERS = ("system", "train", "evaluate", "inspect", "estimator")
 #: The header line Hydra reads as "these keys are global" (leading blank and comment lines allowed).
 GLOBAL_PACKAGE = re.compile(r"\A(?:[ \t]*(?:#.*)?\n)*?[ \t]*#[ \t]*@package[ \t]+_global_[ \t]*(?:\n|\Z)")
 
