@@ -850,7 +850,16 @@ CASES: list[Case] = [
          "po4ncpa: error: agent.optical.observer.windw is not a setting of agent=phase_diversity (did you mean window? "
          "the settings: window, frame_decay, history, process_noise_scale, extra_modes, field_model, outer_iterations, "
          "iterations, first_outer_iterations, first_iterations, first_starts, flip_restart, restart_chi2, prior_screens, "
-         "prior_scale, probe_nm, gain, prediction, prediction_frames, motion_sequences, motion_frames, model_system)"),
+         "prior_scale, probe_nm, gain, prediction, prediction_frames, motion_sequences, motion_frames, model_system, "
+         "estimator, estimator_use, lead_rad, guard_frames)"),
+    Case("estimator-missing", "a learned estimator file that does not exist",
+         ["evaluate", "run=none", *TINY, "agent=phase_diversity", "agent.estimator={tmp}/missing.pt"],
+         "po4ncpa: error: agent.estimator={tmp}/missing.pt: no such file (train one with python -m "
+         "po4ncpa_cli.tools.train_estimator)"),
+    Case("estimator-pickle", "a learned estimator file that is a pickle carrying code",
+         ["evaluate", "run=none", *TINY, "agent=phase_diversity", "agent.estimator={tmp}/config.pickle"],
+         "po4ncpa: error: agent.estimator={tmp}/config.pickle: not a po4ncpa estimator file (...)",
+         setup=pickled_code_file, check=no_canary),
     Case("agent-range-in-sweep", "an agent value out of range in the second job of a sweep",
          ["train", "-m", "agent.h_min=2,0", "hydra.sweep.dir={tmp}/sweep"],
          "po4ncpa: error: agent.h_min=0 is not allowed: must be an integer in [1, 100000]", check=no_sweep_dir),

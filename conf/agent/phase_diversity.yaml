@@ -69,3 +69,20 @@ motion_frames: 400
 # can be wrong on purpose, e.g. `+agent.model_system.dm.gain=1.0` on a system with dm.gain=0.9.
 # Sections: telescope, coronagraph, dm, camera, ncpa (the prior's statistics).
 model_system: {}
+# A learned estimator (a file of `python -m po4ncpa_cli.tools.train_estimator`, a CNN trained in
+# simulation on the optical model of the same system with its extra_modes): null, none. Its
+# estimate of each frame's NCPA from that frame, the one before and the DM's shape change between
+# them (up to the even modes' common sign: the estimate and its twin) is used as `estimator_use`:
+# start, two more starts of every frame's fit and of a lost fit's restart (the start of lowest
+# cost wins); alone, the one of the two whose model images fit the last two frames best,
+# commanded with no fit; lead, that one where the network's estimated residual exceeds lead_rad
+# radians RMS (beyond the fit's basin: the closed loop brings the residual into it), the fit
+# elsewhere.
+estimator: null
+estimator_use: lead
+lead_rad: 0.15
+# The guard: an episode whose frames have been brighter (total raw contrast: a coronagraph's leak
+# grows with the residual) than its first frame, taken with the DM flat, for this many frames in a
+# row has lost its fit: the DM goes flat (open loop), its window and history are forgotten and
+# the fit starts again from the next frame. 0: no guard.
+guard_frames: 3

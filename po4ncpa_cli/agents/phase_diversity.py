@@ -31,6 +31,14 @@ their linearised information (a Gaussian prior) instead of the NCPA's own statis
 the estimate of the commanded modes (divided by the model's DM gain); plus ``probe_nm`` of a
 known alternating probe on the even modes, if set.
 
+With ``estimator`` (a file of :mod:`po4ncpa_cli.estimation.learned`: a CNN trained in simulation
+on the optical model), every frame's fit also starts from the network's estimate of the frame's
+NCPA and from its twin (the estimated residual's even modes flipped: the network gives them up to
+their common sign), and so does a lost fit's restart (``estimator_use: start``); with
+``estimator_use: alone`` the nearer of the two (the model's images of the last two frames) is the
+estimate, with no fit; with ``lead`` that estimate wherever the network's residual exceeds
+``lead_rad`` radians RMS (beyond the fit's basin, which the closed loop then enters), the fit elsewhere.
+
 Dynamic NCPA, ``prediction: motion`` (the default; :func:`~po4ncpa_cli.ncpa.statistics.estimate_motion`):
 frozen flow moves the screen by a known shift per frame, so its modal coefficients follow linear
 maps, fitted on the model system's own sequences: ``phi_{t+1} ~ F phi_t`` (error covariance
@@ -150,10 +158,29 @@ class PhaseDiversity(Agent):
                                                                                                           m.n_commanded)
             self.probe = np.where(even_cmd, signs, 0.0) * st.probe_nm * 1e-9 / np.sqrt(even_cmd.sum())
         self.dm_gains = np.asarray(optics.dm_gains, dtype=float)
+        self.learned = self._load_estimator(st)
+        self.estimator_use, self.lead_rad = st.estimator_use, st.lead_rad
         self.seed = int(seed)
         #: Lost estimates replaced by a restart (since the controller was built).
         self.restarts = 0
+        #: ``guard_frames``: frames brighter than the episode's first (flat DM) in a row that end a fit.
+        self.guard_frames = st.guard_frames
+        #: Fits ended by the guard, the DM sent flat (since the controller was built).
+        self.guards = 0
         self.begin_episode(None, None)
+
+    def _load_estimator(self, st: PhaseDiversitySettings):
+        """The learned estimator (:mod:`po4ncpa_cli.estimation.learned`) of ``agent.estimator``,
+        checked against the model, or None."""
+        if st.estimator is None:
+            if st.estimator_use == "alone":
+                raise ConfigError("agent.estimator_use=alone needs agent.estimator=<an estimator file>")
+            return None
+        from ..estimation.learned import LearnedEstimator
+
+        learned = LearnedEstimator.load(st.estimator, device=self.model.device)
+        learned.check_model(self.model)
+        return learned
 
     def _build_motion(self, optics, ncpa, seed: int) -> None:
         """The NCPA's motion as modal linear maps fitted on the model system's own frozen-flow
@@ -190,6 +217,12 @@ class PhaseDiversity(Agent):
         self.frame = 0
         #: Prior (mean ``(B, n)``, precision ``(B, n, n)``) of the frames before the window.
         self.old: Optional[tuple[torch.Tensor, torch.Tensor]] = None
+        #: The guard's reference: each episode's first frame's flux ``(B,)`` (raw contrast, DM flat),
+        #: and how many frames in a row were brighter than it ``(B,)``.
+        self.open_flux: Optional[torch.Tensor] = None
+        self.brighter: Optional[torch.Tensor] = None
+        if getattr(self, "learned", None) is not None:
+            self.learned.reset()
 
     def _first_starts(self, episodes: np.ndarray) -> list[torch.Tensor]:
         """Starts at an episode's first frame (and after a lost estimate): zero and
@@ -328,6 +361,83 @@ class PhaseDiversity(Agent):
         t = t - t.mean()
         return torch.einsum("m,mbn->bn", t, e - e.mean(0)) / (t * t).sum()
 
+    def _guard(self, y: torch.Tensor, c_hat: torch.Tensor) -> None:
+        """The guard (``guard_frames`` > 0): an episode whose frames ``y`` ``(B, n_det)`` have been
+        brighter (total raw contrast: a coronagraph's leak grows with the residual) than its first
+        frame, taken with the DM flat, for ``guard_frames`` frames in a row has a lost fit that its
+        restarts did not mend. Its estimate ``c_hat`` ``(B, n)`` becomes zero (the DM goes flat: open
+        loop), the frames of its window and its history are forgotten, and the fits start again
+        from the next frame (the lost-fit restart then runs from the first frame's starts)."""
+        if not self.guard_frames:
+            return
+        flux = y.double().sum(1)
+        if self.open_flux is None:
+            self.open_flux, self.brighter = flux, torch.zeros(len(y), dtype=torch.long, device=y.device)
+            return
+        self.brighter = torch.where(flux > self.open_flux, self.brighter + 1, torch.zeros_like(self.brighter))
+        lost = self.brighter >= self.guard_frames
+        if not lost.any():
+            return
+        c_hat[lost] = 0.0
+        for _, w, _ in self.frames:
+            w[lost] = 0.0
+        for e in self.estimates:
+            e[lost] = 0.0
+        if self.history and self.old is not None:
+            mu0, Lam0 = self._stationary(int(lost.sum()))
+            self.old[0][lost], self.old[1][lost] = mu0, Lam0
+        self.brighter[lost] = 0
+        self.guards += int(lost.sum())
+
+    def _nearer(self, candidates: list, Y, W, Ds) -> torch.Tensor:
+        """Per episode, the candidate NCPA ``(B, n)`` (of a list) whose model images of the frames
+        ``Y`` ``(B, K, n_det)`` (weights ``W``, DM shapes ``Ds`` ``(B, K, n)``) fit them best: ``K``
+        propagations a candidate, no fit (``estimator_use: alone``)."""
+        m = self.model
+        B, K, P = Y.shape
+        costs = []
+        for c in candidates:
+            images = m.images((c[:, None, :] - Ds).reshape(B * K, -1)).reshape(B, K, P)
+            costs.append((W * (Y - images) ** 2).sum(dim=(1, 2)))
+        best = torch.stack(costs).argmin(0)
+        return torch.stack(candidates)[best, torch.arange(B, device=best.device)]
+
+    def _estimate(self, Y, W, Ds, episodes: np.ndarray, extra: list):
+        """The fit of this frame's window (``Y``, ``W``, ``Ds`` ``(B, K, ...)``) of episodes
+        ``episodes``: ``(estimate (B, n), H_0, g_0)`` (:meth:`_fit`). Starts: at an episode's first
+        frame the first frame's (:meth:`_first_starts`), later the previous estimate (moved by the
+        motion model) and, with ``flip_restart``, its even part flipped; ``extra`` (a list of ``(B,
+        n)``: the learned estimate and its twin) beside them, and beside a lost fit's restart."""
+        mu, Lam = self.old
+        if self.c_hat is None:
+            c_hat, _, H0, g0 = self._best(self._first_starts(episodes) + extra, Y, W, Ds, mu, Lam,
+                                          self.first_outer_iterations, self.first_iterations)
+            return c_hat, H0, g0
+        # the previous estimate, moved one frame by the motion model if there is one
+        start = self.c_hat if self.forward is None else self.c_hat @ self.forward.T
+        starts = [start]
+        if self.flip_restart:
+            starts.append(torch.where(self.even[None], -start, start))
+        c_hat, cost, H0, g0 = self._best(starts + extra, Y, W, Ds, mu, Lam, self.outer_iterations, self.iterations)
+        # A lost estimate (reduced chi-square of the fit above restart_chi2): the first frame's
+        # starts again, on the same frames and the NCPA's own prior, for those episodes.
+        dev = (c_hat - mu)[..., None]
+        chi2 = (cost - (dev * torch.bmm(Lam, dev)).sum(dim=(1, 2))) / float(Y.shape[1] * Y.shape[2])
+        lost = torch.nonzero(chi2 > self.restart_chi2)[:, 0] if self.restart_chi2 > 0 else []
+        if len(lost):
+            mu0, Lam0 = self._stationary(len(lost))
+            starts = self._first_starts(episodes[lost.cpu().numpy()]) + [x[lost] for x in extra]
+            again = self._best(starts, Y[lost], W[lost], Ds[lost], mu0, Lam0, self.first_outer_iterations,
+                               self.first_iterations)
+            keep = again[1] < cost[lost]
+            better = lost[keep]
+            for x, y_ in zip((c_hat, cost, H0, g0), again):
+                x[better] = y_[keep]
+            if self.history:  # the old frames' information went with the lost estimate
+                self.old[0][better], self.old[1][better] = mu0[keep], Lam0[keep]
+            self.restarts += int(keep.sum())
+        return c_hat, H0, g0
+
     def act(self, obs, info):
         m = self.model
         B = len(obs)
@@ -353,35 +463,22 @@ class PhaseDiversity(Agent):
         episodes = np.asarray(info.get("episode_index", np.zeros(B)), dtype=np.int64).reshape(-1)
         if self.old is None:
             self.old = self._stationary(B)
-        mu, Lam = self.old
-        if self.c_hat is None:
-            c_hat, cost, H0, g0 = self._best(self._first_starts(episodes), Y, W, Ds, mu, Lam,
-                                             self.first_outer_iterations, self.first_iterations)
+        # The learned estimates of this frame's NCPA (from it, the frame before and the DM's change):
+        # the network's and its twin (the even modes' common sign flipped in its residual)
+        learned = [] if self.learned is None else [self.learned.update(y, D), self.learned.twin]
+        if learned and self.estimator_use == "alone":
+            c_hat, H0, g0 = self._nearer(learned, Y[:, -2:], W[:, -2:], Ds[:, -2:]), None, None
         else:
-            # the previous estimate, moved one frame by the motion model if there is one
-            start = self.c_hat if self.forward is None else self.c_hat @ self.forward.T
-            starts = [start]
-            if self.flip_restart:
-                starts.append(torch.where(self.even[None], -start, start))
-            c_hat, cost, H0, g0 = self._best(starts, Y, W, Ds, mu, Lam, self.outer_iterations, self.iterations)
-            # A lost estimate (reduced chi-square of the fit above restart_chi2): the first frame's
-            # starts again, on the same frames and the NCPA's own prior, for those episodes.
-            dev = (c_hat - mu)[..., None]
-            chi2 = (cost - (dev * torch.bmm(Lam, dev)).sum(dim=(1, 2))) / float(Y.shape[1] * Y.shape[2])
-            lost = torch.nonzero(chi2 > self.restart_chi2)[:, 0] if self.restart_chi2 > 0 else []
-            if len(lost):
-                mu0, Lam0 = self._stationary(len(lost))
-                again = self._best(self._first_starts(episodes[lost.cpu().numpy()]), Y[lost], W[lost], Ds[lost],
-                                   mu0, Lam0, self.first_outer_iterations, self.first_iterations)
-                keep = again[1] < cost[lost]
-                better = lost[keep]
-                for x, y_ in zip((c_hat, cost, H0, g0), again):
-                    x[better] = y_[keep]
-                if self.history:  # the old frames' information went with the lost estimate
-                    self.old[0][better], self.old[1][better] = mu0[keep], Lam0[keep]
-                self.restarts += int(keep.sum())
+            c_hat, H0, g0 = self._estimate(Y, W, Ds, episodes, learned)
+            if learned and self.estimator_use == "lead":
+                # far from the basin (the network's residual above lead_rad RMS): the network's estimate
+                lead = torch.linalg.vector_norm(learned[0] - D, dim=1) > self.lead_rad
+                if lead.any():
+                    c_hat = c_hat.clone()
+                    c_hat[lead] = self._nearer([x[lead] for x in learned], Y[lead, -2:], W[lead, -2:], Ds[lead, -2:])
+        self._guard(y, c_hat)
         self.c_hat = c_hat
-        if self.history:
+        if self.history and H0 is not None:
             if self.window and len(self.frames) == self.window:  # the oldest frame leaves the window next frame
                 self._fold(c_hat, H0, g0)
             self._propagate()

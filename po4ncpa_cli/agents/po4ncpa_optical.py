@@ -65,7 +65,7 @@ from .settings import Po4ncpaSettings
 LATE_ESTIMATES = 5
 
 #: Observer settings fixed by the agent (the policy commands; the observer only estimates).
-OBSERVER_FIXED = {"gain": 1.0, "probe_nm": 0.0}
+OBSERVER_FIXED = {"gain": 1.0, "probe_nm": 0.0, "guard_frames": 0}
 
 
 

@@ -36,6 +36,9 @@ from .models import CONDITIONINGS
 DYNAMICS = ("cnn", "optical")
 #: ``agent.prediction`` of the phase-diversity controller (:mod:`.phase_diversity`).
 PREDICTIONS = ("auto", "none", "linear", "motion")
+#: ``agent.estimator_use``: the learned estimator as the fit's start, on its own (no fit), or on its own
+#: only far from the fit's basin.
+ESTIMATOR_USES = ("start", "alone", "lead")
 
 
 def _int_in(lo: int, hi: int) -> tuple:
@@ -53,6 +56,15 @@ def _pos_int(v, c) -> bool:
     return is_int(v) and v >= 1
 
 
+def _estimator_file(path: str) -> bool:
+    """True for a readable estimator file; anything else is its own one line (before a job makes
+    any directory: :meth:`~po4ncpa_cli.estimation.learned.LearnedEstimator.load`)."""
+    from ..estimation.learned import LearnedEstimator
+
+    LearnedEstimator.load(path)
+    return True
+
+
 def _is_mapping(v, c) -> bool:
     return isinstance(v, (dict, DictConfig))
 
@@ -68,7 +80,10 @@ class PhaseDiversitySettings(SettingsRecord):
     starts, the restart threshold ``restart_chi2`` (reduced chi-square), the prior (``prior_screens``
     screens times ``prior_scale``), the probe (``probe_nm`` RMS over the even modes), the command
     ``gain``, the ``prediction`` (and its ``prediction_frames``, ``motion_sequences`` of
-    ``motion_frames`` frames), and ``model_system`` (system keys replaced in the controller's model)."""
+    ``motion_frames`` frames), ``model_system`` (system keys replaced in the controller's model),
+    the learned ``estimator`` (a file's path, or None), its use (``estimator_use``; ``lead_rad`` radians
+    RMS), and the
+    guard's ``guard_frames`` (frames brighter than the first in a row; 0: no guard)."""
 
     window: int
     frame_decay: float
@@ -92,8 +107,15 @@ class PhaseDiversitySettings(SettingsRecord):
     motion_sequences: int
     motion_frames: int
     model_system: dict
+    estimator: Optional[str]
+    estimator_use: str
+    lead_rad: float
+    guard_frames: int
 
-    RECORDED_BEFORE = {"model_system": {}}
+    #: Runs recorded before the learned estimator and the guard: no estimator (the fit's own starts
+    #: only), no guard.
+    RECORDED_BEFORE = {"model_system": {}, "estimator": None, "estimator_use": "start", "lead_rad": 0.15,
+                       "guard_frames": 0}
     RANGES = {
         "window": _int_in(0, 64),
         "frame_decay": _number_in(0.0, 1.0, open_low=True),
@@ -117,6 +139,11 @@ class PhaseDiversitySettings(SettingsRecord):
         "motion_sequences": _int_in(1, 1000),
         "motion_frames": _int_in(2, MAX_STEPS),
         "model_system": (_is_mapping, "a mapping of system keys, e.g. {dm: {gain: 1.0}}"),
+        "estimator": ((lambda v, c: v is None or (isinstance(v, str) and v.strip() != "" and _estimator_file(v))),
+                      "null or the path of an estimator file (python -m po4ncpa_cli.tools.train_estimator)"),
+        "estimator_use": ((lambda v, c: v in ESTIMATOR_USES), f"one of {', '.join(ESTIMATOR_USES)}"),
+        "lead_rad": _number_in(0.0, 100.0),
+        "guard_frames": _int_in(0, MAX_STEPS),
     }
 
     @classmethod
