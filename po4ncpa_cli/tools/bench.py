@@ -17,7 +17,9 @@ Prints, in one run, at ``telescope.pupil_pixels`` = 128 (default):
 3. (``--methods``) the engine's three methods and HCIPy, engine only.
 4. The phase-diversity controller (:mod:`po4ncpa_cli.agents.phase_diversity`, its configured
    defaults): milliseconds per frame per episode in its ``act``, next to the engine's (the
-   simulator's) on the same frames, for SVC and VVC static episodes.
+   simulator's) on the same frames, for SVC and VVC static episodes; with ``--estimator <file>``
+   also with that learned estimator (:mod:`po4ncpa_cli.estimation.learned`) in each of its uses
+   (lead, start, alone), on the estimator's coronagraph, and the network's forward pass alone.
 
 Threads: both engines get ``--threads`` threads (torch's and the BLAS / OpenMP / numexpr pools of
 NumPy, SciPy and HCIPy). The default is 1: on this shared 2-core machine two threads per process
@@ -40,9 +42,11 @@ import resource
 import subprocess
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+from omegaconf import OmegaConf
 
 BASE = ("seed=0",)
 # The bench's subprocesses share the torch operators through a temporary disk cache (one build
@@ -213,12 +217,31 @@ def worker_phase_diversity(job: dict[str, Any]) -> dict[str, Any]:
     B, steps = int(job["batch"]), 20
     t0 = time.perf_counter()
     sim = Simulator(cfg, num_envs=B)
-    controller = make_baseline("phase_diversity", AgentSpec.from_simulator(sim), device=resolve_device(job["device"]))
+    spec, device = AgentSpec.from_simulator(sim), resolve_device(job["device"])
+    if job.get("agent"):  # the controller with these agent.* settings (the learned estimator's)
+        from ..agents import make_agent
+        from ..config.compose import agent_config
+
+        controller = make_agent(OmegaConf.merge(agent_config("phase_diversity"), job["agent"]), spec, device=device)
+    else:
+        controller = make_baseline("phase_diversity", spec, device=device)
     build_s = time.perf_counter() - t0
     res = run_controllers(sim, {"pd": controller}, 1000, list(range(B)), steps, keep_images=False)["pd"]
     frames = B * steps
-    return {"agent_ms": 1e3 * res["timing"]["agent_s"] / frames, "sim_ms": 1e3 * res["timing"]["simulation_s"] / frames,
-            "build_s": build_s, "strehl": float(np.mean(res["strehl"][:, 3:])), **_peak_memory()}
+    out = {"agent_ms": 1e3 * res["timing"]["agent_s"] / frames, "sim_ms": 1e3 * res["timing"]["simulation_s"] / frames,
+           "build_s": build_s, "strehl": float(np.mean(res["strehl"][:, 3:])), **_peak_memory()}
+    if controller.learned is not None:  # the network's forward pass alone, the same batch, 50 times
+        import torch
+
+        net, n_det = controller.learned, controller.model.n_det
+        y, shape = torch.zeros((B, n_det)), torch.zeros((B, controller.model.n_total), dtype=torch.float64)
+        net.reset()
+        net.update(y, shape)
+        t = time.perf_counter()
+        for _ in range(50):
+            net.update(y, shape)
+        out["network_ms"] = 1e3 * (time.perf_counter() - t) / (50 * B)
+    return out
 
 
 WORKERS = {"env": worker_env, "protocol": worker_protocol, "method": worker_method,
@@ -266,6 +289,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-phase-diversity", action="store_true", help="skip the phase-diversity controller's timings")
     p.add_argument("--methods", action="store_true",
                    help="also time the torch engine's three methods (lowrank, dense, transforms) and HCIPy, engine only")
+    p.add_argument("--estimator", default=None,
+                   help="also time the phase-diversity controller with this learned estimator file (4.): as its "
+                        "fit's start, and alone (python -m po4ncpa_cli.tools.train_estimator)")
     p.add_argument("--json", default=None, help="also write all figures to this JSON file")
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     return p
@@ -352,14 +378,24 @@ def _bench_phase_diversity(args, common: dict[str, Any], results: dict[str, Any]
     print(f"\n4. Phase-diversity controller (conf/agent/phase_diversity.yaml), {nb} static episodes x 20 frames at "
           "once: ms per frame per episode")
     results["phase_diversity"] = {}
-    for cor in ("svc", "vvc"):
-        r = _run({"kind": "phase_diversity", "coronagraph": cor, "batch": nb, **common}, 3600)
-        results["phase_diversity"][cor] = r
+    rows = [(cor, cor.upper(), {}) for cor in ("svc", "vvc")]
+    if args.estimator:  # on the estimator's own coronagraph
+        from ..estimation.learned import LearnedEstimator
+
+        cor = LearnedEstimator.load(args.estimator).meta["system"]["coronagraph"]["type"]
+        rows += [(cor, f"{cor.upper()} + estimator ({use})", {"estimator": str(Path(args.estimator).resolve()),
+                                                               "estimator_use": use})
+                 for use in ("lead", "start", "alone")]
+    for cor, label, agent in rows:
+        r = _run({"kind": "phase_diversity", "coronagraph": cor, "batch": nb, "agent": agent, **common}, 3600)
+        results["phase_diversity"][label] = r
         if "error" in r:
-            print(f"  {cor.upper()}: failed: {r['error']}")
+            print(f"  {label}: failed: {r['error']}")
             continue
-        print(f"  {cor.upper()}: controller {r['agent_ms']:.1f} ms, engine (simulation) {r['sim_ms']:.2f} ms, ratio "
-              f"{r['agent_ms'] / r['sim_ms']:.0f}; set-up {r['build_s']:.0f} s; {_mem(r)}", flush=True)
+        print(f"  {label}: controller {r['agent_ms']:.1f} ms, engine (simulation) {r['sim_ms']:.2f} ms, ratio "
+              f"{r['agent_ms'] / r['sim_ms']:.0f}; mean Strehl of frames 3-19 {100 * r['strehl']:.2f} %; set-up "
+              f"{r['build_s']:.0f} s; {_mem(r)}"
+              + (f"; the network alone {r['network_ms']:.2f} ms" if "network_ms" in r else ""), flush=True)
     print("  Goal (issue 21): controller <= 10 ms per frame per episode on one core.")
 
 
