@@ -161,3 +161,17 @@ def test_evaluate_with_a_learned_estimator(tmp_outputs, tiny_estimator, use):
     assert summary["config"]["agent"]["estimator"] == str(path)
     assert summary["config"]["agent"]["estimator_use"] == use
     assert np.isfinite(summary["controllers"]["phase_diversity"]["strehl_percent"])
+
+
+def test_one_seed_fixes_the_trained_estimator():
+    """Two trainings with the same seed give the same weights; another seed, other weights."""
+    def train(seed: int):
+        cfg = compose("estimator", [*TINY, f"seed={seed}", "estimator.extra_modes=0", "estimator.samples=128",
+                                    "estimator.validation_samples=16", "estimator.epochs=2", "estimator.hidden=32",
+                                    "estimator.prior_screens=4"],
+                      extra_checks=EstimatorSettings.checks("estimator"))
+        return build_and_train(cfg, log=lambda line: None).net.state_dict()
+
+    a, b, c = train(3), train(3), train(4)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not all(torch.equal(a[k], c[k]) for k in a)
