@@ -23,7 +23,7 @@ from typing import Any, Optional
 
 from omegaconf import DictConfig, OmegaConf
 
-from ..config.limits import MAX_EPISODES, MAX_STEPS, is_int
+from ..config.limits import MAX_EPISODES, MAX_STEPS, int_in, is_int, number_in
 from ..config.compose import close_key
 from ..config.records import Row, SettingsRecord
 from ..errors import ConfigError
@@ -39,17 +39,6 @@ PREDICTIONS = ("auto", "none", "linear", "motion")
 #: ``agent.estimator_use``: the learned estimator as the fit's start, on its own (no fit), or on its own
 #: only far from the fit's basin.
 ESTIMATOR_USES = ("start", "alone", "lead")
-
-
-def _int_in(lo: int, hi: int) -> tuple:
-    """``(test, allowed)`` of a range row for an integer in ``[lo, hi]`` (every count has a bound)."""
-    return (lambda v, c: is_int(v) and lo <= v <= hi), f"an integer in [{lo}, {hi}]"
-
-
-def _number_in(lo: float, hi: float, open_low: bool = False) -> tuple:
-    def ok(v, c) -> bool:
-        return isinstance(v, (int, float)) and not isinstance(v, bool) and (lo < v if open_low else lo <= v) and v <= hi
-    return ok, f"a number in {'(' if open_low else '['}{lo:g}, {hi:g}]"
 
 
 def _pos_int(v, c) -> bool:
@@ -117,33 +106,33 @@ class PhaseDiversitySettings(SettingsRecord):
     RECORDED_BEFORE = {"model_system": {}, "estimator": None, "estimator_use": "start", "lead_rad": 0.15,
                        "guard_frames": 0}
     RANGES = {
-        "window": _int_in(0, 64),
-        "frame_decay": _number_in(0.0, 1.0, open_low=True),
+        "window": int_in(0, 64),
+        "frame_decay": number_in(0.0, 1.0, open_low=True),
         "history": ((lambda v, c: isinstance(v, bool) or v == "auto"), "true, false or auto"),
-        "process_noise_scale": _number_in(0.0, 1e6),
-        "extra_modes": _int_in(0, 1000),
+        "process_noise_scale": number_in(0.0, 1e6),
+        "extra_modes": int_in(0, 1000),
         "field_model": ((lambda v, c: v in FIELD_MODELS), f"one of {', '.join(FIELD_MODELS)}"),
-        "outer_iterations": _int_in(1, 1000),
-        "iterations": _int_in(0, 1000),
-        "first_outer_iterations": _int_in(1, 1000),
-        "first_iterations": _int_in(0, 1000),
-        "first_starts": _int_in(1, 256),
+        "outer_iterations": int_in(1, 1000),
+        "iterations": int_in(0, 1000),
+        "first_outer_iterations": int_in(1, 1000),
+        "first_iterations": int_in(0, 1000),
+        "first_starts": int_in(1, 256),
         "flip_restart": ((lambda v, c: isinstance(v, bool)), "true or false"),
-        "restart_chi2": _number_in(0.0, 1e12),
-        "prior_screens": _int_in(1, 100_000),
-        "prior_scale": _number_in(0.0, 1e6, open_low=True),
-        "probe_nm": _number_in(0.0, 1e4),
-        "gain": _number_in(0.0, 2.0, open_low=True),
+        "restart_chi2": number_in(0.0, 1e12),
+        "prior_screens": int_in(1, 100_000),
+        "prior_scale": number_in(0.0, 1e6, open_low=True),
+        "probe_nm": number_in(0.0, 1e4),
+        "gain": number_in(0.0, 2.0, open_low=True),
         "prediction": ((lambda v, c: v in PREDICTIONS), f"one of {', '.join(PREDICTIONS)}"),
-        "prediction_frames": _int_in(2, MAX_STEPS),
-        "motion_sequences": _int_in(1, 1000),
-        "motion_frames": _int_in(2, MAX_STEPS),
+        "prediction_frames": int_in(2, MAX_STEPS),
+        "motion_sequences": int_in(1, 1000),
+        "motion_frames": int_in(2, MAX_STEPS),
         "model_system": (_is_mapping, "a mapping of system keys, e.g. {dm: {gain: 1.0}}"),
         "estimator": ((lambda v, c: v is None or (isinstance(v, str) and v.strip() != "" and _estimator_file(v))),
                       "null or the path of an estimator file (python -m po4ncpa_cli.tools.train_estimator)"),
         "estimator_use": ((lambda v, c: v in ESTIMATOR_USES), f"one of {', '.join(ESTIMATOR_USES)}"),
-        "lead_rad": _number_in(0.0, 100.0),
-        "guard_frames": _int_in(0, MAX_STEPS),
+        "lead_rad": number_in(0.0, 100.0),
+        "guard_frames": int_in(0, MAX_STEPS),
     }
 
     @classmethod
@@ -210,10 +199,10 @@ class OpticalSettings(SettingsRecord):
     RECORDED_BEFORE = {"stroke_clip_dynamic": False}
 
     RANGES = {
-        "policy_estimates": _int_in(1, 16),
-        "calibration_episodes": _int_in(1, 256),
-        "calibrate_every": _int_in(0, MAX_EPISODES),
-        "calibration_iterations": _int_in(1, 10_000),
+        "policy_estimates": int_in(1, 16),
+        "calibration_episodes": int_in(1, 256),
+        "calibrate_every": int_in(0, MAX_EPISODES),
+        "calibration_iterations": int_in(1, 10_000),
         "frames_per_aberration": (lambda v, c: v is None or (is_int(v) and 2 <= v <= MAX_STEPS),
                                   f"null (the episode for static NCPA, 4 frames for dynamic) or an integer in [2, "
                                   f"{MAX_STEPS}] (one aberration per frame absorbs any DM gain: the gains would not be "
@@ -286,13 +275,13 @@ class Po4ncpaSettings(SettingsRecord):
                        "clip_gradient": "zero", "dither_std": 0.0, "dynamics": "cnn", "model_system": {},
                        "optical": None}
     RANGES = {
-        "ensemble_size": _int_in(1, 64),
-        "h_min": _int_in(1, MAX_STEPS),
+        "ensemble_size": int_in(1, 64),
+        "h_min": int_in(1, MAX_STEPS),
         "h_max": (lambda v, c: _pos_int(v, c) and c.agent.h_min <= v <= MAX_STEPS,
                   f"an integer in [agent.h_min, {MAX_STEPS}]"),
-        "dynamics_iters": _int_in(0, MAX_EPISODES),
-        "policy_iters": _int_in(0, MAX_EPISODES),
-        "minibatch": _int_in(1, 65536),
+        "dynamics_iters": int_in(0, MAX_EPISODES),
+        "policy_iters": int_in(0, MAX_EPISODES),
+        "minibatch": int_in(1, 65536),
         "obs_transform": (lambda v, c: v in ("linear", "cbrt")
                           and (v == "linear" or OmegaConf.select(c, "reward.type") != "dark_hole"),
                           "one of linear, cbrt, and linear under reward=dark_hole (its loss is linear in the "
@@ -300,7 +289,7 @@ class Po4ncpaSettings(SettingsRecord):
         "obs_scale": (lambda v, c: v > 0, "> 0"),
         "obs_mask_radius": (lambda v, c: v is None or v > 0, "null or > 0 (units of the image half width)"),
         "action_scale": (lambda v, c: v in ("per_mode", "uniform"), "one of per_mode, uniform"),
-        "action_scale_screens": _int_in(2, 100_000),
+        "action_scale_screens": int_in(2, 100_000),
         "max_increment": (lambda v, c: v > 0, "> 0 (action-scale units)"),
         "max_command": (lambda v, c: (v is None and OmegaConf.select(c, "agent.dynamics", default="cnn") != "cnn")
                         or (v is not None and v > 0),
@@ -310,12 +299,12 @@ class Po4ncpaSettings(SettingsRecord):
         "action_history": (lambda v, c: is_int(v) and v in (1, 2), "1 or 2"),
         "command_inputs": (lambda v, c: v in ("relative", "absolute"), "one of relative, absolute"),
         "network.decoder": (lambda v, c: v in ("quadratic", "mlp"), "one of quadratic, mlp"),
-        "network.fields": _int_in(1, 1024),
+        "network.fields": int_in(1, 1024),
         "network.conditioning": (lambda v, c: v in CONDITIONINGS, "one of " + ", ".join(CONDITIONINGS)),
-        "warmup_episodes": _int_in(0, MAX_EPISODES),
+        "warmup_episodes": int_in(0, MAX_EPISODES),
         "warmup_std": (lambda v, c: v >= 0, ">= 0"),
         "explore_std": (lambda v, c: v >= 0, ">= 0"),
-        "explore_decay_episodes": _int_in(0, MAX_EPISODES),
+        "explore_decay_episodes": int_in(0, MAX_EPISODES),
         "dynamics_loss": (lambda v, c: v in ("mse", "relative"), "one of mse, relative"),
         "relative_loss_eps": (lambda v, c: v > 0, "> 0"),
         "dynamics_lr": (lambda v, c: v > 0, "> 0"),
@@ -329,13 +318,13 @@ class Po4ncpaSettings(SettingsRecord):
         "disagreement_penalty": (lambda v, c: v >= 0, ">= 0"),
         "clip_gradient": (lambda v, c: v in ("zero", "straight_through"), "one of zero, straight_through"),
         "dither_std": (lambda v, c: v >= 0, ">= 0 (action-scale units)"),
-        "replay_capacity": _int_in(1, MAX_EPISODES),
+        "replay_capacity": int_in(1, MAX_EPISODES),
         "network.channels": (lambda v, c: 1 <= len(v) <= 64 and all(_pos_int(x, c) and x <= 4096 for x in v),
                              "a list of 1 to 64 integers in [1, 4096]"),
         "network.strides": (lambda v, c: len(v) == len(c.agent.network.channels) and all(x in (1, 2, 3) for x in v),
                             "a list of strides in {1, 2, 3}, as long as agent.network.channels"),
-        "network.hidden": _int_in(1, 65536),
-        "network.hidden_layers": _int_in(0, 64),
+        "network.hidden": int_in(1, 65536),
+        "network.hidden_layers": int_in(0, 64),
         "network.masked_output": (lambda v, c: isinstance(v, bool), "true or false"),
         "residual_dynamics": (lambda v, c: isinstance(v, bool), "true or false"),
         "dynamics": (lambda v, c: v in DYNAMICS, "one of " + ", ".join(DYNAMICS)),

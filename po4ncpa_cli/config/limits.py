@@ -20,6 +20,18 @@ def is_int(v: Any) -> bool:
 def is_number(v: Any) -> bool:
     """An int or a float, not a bool."""
     return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def int_in(lo: int, hi: int) -> tuple:
+    """``(test, allowed)`` of a range row for an integer in ``[lo, hi]`` (every count has a bound)."""
+    return (lambda v, c: is_int(v) and lo <= v <= hi), f"an integer in [{lo}, {hi}]"
+
+
+def number_in(lo: float, hi: float, open_low: bool = False) -> tuple:
+    """``(test, allowed)`` of a range row for a number in ``[lo, hi]`` (``(lo, hi]`` with ``open_low``)."""
+    def ok(v, c) -> bool:
+        return is_number(v) and (lo < v if open_low else lo <= v) and v <= hi
+    return ok, f"a number in {'(' if open_low else '['}{lo:g}, {hi:g}]"
 #: Seeds are stored as int64 (HDF5 attributes, checkpoints).
 MAX_SEED = 2 ** 63
 #: Frames per episode: 1e5 frames of a 33 x 33 image are 0.4 GB per episode on disk.

@@ -34,6 +34,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..config.limits import int_in, is_int, is_number, number_in
 from ..config.records import SettingsRecord
 from ..errors import ConfigError, UserError
 from ..metrics import mode_classes
@@ -71,37 +72,33 @@ class EstimatorSettings(SettingsRecord):
     loss: str
 
     RANGES = {
-        "extra_modes": ((lambda v, c: isinstance(v, int) and 0 <= v <= 1000), "an integer in [0, 1000]"),
-        "prior_screens": ((lambda v, c: isinstance(v, int) and 1 <= v <= 100_000), "an integer in [1, 100000]"),
+        "extra_modes": int_in(0, 1000),
+        "prior_screens": int_in(1, 100_000),
         "r0_range_m": ((lambda v, c: _pair(v, 0.1, 1e5)), "[low, high] metres, 0.1 <= low <= high <= 1e5"),
-        "converged_share": ((lambda v, c: _number(v, 0, 1)), "a number in [0, 1]"),
+        "converged_share": number_in(0, 1),
         "converged_scale": ((lambda v, c: _pair(v, 1e-4, 100)), "[low, high], 1e-4 <= low <= high <= 100"),
         "change_scale": ((lambda v, c: _pair(v, 1e-4, 100)), "[low, high], 1e-4 <= low <= high <= 100"),
-        "no_previous_share": ((lambda v, c: _number(v, 0, 1)), "a number in [0, 1]"),
+        "no_previous_share": number_in(0, 1),
         "magnitude_offset": ((lambda v, c: _pair(v, -10, 20)), "[low, high] magnitudes, -10 <= low <= high <= 20"),
         "channels": ((lambda v, c: _ints(v, 1, 512)), "a non-empty list of integers in [1, 512]"),
         "strides": ((lambda v, c: _ints(v, 1, 4) and len(v) == len(c.estimator.channels)),
                     "a list of integers in [1, 4], one per channel"),
-        "hidden": ((lambda v, c: isinstance(v, int) and 8 <= v <= 8192), "an integer in [8, 8192]"),
-        "samples": ((lambda v, c: isinstance(v, int) and 16 <= v <= 2_000_000), "an integer in [16, 2000000]"),
-        "validation_samples": ((lambda v, c: isinstance(v, int) and 1 <= v <= 200_000), "an integer in [1, 200000]"),
-        "epochs": ((lambda v, c: isinstance(v, int) and 1 <= v <= 10_000), "an integer in [1, 10000]"),
-        "minibatch": ((lambda v, c: isinstance(v, int) and 1 <= v <= 65_536), "an integer in [1, 65536]"),
-        "lr": ((lambda v, c: _number(v, 0, 1) and v > 0), "a number in (0, 1]"),
+        "hidden": int_in(8, 8192),
+        "samples": int_in(16, 2_000_000),
+        "validation_samples": int_in(1, 200_000),
+        "epochs": int_in(1, 10_000),
+        "minibatch": int_in(1, 65_536),
+        "lr": number_in(0, 1, open_low=True),
         "loss": ((lambda v, c: v in LOSSES), f"one of {', '.join(LOSSES)}"),
     }
 
 
-def _number(v, lo: float, hi: float) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and lo <= v <= hi
-
-
 def _pair(v, lo: float, hi: float) -> bool:
-    return (hasattr(v, "__len__") and len(v) == 2 and all(_number(x, lo, hi) for x in v) and v[0] <= v[1])
+    return hasattr(v, "__len__") and len(v) == 2 and all(is_number(x) and lo <= x <= hi for x in v) and v[0] <= v[1]
 
 
 def _ints(v, lo: int, hi: int) -> bool:
-    return hasattr(v, "__len__") and len(v) >= 1 and all(isinstance(x, int) and lo <= x <= hi for x in v)
+    return hasattr(v, "__len__") and len(v) >= 1 and all(is_int(x) and lo <= x <= hi for x in v)
 
 
 class EstimatorNet(nn.Module):
@@ -160,12 +157,17 @@ class LearnedEstimator:
         d = change[:, :self.n_commanded].float() * present[:, None] / (3 * self.sigma[:self.n_commanded])
         return torch.cat([d, present[:, None].float()], dim=1)
 
-    def forward(self, y, y_prev, change, present) -> torch.Tensor:
-        """The network's residual ``(B, n_total)`` radians (float32, differentiable) of frames ``y``,
-        ``y_prev`` ``(B, n_det)`` raw contrast, the shape change ``change`` ``(B, >= n_commanded)``
-        radians and ``present`` ``(B,)`` (1 where there is a frame before, else 0)."""
+    def whitened(self, y, y_prev, change, present) -> torch.Tensor:
+        """The network's output ``(B, n_total)``, the residual over ``sigma`` (float32,
+        differentiable), of frames ``y``, ``y_prev`` ``(B, n_det)`` raw contrast, the shape change
+        ``change`` ``(B, >= n_commanded)`` radians and ``present`` ``(B,)`` (1 where there is a frame
+        before, else 0)."""
         present = present.float()
-        return self.net(self._frames(y, y_prev, present), self._vector(change, present)) * self.sigma
+        return self.net(self._frames(y, y_prev, present), self._vector(change, present))
+
+    def forward(self, y, y_prev, change, present) -> torch.Tensor:
+        """:meth:`whitened` in radians ``(B, n_total)``."""
+        return self.whitened(y, y_prev, change, present) * self.sigma
 
     @torch.no_grad()
     def residual(self, y, y_prev, change, present) -> torch.Tensor:

@@ -173,8 +173,7 @@ def train_estimator(model, sigma_rad: np.ndarray, r0_model_m: float, st: Estimat
             y = _noisy(data["image"][idx], peak, background, offsets, gen)
             yp = _noisy(data["previous"][idx], peak, background, offsets, gen)
             r = data["residual"][idx]
-            present = data["present"][idx]
-            z = est.net(est._frames(y, yp, present), est._vector(data["change"][idx], present))
+            z = est.whitened(y, yp, data["change"][idx], data["present"][idx])
             target = r / est.sigma
             loss = torch.minimum(*(loss_per_sample(z - t, data["scale"][idx], est.sigma, st.loss)
                                    for t in (target, target * flip))).mean()
