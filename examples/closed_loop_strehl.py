@@ -35,5 +35,6 @@ t0 = time.time()
 res = run_controllers(sim, {"pd": agent}, 1000, list(range(20)), steps, keep_images=False)["pd"]
 kept = res["strehl"][:, discard:]
 print(f"r0={r0:g} m {dict(settings)}: mean instantaneous Strehl {100 * kept.mean():.2f} %, worst episode "
-      f"{100 * kept.mean(1).min():.2f} %, guards {agent.guards}, restarts {agent.restarts}, {time.time() - t0:.0f} s, "
+      f"{100 * kept.mean(1).min():.2f} %, guards {agent.estimator.guards}, restarts {agent.estimator.restarts}, "
+      f"{time.time() - t0:.0f} s, "
       f"controller {1e3 * res['timing']['agent_s'] / (20 * steps):.1f} ms per frame per episode")

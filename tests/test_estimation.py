@@ -96,7 +96,7 @@ class _StartedNearTruth(PhaseDiversity):
     def act(self, obs, info):
         truth = np.zeros((len(obs), self.model.n_total))
         truth[:, :self.model.n_commanded] = np.asarray(info["ncpa_coeffs"]) * self.model.phase_per_m
-        self.learned = _NearTruth(truth)
+        self.estimator.learned = _NearTruth(truth)
         return super().act(obs, info)
 
 
@@ -131,7 +131,7 @@ def _longest_run_worse_than_open_loop(guard_frames: int, steps: int = 16) -> tup
         for w in row:
             run = run + 1 if w else 0
             longest = max(longest, run)
-    return longest, agent.guards
+    return longest, agent.estimator.guards
 
 
 def test_the_guard_sends_a_lost_fit_back_to_open_loop():

@@ -129,9 +129,9 @@ def test_model_system_overrides_and_their_errors():
     spec = AgentSpec.from_simulator(sim)
     acfg = agent_config("phase_diversity")
     acfg.extra_modes, acfg.prior_screens = 0, 4
-    assert np.allclose(make_agent(acfg, spec).dm_gains, 0.9)       # the model is the simulated system ...
+    assert np.allclose(make_agent(acfg, spec).estimator.dm_gains, 0.9)       # the model is the simulated system ...
     acfg.model_system = {"dm": {"gain": 1.0}}
-    assert np.allclose(make_agent(acfg, spec).dm_gains, 1.0)       # ... unless told otherwise
+    assert np.allclose(make_agent(acfg, spec).estimator.dm_gains, 1.0)       # ... unless told otherwise
     acfg.model_system = {"seed": 3}
     with pytest.raises(ConfigError, match="agent.model_system.seed is not allowed"):
         make_agent(acfg, spec)
@@ -232,7 +232,7 @@ def test_motion_model_maps_are_ordered_as_the_window_and_move_the_prior():
     sim = Simulator(cfg, num_envs=1)
     acfg = agent_config("phase_diversity")
     acfg.extra_modes, acfg.prior_screens, acfg.motion_frames = 4, 8, 50
-    pd = make_agent(acfg, AgentSpec.from_simulator(sim), seed=3)
+    pd = make_agent(acfg, AgentSpec.from_simulator(sim), seed=3).estimator
     assert pd.prediction == "motion" and pd.history
     forward, backward, process = estimate_motion(sim.optics, section(cfg, "ncpa"), pd.model.modes, 3, STREAM_MOTION,
                                                  int(acfg.motion_sequences), 50, pd.window - 1)

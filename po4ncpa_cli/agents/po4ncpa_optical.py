@@ -16,8 +16,9 @@ model. What differs is the model and the state:
   the last ``optical.calibration_episodes`` episodes; every ``optical.calibrate_every`` episodes
   after the warm-up they are fitted again (warm-started). Every fitted value is in
   :attr:`OpticalPo4ncpa.calibrations` (the trainer writes it to ``<run>/calibration.json``).
-* **State**: the observer of the phase-diversity controller (:class:`~.phase_diversity.PhaseDiversity`,
-  its ``optical.observer`` settings, on the calibrated model: the members' mean gains and flux)
+* **State**: the observer, the phase-diversity controller's estimator
+  (:class:`~po4ncpa_cli.estimation.map_fit.MapEstimator`, of the ``optical.observer`` settings,
+  on the calibrated model: the members' mean gains and flux)
   turns each frame and the DM's recent commands into an estimate ``e_t`` of the NCPA's modal
   coefficients; for dynamic NCPA with its motion model (``prediction: motion``, the default) a
   Kalman filter's estimate of the newest frame's NCPA, moved one frame ahead by that model
@@ -57,14 +58,15 @@ from ..metrics import FIRST_KEPT_FRAME
 from .base import AgentSpec
 from .calibration import fit_calibration, fit_registration
 from .imagination import Rollout, clip_command, member_disagreement, other_member, rollout_loss
-from .phase_diversity import PhaseDiversity
+from .phase_diversity import build_estimator
 from .po4ncpa import STREAM_AGENT, ScaledAgent, focal_mask, reward_region
-from .settings import Po4ncpaSettings
+from .settings import PhaseDiversitySettings, Po4ncpaSettings
 
 #: Static NCPA: the mean of an episode's last this many estimates is taken as its NCPA.
 LATE_ESTIMATES = 5
 
-#: Observer settings fixed by the agent (the policy commands; the observer only estimates).
+#: Observer settings fixed by the agent: no guard (the policy commands; the observer only
+#: estimates, and the phase-diversity controller's command keys have no effect on it).
 OBSERVER_FIXED = {"gain": 1.0, "probe_nm": 0.0, "guard_frames": 0}
 
 
@@ -164,10 +166,10 @@ class OpticalPo4ncpa(ScaledAgent):
             model_system.setdefault("coronagraph", {}).setdefault("lyot", {}).update(
                 rotation_deg=float(rotation), shift=[float(v) for v in shift])
         pd_cfg.model_system = model_system
-        self.observer = PhaseDiversity(self.spec, pd_cfg, device=self.device, seed=self.seed)
+        self.observer = build_estimator(self.spec, PhaseDiversitySettings.from_config(pd_cfg, "agent"),
+                                        device=self.device, seed=self.seed)
         self.model = self.observer.model
         self.nominal_gains = np.asarray(self.observer.dm_gains, dtype=float).copy()
-        self.nominal_peak = float(self.model.peak_photons)
         window = self.observer.window
         #: The observer's motion model (``prediction: motion``, dynamic NCPA) or None.
         self.forward = None if self.observer.forward is None else self.observer.forward.float()
@@ -181,12 +183,11 @@ class OpticalPo4ncpa(ScaledAgent):
 
     def _apply_calibration(self) -> None:
         """The observer sees through the members' mean calibration."""
-        self.observer.dm_gains = self.gains.mean(0)
-        self.observer.peak = self.nominal_peak * float(self.flux.mean())
+        self.observer.set_calibration(self.gains.mean(0), float(self.flux.mean()))
 
     # ---- acting --------------------------------------------------------------------------------
     def begin_episode(self, obs: np.ndarray, info: dict) -> None:
-        self.observer.begin_episode(obs, info)
+        self.observer.reset(None if info is None else info.get("episode_index"))
         self._estimates = []
 
     def _units(self) -> torch.Tensor:
@@ -211,8 +212,7 @@ class OpticalPo4ncpa(ScaledAgent):
         return torch.as_tensor(clip, dtype=torch.float32)
 
     def act(self, obs: np.ndarray, info: dict) -> np.ndarray:
-        self.observer.act(obs, info)
-        self._estimates.append(self.observer.c_hat.detach())
+        self._estimates.append(self.observer.update(obs, info["dm_coeffs"]).detach())
         dm = np.asarray(info["dm_coeffs"], dtype=float)
         b = len(dm)
         st = self.settings
@@ -265,7 +265,7 @@ class OpticalPo4ncpa(ScaledAgent):
         L = oc.calibration_episodes
         frames, commands = self.replay["frames"][-L:], self.replay["commands"][-L:]
         estimates = self.replay["estimates"][-L:]
-        background, offset = self.observer.background, self.observer.offset
+        background, offset = self.observer.likelihood.background, self.observer.likelihood.offset
         iterations = oc.calibration_iterations
         if oc.registration and self.registration is None:
             reg = fit_registration(self.model.optics, frames, commands, background, offset, n_extra=self.model.n_extra,

@@ -230,10 +230,10 @@ def worker_phase_diversity(job: dict[str, Any]) -> dict[str, Any]:
     frames = B * steps
     out = {"agent_ms": 1e3 * res["timing"]["agent_s"] / frames, "sim_ms": 1e3 * res["timing"]["simulation_s"] / frames,
            "build_s": build_s, "strehl": float(np.mean(res["strehl"][:, 3:])), **_peak_memory()}
-    if controller.learned is not None:  # the network's forward pass alone, the same batch, 50 times
+    if controller.estimator.learned is not None:  # the network's forward pass alone, the same batch, 50 times
         import torch
 
-        net, n_det = controller.learned, controller.model.n_det
+        net, n_det = controller.estimator.learned, controller.model.n_det
         y, shape = torch.zeros((B, n_det)), torch.zeros((B, controller.model.n_total), dtype=torch.float64)
         net.reset()
         net.update(y, shape)
