@@ -144,3 +144,35 @@ def test_a_moving_aberration_needs_the_motion_maps_to_give_the_gains():
     assert constant.reduced_chi2 > 3.0, constant.reduced_chi2
     with pytest.raises(ValueError, match="do not fit blocks of 4 frames"):
         fit(frame_maps=maps[:3])
+
+
+@pytest.mark.parametrize("subtract", [True, False])
+def test_the_frame_weights_are_the_inverse_variance_of_the_cameras_frames(subtract):
+    """The frames' likelihood (estimation/likelihood.py), shared by the phase-diversity fit and
+    the calibration: a pixel's weight is the inverse of the photon + background variance of the
+    frames the camera makes, ``b + star``, whether it subtracts the background (offset 0) or leaves
+    it in (offset ``b``: counted once, not twice). 20 000 Poisson frames of 64 pixels: the sample
+    variance is within 1 % (1 sigma) of the truth, so 5 % holds; the weight from one frame's own
+    counts scatters with them, so the weights of the mean frame are compared."""
+    from po4ncpa_cli.config.sections import CameraSpec
+    from po4ncpa_cli.estimation.likelihood import FrameLikelihood
+    from po4ncpa_cli.optics.camera import Camera
+
+    b, peak = 50.0, 1000.0
+    camera = Camera(CameraSpec(pixels_per_lambda_d=2.0, field_lambda_d=4.0, star_photons=1e6, background_photons=b,
+                               noise=True, subtract_background=subtract, frame_rate_hz=10.0))
+    star = np.random.default_rng(0).uniform(0.0, 500.0, 64)
+    rng = np.random.default_rng(1)
+    frames = np.stack([camera.expose(star, rng) for _ in range(20_000)]).astype(np.float64)
+    likelihood = FrameLikelihood(peak, b, camera.offset)
+    _, w = likelihood.observe(torch.as_tensor(frames.mean(0)), dtype=torch.float64)
+    variance_photons = peak ** 2 / w.numpy()
+    np.testing.assert_allclose(variance_photons, frames.var(0), rtol=0.05)
+    np.testing.assert_allclose(variance_photons, b + star, rtol=0.01)
+    # With the background subtracted, the same cost as the calibration's own photon-space one
+    # before the likelihood was shared: sum (N - s P I)^2 / (b + max(N, 0)).
+    if subtract:
+        images = star / peak * 0.97
+        y, w = likelihood.observe(torch.as_tensor(frames[:3]), dtype=torch.float64)
+        old = ((frames[:3] - 0.97 * star) ** 2 / np.maximum(b + np.maximum(frames[:3], 0), 1.0)).sum(-1)
+        np.testing.assert_allclose(likelihood.cost(y, w, torch.as_tensor(images)).numpy(), old, rtol=1e-10)

@@ -4,8 +4,10 @@ per mode, the flux and the Lyot stop's registration.
 The phase-diversity controller sees the instrument through an
 :class:`~po4ncpa_cli.optics.model.OpticalModel` of the nominal system. When the DM's shape is not
 its command (a gain error per mode, ``dm.gain``, ``dm.gain_rms``) every diversity the commands
-provide is mis-scaled; when the Lyot stop is rotated or shifted the model's images are wrong. :func:`fit_calibration` estimates, by maximum likelihood under photon +
-background noise (the weighted least squares of the phase-diversity controller), jointly:
+provide is mis-scaled; when the Lyot stop is rotated or shifted the model's images are wrong.
+:func:`fit_calibration` estimates, by maximum likelihood under photon + background noise (the
+frames' likelihood of the phase-diversity fit, :class:`~po4ncpa_cli.estimation.likelihood.FrameLikelihood`),
+jointly:
 
 * ``g`` ``(n_modes,)``: the DM's gain per mode (shape = ``g`` x command);
 * ``s``: the flux over the model's (the star's photons and the throughput, 1 when nominal);
@@ -16,8 +18,10 @@ Model of frame ``t`` of episode ``e``: ``y = s P I(a_e - g * c_t) + offset`` wit
 raw-contrast image, ``P`` its off-axis peak in photons, ``c_t`` the DM command during the frame and
 ``offset`` the background the camera leaves in (0 when it subtracts it). For a moving NCPA ``a_e``
 is one unknown per block of frames, and with a motion model's maps ``M_p`` frame ``p`` of a block
-sees ``M_p a_b`` (``a_b`` the block's last frame's aberration) instead of ``a_b`` itself. Weights ``1 / (b +
-max(y, 0))`` photons^-2 from the data (held fixed). The commands are the diversity: a gain is
+sees ``M_p a_b`` (``a_b`` the block's last frame's aberration) instead of ``a_b`` itself. Weights
+``1 / (b + max(y - offset, 0))`` photons^-2 from the data (held fixed): the star's and the
+background's photon noise, the background counted once whether the camera subtracts it or not.
+The commands are the diversity: a gain is
 identifiable only from frames whose commands differ. Minimised with L-BFGS on the exact
 (autograd) derivative, every unknown at once, from ``g = 1``, ``s = 1``, ``a = 0`` and an
 estimate of the ``a_e`` with ``g`` held at 1 first.
@@ -37,6 +41,7 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
+from ..estimation.likelihood import FrameLikelihood
 from ..optics.model import OpticalModel
 from ..optics.system import OpticalSystem
 
@@ -104,8 +109,8 @@ def fit_calibration(model: OpticalModel, frames: np.ndarray, commands_m: np.ndar
     if c.shape[1] != model.n_commanded or y.shape[1] != model.n_det:
         raise ValueError(f"frames {tuple(frames.shape)} and commands {tuple(np.shape(commands_m))} do not fit a model of "
                          f"{model.n_commanded} modes and {model.n_det} pixels")
-    P = model.peak_photons
-    w = 1.0 / (float(background_photons) + y.clamp(min=0)).clamp(min=1.0)                         # photons^-2
+    likelihood = FrameLikelihood(model.peak_photons, background_photons, offset_photons)
+    y, w = likelihood.observe(y, dtype=torch.float64)                                   # raw contrast, its weights
     block = T if frames_per_aberration is None else max(1, min(int(frames_per_aberration), T))
     n_blocks = -(-T // block)
     episode = (torch.arange(E, device=model.device)[:, None] * n_blocks
@@ -129,8 +134,7 @@ def fit_calibration(model: OpticalModel, frames: np.ndarray, commands_m: np.ndar
     def loss():
         shape = torch.cat([torch.exp(log_g) * c, torch.zeros((E * T, model.n_extra), dtype=c.dtype, device=c.device)], 1)
         seen = a[episode] if maps is None else torch.einsum("fij,fj->fi", maps, a[episode])
-        model_y = torch.exp(log_s) * P * model.images(seen - shape).double() + float(offset_photons)
-        return 0.5 * (w * (y - model_y) ** 2).sum()
+        return 0.5 * likelihood.cost(y, w, torch.exp(log_s) * model.images(seen - shape).double()).sum()
 
     if aberration0_m is None:
         _lbfgs([a], loss, iterations)                  # the aberrations of the nominal model first
