@@ -7,15 +7,14 @@ Columns headed ``paper`` (the paper's figures, :mod:`.paper`) are shaded beside 
 from __future__ import annotations
 
 import base64
-import html
 from pathlib import Path
 from typing import Sequence
 
 from ..errors import UserError
 from ..io.provenance import software_version
 from ..io.storage import write_text_atomic
-from .document import (Block, Bullets, Code, Figure, Heading, Link, Paragraph, Strong, Table, Text, pieces, plain,
-                       title_of)
+from .document import (Block, Bullets, Code, Figure, Heading, Link, Paragraph, Strong, Table, Text, html_attr,
+                       html_text, link_target, pieces, plain, title_of)
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -35,17 +34,19 @@ footer { margin-top: 3em; color: #777; font-size: 0.85em; }
 
 
 def _inline(text: Text) -> str:
+    """``text`` as HTML: values escaped (:func:`~.document.html_text`); a link only to a relative
+    path below the page (:func:`~.document.link_target`), else its text alone."""
     out = []
     for p in pieces(text):
         if isinstance(p, str):
-            out.append(html.escape(p, quote=False))
+            out.append(html_text(p))
         elif isinstance(p, Code):
-            out.append(f"<code>{html.escape(p.text, quote=False)}</code>")
+            out.append(f"<code>{html_text(p.text)}</code>")
         elif isinstance(p, Strong):
-            out.append(f"<strong>{html.escape(p.text, quote=False)}</strong>")
+            out.append(f"<strong>{html_text(p.text)}</strong>")
         elif isinstance(p, Link):
-            href = p.html_target if p.html_target is not None else p.target
-            out.append(f'<a href="{html.escape(href)}">{html.escape(p.text, quote=False)}</a>')
+            href = link_target(p.html_target if p.html_target is not None else p.target)
+            out.append(html_text(p.text) if href is None else f'<a href="{html_attr(href)}">{html_text(p.text)}</a>')
         else:
             raise TypeError(f"not an inline piece: {p!r}")
     return "".join(out)
@@ -69,8 +70,8 @@ def table_html(table: Table) -> str:
 
     def th(h: str, k: int) -> str:
         if paper[k]:
-            return f'<th class="paper" title="Taskin et al. 2026, Sec. 3">{html.escape(h, quote=False)}</th>'
-        return f"<th>{html.escape(h, quote=False)}</th>"
+            return f'<th class="paper" title="Taskin et al. 2026, Sec. 3">{html_text(h)}</th>'
+        return f"<th>{html_text(h)}</th>"
 
     def td(c: Text, k: int) -> str:
         classes = (["paper"] if paper[k] else []) + (["text"] if plain(c)[:1].isalpha() else [])
@@ -92,9 +93,10 @@ def block_html(block: Block, base_dir: Path) -> str:
     if isinstance(block, Table):
         return table_html(block)
     if isinstance(block, Figure):
-        title = html.escape(block.title)
-        return (f'<figure><img src="{png_data_uri(Path(base_dir) / block.file)}" alt="{title}">'
-                f"<figcaption>{html.escape(block.file)}</figcaption></figure>")
+        if link_target(block.file) is None:  # not a file below the page: its title alone, as in the Markdown
+            return f"<p>{html_text(block.title)}</p>"
+        return (f'<figure><img src="{png_data_uri(Path(base_dir) / block.file)}" alt="{html_attr(block.title)}">'
+                f"<figcaption>{html_text(block.file)}</figcaption></figure>")
     raise TypeError(f"not a report block: {block!r}")
 
 
@@ -109,14 +111,14 @@ def to_html(blocks: Sequence[Block], base_dir: Path, markdown_twin: str) -> str:
         "<head>",
         '<meta charset="utf-8">',
         '<meta name="viewport" content="width=device-width, initial-scale=1">',
-        f'<meta name="generator" content="po4ncpa {html.escape(version)}">',
-        f"<title>{html.escape(title_of(blocks), quote=False)}</title>",
+        f'<meta name="generator" content="po4ncpa {html_attr(version)}">',
+        f"<title>{html_text(title_of(blocks))}</title>",
         f"<style>\n{STYLE}\n</style>",
         "</head>",
         "<body>",
         body,
-        f'<footer>Written by po4ncpa {html.escape(version, quote=False)}; the same report as Markdown: '
-        f'<a href="{html.escape(markdown_twin)}">{html.escape(markdown_twin, quote=False)}</a>.</footer>',
+        f'<footer>Written by po4ncpa {html_text(version)}; the same report as Markdown: '
+        f'<a href="{html_attr(markdown_twin)}">{html_text(markdown_twin)}</a>.</footer>',
         "</body>",
         "</html>",
         "",

@@ -41,7 +41,7 @@ from .figures import (controller_order, figure_magnitude_sweep, figure_mean_comm
                       figure_step_response, figure_time_series, figure_training_curve, label)
 from .fits import write_fits
 from .paper import PAPER, PAPER_NCPA_RMS_NM, PAPER_PROTOCOL
-from .document import Block, Bullets, Code, Figure, Heading, Link, Paragraph, Strong, Table, to_markdown
+from .document import Block, Bullets, Code, Figure, Heading, Link, Paragraph, Strong, Table, csv_cell, to_markdown
 from .html import write_html
 
 
@@ -355,15 +355,16 @@ INDEX_CSV_COLUMNS = ("experiment", "coronagraph", "ncpa_mode", "eval_dir", "cont
 
 def index_csv(entries: Sequence[tuple[str, dict]]) -> str:
     """``index.csv`` of ``(eval_dir as written in the index, summary)`` pairs: one row per
-    experiment and controller, Strehl in percent and RMSE in nm at full precision."""
+    experiment and controller, Strehl in percent and RMSE in nm at full precision; every cell
+    through :func:`~.document.csv_cell` (a text starting like a formula gets a leading ``'``)."""
     out = io.StringIO()
     writer = csv.DictWriter(out, fieldnames=INDEX_CSV_COLUMNS, lineterminator="\n")
     writer.writeheader()
     for rel, s in entries:
         for r in comparison_records(s):
-            writer.writerow({"experiment": f"{s['coronagraph'].upper()} {s['ncpa_mode']}",
-                             "coronagraph": s["coronagraph"], "ncpa_mode": s["ncpa_mode"], "eval_dir": rel,
-                             **{k: ("" if r[k] is None else r[k]) for k in ("controller", "label", *COMPARISON_KEYS)}})
+            row = {"experiment": f"{s['coronagraph'].upper()} {s['ncpa_mode']}", "coronagraph": s["coronagraph"],
+                   "ncpa_mode": s["ncpa_mode"], "eval_dir": rel, **r}  # r: controller, label, COMPARISON_KEYS
+            writer.writerow({k: csv_cell(v) for k, v in row.items()})
     return out.getvalue()
 
 
@@ -384,8 +385,9 @@ def write_index(root: Path, eval_dirs: list[Path], formats: Sequence[str] = ("pn
     for _, _, d, s in entries:
         name = f"{s['coronagraph'].upper()} {s['ncpa_mode']}"
         here = Path(d).resolve()
-        rel = here.relative_to(root.resolve()) if here.is_relative_to(root.resolve()) else Path(d)
-        page = Link(name, f"{rel.as_posix()}/report.md", f"{rel.as_posix()}/report.html")
+        inside = here.is_relative_to(root.resolve())  # a link only below the index; else the name as text
+        rel = here.relative_to(root.resolve()) if inside else Path(d)
+        page = Link(name, f"{rel.as_posix()}/report.md", f"{rel.as_posix()}/report.html") if inside else name
         written.append((rel.as_posix(), s))
         for row in comparison_rows(s):
             rows.append([[page]] + row)
