@@ -18,14 +18,15 @@ Written through :mod:`astropy.io.fits`, atomically.
 
 from __future__ import annotations
 
+import sys
 import textwrap
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Mapping
-
+from typing import Any, Mapping, Optional
 
 from ..io.provenance import PAPER_REFERENCE, git_commit, software_version
 from ..io.storage import ORIENTATION, atomic_path, read_attrs
+from .document import fits_text, fits_value
 from .figures import controller_order, label, read_episode_images
 
 #: Where the FITS files of an evaluation go, inside its directory.
@@ -42,9 +43,12 @@ ARCSEC_PER_MAS = 1e-3
 
 
 def fits_header(summary: Mapping[str, Any], attrs: Mapping[str, Any], controller: str, kind: str,
-                shape: tuple[int, int]):
+                shape: tuple[int, int], changed: Optional[dict[str, tuple[Any, Any]]] = None):
     """The header of one image: ``summary`` (summary.json), ``attrs`` (its episode file's root
-    attributes), ``kind`` a key of :data:`IMAGES`, ``shape`` ``(ny, nx)``."""
+    attributes), ``kind`` a key of :data:`IMAGES`, ``shape`` ``(ny, nx)``. Every value and comment
+    through :func:`~.document.fits_value` / :func:`~.document.fits_text` (printable ASCII; NaN and
+    infinity undefined); ``changed``, when given, gets ``key: (value, as written)`` for each value
+    written otherwise than it is."""
     from astropy.io import fits
     from astropy.wcs import WCS
 
@@ -72,7 +76,7 @@ def fits_header(summary: Mapping[str, Any], attrs: Mapping[str, Any], controller
         ("TELESCOP", "ELT" if tel["segmented"] else "circular aperture", "simulated pupil"),
         ("TELCONF", str(tel.get("name", "")), "po4ncpa telescope config"),
         ("DIAMETER", float(attrs["diameter_m"]), "[m] telescope diameter D"),
-        ("INSTRUME", "METIS-like (simulated)", INSTRUMENT[str(summary["coronagraph"])]),
+        ("INSTRUME", "METIS-like (simulated)", INSTRUMENT.get(str(summary["coronagraph"]), "coronagraph")),
         ("DATE", datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%S"), "[UTC] file creation"),
         ("IMAGETYP", IMAGES[kind][1], IMAGES[kind][2]),
         ("CONTROL", controller, label(controller)),
@@ -91,9 +95,12 @@ def fits_header(summary: Mapping[str, Any], attrs: Mapping[str, Any], controller
         ("GITCOMMT", git_commit() or "unknown", "po4ncpa git commit"),
     ]
     for key, value, comment in cards:
+        shown, comment = fits_value(value), fits_text(comment)
+        if changed is not None and shown is not value and shown != value:
+            changed.setdefault(key, (value, shown))
         # A comment fills what the 80-character card leaves (astropy would truncate it, warning).
-        room = 80 - (len(fits.Card(key, value, "x").image.rstrip()) - 1)
-        header.append(fits.Card(key, value, comment[:max(room, 0)]))
+        room = 80 - (len(fits.Card(key, shown, "x").image.rstrip()) - 1)
+        header.append(fits.Card(key, shown, comment[:max(room, 0)]))
     header.update(wcs.to_header())
     for key in ("LATPOLE", "MJDREF"):  # what astropy.wcs adds for any WCS; meaningless for offsets
         header.remove(key, ignore_missing=True)
@@ -109,7 +116,7 @@ def write_fits(eval_dir: Path, summary: Mapping[str, Any]) -> list[Path]:
     from astropy.io import fits
 
     eval_dir = Path(eval_dir)
-    written = []
+    written, changed = [], {}
     for name in controller_order(summary):
         path = eval_dir / summary["files"][name]
         attrs = read_attrs(path)
@@ -118,9 +125,14 @@ def write_fits(eval_dir: Path, summary: Mapping[str, Any]) -> list[Path]:
             # Every episode has the same number of retained frames: the mean of the episodes'
             # means is the mean over all retained frames (as summary.json's figures use it).
             image = images[dataset].mean(axis=0)
-            hdu = fits.PrimaryHDU(image, fits_header(summary, attrs, name, kind, image.shape))
+            hdu = fits.PrimaryHDU(image, fits_header(summary, attrs, name, kind, image.shape, changed))
             out = eval_dir / FITS_DIR / f"{name}_{kind}.fits"
             with atomic_path(out) as tmp:
                 hdu.writeto(tmp)
             written.append(out)
+    if changed:  # said, not silent: which values the headers hold otherwise
+        shown = "; ".join(f"{k} {v!r} as {'undefined' if w is fits.card.UNDEFINED else repr(w)}"
+                          for k, (v, w) in changed.items())
+        print(f"po4ncpa: note: {eval_dir / FITS_DIR}: FITS headers hold printable ASCII and finite numbers only: "
+              f"{shown}", file=sys.stderr)
     return written
