@@ -43,6 +43,7 @@ from .fits import write_fits
 from .paper import PAPER, PAPER_NCPA_RMS_NM, PAPER_PROTOCOL
 from .document import Block, Bullets, Code, Figure, Heading, Link, Paragraph, Strong, Table, csv_cell, to_markdown
 from .html import write_html
+from .walk import evaluated_runs
 
 
 def is_eval_dir(path: Path) -> bool:
@@ -542,7 +543,8 @@ def _joined(items: Sequence[Any], sep: str) -> list[Any]:
 def report_sources(target: Path) -> list[Path]:
     """The evaluation directories ``po4ncpa report run=<target>`` reports on: ``target`` itself (an
     eval dir), a train run's latest evaluation, or each run's latest under a directory of runs.
-    One-line :class:`UserError` when there is none."""
+    One-line :class:`UserError` when there is none, or for a folder tree deeper than
+    :data:`~.walk.MAX_DEPTH` (:func:`~.walk.evaluated_runs`)."""
     target = Path(target)
     if not target.is_dir():
         raise UserError(f"run={target}: no such directory")
@@ -554,8 +556,7 @@ def report_sources(target: Path) -> list[Path]:
             raise UserError(f"run={target}: no evaluation yet (no eval/<time>/summary.json); "
                             f"run `po4ncpa evaluate run={target}` first")
         return [latest]
-    runs = sorted({p.parent.parent.parent for p in target.rglob("eval/*/summary.json")})
-    evals = [e for e in (latest_eval_dir(r) for r in runs) if e is not None]
+    evals = [e for e in (latest_eval_dir(r) for r in evaluated_runs(target)) if e is not None]
     if not evals:
         raise UserError(f"run={target}: neither an evaluation, a train run, nor a directory of evaluated runs")
     return evals
