@@ -58,9 +58,12 @@ file behind.
 
 from __future__ import annotations
 
+import fcntl
 import io
 import json
+import math
 import os
+import stat
 from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
@@ -83,6 +86,13 @@ LIBVER = ("v108", "v108")
 #: Milliarcseconds per radian (separations on sky).
 MAS_PER_RAD = 180 / np.pi * 3.6e6
 REQUIRED_DATASETS = ("images", "dm_coeffs", "ncpa_coeffs", "strehl", "reward")
+#: A received file's datasets (every episode's and /system's, as the readers read them) may
+#: declare at most this many bytes more than ``MAX_INFLATION`` times the file's size: a file
+#: written by :func:`write_episodes` declares at most about 40 times its size (identical
+#: noise-free frames: images gzip + shuffle 40:1; noisy frames 1.3:1), a compression bomb
+#: (gzip inflates up to 1032:1) or a dataset without stored data (read as its fill value) more.
+MAX_INFLATION = 100
+INFLATION_ALLOWANCE = 64 << 20
 
 
 class DatasetSpec(NamedTuple):
@@ -187,6 +197,46 @@ class StorageError(UserError):
     prints it without traceback and exits with status 2)."""
 
 
+#: What :func:`open_regular` names a file that is not a regular one, by its ``stat`` type.
+_FILE_KINDS = ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISDIR, "a directory"), (stat.S_ISCHR, "a character device"),
+               (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
+
+
+def _not_regular(path, mode: int) -> Optional[str]:
+    """The one-line refusal of ``path`` whose ``st_mode`` is ``mode``, ``None`` for a regular file."""
+    if stat.S_ISREG(mode):
+        return None
+    kind = next((name for test, name in _FILE_KINDS if test(mode)), "not a plain file")
+    return f"{path}: not a regular file ({kind}); po4ncpa reads only regular files"
+
+
+def open_regular(path: Path | str, mode: str = "rb", **kwargs):
+    """Open ``path`` for reading, only if it is a regular file (a symbolic link to one is read).
+
+    A FIFO, device, socket or directory is refused with one :class:`StorageError` line
+    (``<path>: not a regular file (a FIFO); ...``) instead of blocking on it: the path is checked
+    with ``os.stat`` before it is opened, and the descriptor (opened with ``O_NONBLOCK``, which
+    a FIFO without a writer does not block on) with ``os.fstat`` after, so a file swapped in
+    between is refused too. ``mode``: ``"rb"`` or ``"r"``; ``kwargs`` go to :func:`os.fdopen`
+    (``encoding``, ``newline``). A missing or unreadable path raises the plain ``OSError``.
+    """
+    if mode not in ("r", "rb"):
+        raise ValueError(f"open_regular opens files for reading (mode 'r' or 'rb'), not {mode!r}")
+    problem = _not_regular(path, os.stat(path).st_mode)
+    if problem:
+        raise StorageError(problem)
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    try:
+        problem = _not_regular(path, os.fstat(fd).st_mode)
+        if problem:
+            raise StorageError(problem)
+        fcntl.fcntl(fd, fcntl.F_SETFL, fcntl.fcntl(fd, fcntl.F_GETFL) & ~os.O_NONBLOCK)
+        return os.fdopen(fd, mode, **kwargs)
+    except BaseException:
+        os.close(fd)
+        raise
+
+
 def package_versions() -> dict[str, str]:
     """Versions of the packages that determine results."""
     from importlib.metadata import PackageNotFoundError, version
@@ -200,17 +250,38 @@ def package_versions() -> dict[str, str]:
     return out
 
 
+def refuse_linked_target(path: Path | str, inside: Optional[Path | str] = None) -> None:
+    """One-line :class:`UserError` when a write of ``path`` would go through a symbolic link: ``path``
+    itself, or a folder of it below ``inside`` (default: its parent folder, e.g. a received
+    ``<eval>/fits/`` linked elsewhere), is a link. ``inside`` itself may be one (a run directory
+    the user named through a link). Reads only."""
+    path = Path(path)
+    folders = [path.parent] if inside is None else [p for p in path.parents
+                                                    if p != Path(inside) and p.is_relative_to(inside)]
+    for link in (path, *folders):
+        if link.is_symlink():
+            raise UserError(f"{link} is a symbolic link; po4ncpa writes {path.name} only into the folder itself, "
+                            "never through a link (replace the link by a real folder or file)")
+
+
 @contextmanager
-def atomic_path(path: Path | str) -> Iterator[Path]:
+def atomic_path(path: Path | str, inside: Optional[Path | str] = None) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success fsync and rename it onto ``path``.
 
     On any exception the temporary file is removed and ``path`` is left as it was. An OS error
     (full disk, quota, read-only file system) comes out as one ``OSError`` naming ``path`` with
     the plain system message, whatever library wrote the file (h5py's are several lines long).
+    A ``path`` that is a symbolic link, or whose parent folder (every folder below ``inside``,
+    when given) is one, is refused in one line (:func:`refuse_linked_target`): a write never goes
+    out of the folder being written; a stale temporary file (or link) of the same name is removed,
+    not written through.
     """
     path = Path(path)
+    refuse_linked_target(path, inside)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    if tmp.is_symlink() or tmp.is_file():
+        tmp.unlink()
     try:
         yield tmp
         with open(tmp, "rb+") as fh:
@@ -384,12 +455,165 @@ def _plain(attrs) -> dict[str, Any]:
     return {k: (v.item() if np.ndim(v) == 0 and hasattr(v, "item") else v) for k, v in attrs.items()}
 
 
+@contextmanager
+def _open_received(path: Path) -> Iterator[tuple[h5py.File, int]]:
+    """``(file, its size in bytes)``: ``path`` opened read-only with h5py through :func:`open_regular`
+    (a FIFO is refused, not waited on; h5py reads the descriptor checked), after
+    :func:`_refuse_outside` checked that nothing in it leads out of the file."""
+    with open_regular(path, "rb") as fh, h5py.File(fh, "r") as f:
+        size = os.fstat(fh.fileno()).st_size
+        _refuse_outside(path, f, size)
+        yield f, size
+
+
+def _refuse_outside(path: Path, f: h5py.File, size: int) -> None:
+    """One-line :class:`StorageError` unless the open file ``f`` (``size`` bytes) is self-contained:
+    every link is a hard link (no external link to another file, no soft link: the layout has
+    none), no dataset is virtual (VDS: data of other files) or keeps its data in external raw
+    files, and no attribute of a group (read as the file's and the episodes' metadata) declares
+    more bytes than the file holds. Walks the links without following any (H5Lvisit) and reads
+    no data."""
+    problem = _attrs_problem("/", f.id, size) or f.id.links.visit(
+        lambda name, info: _link_problem(f, name, info.type, size), info=True)
+    if problem:
+        raise StorageError(f"{path}: {problem}")
+
+
+def _link_problem(f: h5py.File, name: bytes, kind: int, size: int) -> Optional[str]:
+    """Why the link ``name`` of ``f`` (of H5L type ``kind``), or the object it leads to, leads out of
+    the file; ``None`` if it does not (a visit callback: an exception raised in one does not come
+    through h5py, a value stops the visit)."""
+    where = "/" + name.decode(errors="replace")
+    if kind == h5py.h5l.TYPE_EXTERNAL:
+        filename, inner = (v.decode(errors="replace") for v in f.id.links.get_val(name))
+        return (f"{where} is an external link to {filename}:{inner}; a received episode file must be "
+                "self-contained, po4ncpa follows no link out of it")
+    if kind == h5py.h5l.TYPE_SOFT:
+        return (f"{where} is a soft link to {f.id.links.get_val(name).decode(errors='replace')}; the episode layout "
+                "has no links (a received file must be self-contained)")
+    if kind != h5py.h5l.TYPE_HARD:
+        return f"{where} is a link of another kind (type {kind}); the episode layout has only groups and datasets"
+    oid = h5py.h5o.open(f.id, name)
+    if isinstance(oid, h5py.h5d.DatasetID):
+        dcpl = oid.get_create_plist()
+        if dcpl.get_layout() == h5py.h5d.VIRTUAL:
+            return (f"dataset {where} is virtual (its data are in other files); a received episode file must hold "
+                    "its own data")
+        if dcpl.get_external_count():
+            return (f"dataset {where} keeps its data in external files "
+                    f"({dcpl.get_external(0)[0].decode(errors='replace')}, ...); a received episode file must hold "
+                    "its own data")
+        return None
+    return _attrs_problem(where, oid, size) if isinstance(oid, h5py.h5g.GroupID) else None
+
+
+def _attrs_problem(where: str, oid, size: int) -> Optional[str]:
+    """An attribute's data are stored whole in the file: one declaring more than ``size`` bytes is refused."""
+    for index in range(h5py.h5o.get_info(oid).num_attrs):
+        aid = h5py.h5a.open(oid, index=index)
+        declared = math.prod(aid.shape or ()) * aid.dtype.itemsize
+        if declared > size:
+            return (f"attribute {aid.name.decode(errors='replace')} of {where} declares shape {aid.shape} "
+                    f"{aid.dtype} ({declared} bytes), more than the file's {size} bytes")
+    return None
+
+
+def _datasets_read(f: h5py.File) -> list[tuple[str, h5py.h5d.DatasetID]]:
+    """``(path, dataset)`` of every dataset the readers read: each episode group's own datasets
+    (``/episodes/<NNNNNN>/<name>``, once per link) and every dataset under ``/system``. Low-level
+    identifiers (their ``shape`` and ``dtype``), opened through the hard links :func:`_refuse_outside` left."""
+    found: list[tuple[str, h5py.h5d.DatasetID]] = []
+
+    def datasets_of(gid, where: str, recurse: bool) -> None:
+        for name in sorted(gid):
+            oid = h5py.h5o.open(gid, name)
+            inner = f"{where}/{name.decode(errors='replace')}"
+            if isinstance(oid, h5py.h5d.DatasetID):
+                found.append((inner, oid))
+            elif isinstance(oid, h5py.h5g.GroupID) and recurse and inner.count("/") < 64:
+                datasets_of(oid, inner, where != "/episodes")
+
+    for top in ("episodes", "system"):
+        if top in f and f.get(top, getclass=True) is h5py.Group:
+            datasets_of(h5py.h5o.open(f.id, top.encode()), f"/{top}", True)
+    return found
+
+
+def _check_contents(path: Path, f: h5py.File, size: int) -> None:
+    """One-line :class:`StorageError` unless every dataset the readers read (:func:`_datasets_read`)
+    declares, before any of it is read: fixed-size elements (no variable-length data, strings or
+    references: the layout has none); in all at most ``INFLATION_ALLOWANCE + MAX_INFLATION * size``
+    bytes (memory stays bounded by the file's content: a compression bomb, or a dataset declared
+    without data, is refused); and, for the datasets of the layout, the writer's dtypes and the
+    shapes the file's own layout gives them (:func:`_layout_problem`)."""
+    found = _datasets_read(f)
+    for where, ds in found:
+        if ds.dtype.hasobject:
+            raise StorageError(f"{path}: dataset {where} holds variable-length data ({ds.dtype}), which the episode "
+                               "layout never has")
+    declared = {where: math.prod(ds.shape or ()) * ds.dtype.itemsize for where, ds in found}
+    allowed = INFLATION_ALLOWANCE + MAX_INFLATION * size
+    if sum(declared.values()) > allowed:
+        where, ds = max(found, key=lambda item: declared[item[0]])
+        raise StorageError(f"{path}: its datasets declare {sum(declared.values())} bytes (the largest: {where}, shape "
+                           f"{ds.shape} {ds.dtype}), more than a {size}-byte episode file holds (at most "
+                           f"{allowed} bytes: {MAX_INFLATION} times its size plus {INFLATION_ALLOWANCE >> 20} MiB)")
+    dims: dict[str, int] = {}
+    current = None
+    episodes = sorted((item for item in found if item[0].startswith("/episodes/")), key=lambda i: _layout_order(i[0]))
+    for where, ds in episodes + [item for item in found if item[0].startswith("/system/")]:
+        parent, name = where.rsplit("/", 1)
+        if parent != current:
+            current = parent
+            dims.pop("frame", None)  # each episode has its own number of frames
+        if name in DATASETS and parent.count("/") in (1, 2):  # /system/<name>, /episodes/<NNNNNN>/<name>
+            problem = _layout_problem(name, ds, dims)
+            if problem:
+                raise StorageError(f"{path}: dataset {where} has {problem}")
+
+
+def _layout_order(where: str) -> tuple[str, int]:
+    """Episode datasets by episode, each episode's ``images`` (which give its frames) first."""
+    group, name = where.rsplit("/", 1)
+    return group, (list(DATASETS).index(name) if name in DATASETS else len(DATASETS))
+
+
+def _layout_problem(name: str, ds: h5py.h5d.DatasetID, dims: dict[str, int]) -> Optional[str]:
+    """How dataset ``name`` of the layout departs from the writer's dtype (integers for
+    ``noll_indices``, float32 or float64 otherwise) or from the shape ``dims`` (axis label ->
+    length, from the datasets checked before; unknown lengths are taken from this one) gives
+    it; ``actions`` has one frame fewer. ``None`` if it does not, or if it is empty (nothing is
+    read: the callers name an empty dataset in their own words)."""
+    spec, dtype = DATASETS[name], ds.dtype
+    if name == "noll_indices":
+        if dtype.kind not in "iu" or dtype.itemsize > 8:
+            return f"dtype {dtype}, the layout's integers (int64)"
+    elif dtype.kind != "f" or dtype.itemsize not in (4, 8):
+        return f"dtype {dtype}, the layout's float32 or float64"
+    if math.prod(ds.shape) == 0:
+        return None
+    if len(ds.shape) != len(spec.dims):
+        return f"shape {ds.shape}, the layout's {len(spec.dims)} axes ({', '.join(spec.dims)})"
+    offset = {"frame": -1} if name == "actions" else {}
+    expected = []
+    for label, n in zip(spec.dims, ds.shape):
+        if label not in dims:
+            dims[label] = n - offset.get(label, 0)
+        expected.append(dims[label] + offset.get(label, 0))
+    if tuple(expected) != ds.shape:
+        return f"shape {ds.shape}, the file's layout gives it {tuple(expected)} ({', '.join(spec.dims)})"
+    return None
+
+
 def read_attrs(path: Path | str) -> dict[str, Any]:
-    """The root attributes of an episode file (scalars as Python values); :class:`StorageError` if unreadable."""
+    """The root attributes of an episode file (scalars as Python values); :class:`StorageError` if
+    unreadable, not a regular file, or not self-contained (:func:`_refuse_outside`)."""
     try:
-        with h5py.File(path, "r") as f:
+        with _open_received(Path(path)) as (f, _):
             return _plain(f.attrs)
-    except (OSError, KeyError, ValueError) as exc:
+    except StorageError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError, RuntimeError) as exc:
         raise StorageError(f"{path}: unreadable or corrupt HDF5 file ({first_line(exc)})") from None
 
 
@@ -400,38 +624,22 @@ def read_episodes(path: Path | str,
     ``datasets``: read only these datasets of each episode (which must all hold them), e.g. the
     per-episode images without the frames; ``None``: every dataset. The layout is checked either
     way. Raises :class:`StorageError` (one line) for a missing, corrupt, truncated or foreign file,
-    including one whose groups, datasets or time axes do not follow the layout. Only arrays and
-    attributes are read: nothing in the file is ever executed or unpickled.
+    including one whose groups, datasets or time axes do not follow the layout, one that is not a
+    regular file (a FIFO is refused, not waited on), one with links, virtual or external data
+    leading out of it (:func:`_refuse_outside`), and one whose datasets declare dtypes or shapes
+    the layout does not give them or more bytes than the file can hold (:func:`_check_contents`),
+    before any data is read. Only arrays and attributes are read: nothing in the file is ever
+    executed or unpickled.
     """
     path = Path(path)
-    if not path.is_file():
+    if not os.path.exists(path):
         raise StorageError(f"{path}: no such episode file")
     try:
-        with h5py.File(path, "r") as f:
-            schema = f.attrs.get("schema")
-            if not isinstance(schema, str) or schema != SCHEMA:
-                raise StorageError(f"{path}: not a po4ncpa episode file (schema attribute {schema!r})")
-            version = int(f.attrs.get("schema_version", -1))
-            if version not in READABLE_VERSIONS:
-                raise StorageError(f"{path}: schema version {version}, this po4ncpa reads versions "
-                                   f"{', '.join(map(str, READABLE_VERSIONS[:-1]))} and {READABLE_VERSIONS[-1]}")
-            attrs = _plain(f.attrs)
-            group = f.get("episodes")
-            if not isinstance(group, h5py.Group):
-                raise StorageError(f"{path}: not a po4ncpa episode file (no /episodes group)")
+        with _open_received(path) as (f, size):
+            attrs, groups = _episode_groups(path, f, datasets)
+            _check_contents(path, f, size)
             episodes = []
-            for name in sorted(group.keys()):
-                g = group[name]
-                if not isinstance(g, h5py.Group):
-                    raise StorageError(f"{path}: /episodes/{name} is not an episode group")
-                wanted = list(REQUIRED_DATASETS) + [k for k in (datasets or ()) if k not in REQUIRED_DATASETS]
-                missing = [k for k in wanted if not isinstance(g.get(k), h5py.Dataset)]
-                if missing:
-                    raise StorageError(f"{path}: episode {name} lacks datasets {', '.join(missing)}")
-                lengths = {k: (g[k].shape[0] if g[k].ndim else None) for k in REQUIRED_DATASETS}
-                if len(set(lengths.values())) != 1 or None in lengths.values():
-                    raise StorageError(f"{path}: episode {name} has inconsistent time axes "
-                                       f"({', '.join(f'{k}: {n}' for k, n in lengths.items())})")
+            for g in groups:
                 ep = {k: g[k][()] for k in g.keys() if isinstance(g.get(k), h5py.Dataset)
                       and (datasets is None or k in datasets)}
                 ep.update(_plain(g.attrs))
@@ -443,11 +651,44 @@ def read_episodes(path: Path | str,
     return episodes, attrs
 
 
+def _episode_groups(path: Path, f: h5py.File, datasets: Optional[Sequence[str]]) -> tuple[dict[str, Any], list]:
+    """``(root attrs, episode groups in order)`` of an open episode file whose schema, version,
+    groups, datasets (:data:`REQUIRED_DATASETS` and ``datasets``) and time axes follow the
+    layout; one-line :class:`StorageError` otherwise. Reads attributes and shapes, no data."""
+    schema = f.attrs.get("schema")
+    if not isinstance(schema, str) or schema != SCHEMA:
+        raise StorageError(f"{path}: not a po4ncpa episode file (schema attribute {schema!r})")
+    version = int(f.attrs.get("schema_version", -1))
+    if version not in READABLE_VERSIONS:
+        raise StorageError(f"{path}: schema version {version}, this po4ncpa reads versions "
+                           f"{', '.join(map(str, READABLE_VERSIONS[:-1]))} and {READABLE_VERSIONS[-1]}")
+    attrs = _plain(f.attrs)
+    group = f.get("episodes")
+    if not isinstance(group, h5py.Group):
+        raise StorageError(f"{path}: not a po4ncpa episode file (no /episodes group)")
+    groups = []
+    for name in sorted(group.keys()):
+        g = group[name]
+        if not isinstance(g, h5py.Group):
+            raise StorageError(f"{path}: /episodes/{name} is not an episode group")
+        wanted = list(REQUIRED_DATASETS) + [k for k in (datasets or ()) if k not in REQUIRED_DATASETS]
+        missing = [k for k in wanted if not isinstance(g.get(k), h5py.Dataset)]
+        if missing:
+            raise StorageError(f"{path}: episode {name} lacks datasets {', '.join(missing)}")
+        lengths = {k: (g[k].shape[0] if g[k].ndim else None) for k in REQUIRED_DATASETS}
+        if len(set(lengths.values())) != 1 or None in lengths.values():
+            raise StorageError(f"{path}: episode {name} has inconsistent time axes "
+                               f"({', '.join(f'{k}: {n}' for k, n in lengths.items())})")
+        groups.append(g)
+    return attrs, groups
+
+
 def read_system(path: Path | str) -> tuple[dict[str, np.ndarray], dict[str, str]]:
     """``(system, units)`` of an episode file: the datasets under ``/system`` (by their path
     inside it, e.g. ``noll_indices``), and the ``units`` attribute of each of them and of each
     dataset of the first episode (by name), as the file records them. Call it on a file
-    :func:`read_episodes` accepted; :class:`StorageError` (one line) if it cannot be read."""
+    :func:`read_episodes` accepted; :class:`StorageError` (one line) if it cannot be read, or if
+    its datasets fail :func:`_refuse_outside` or :func:`_check_contents` (checked before any is read)."""
     system: dict[str, np.ndarray] = {}
     units: dict[str, str] = {}
 
@@ -455,8 +696,10 @@ def read_system(path: Path | str) -> tuple[dict[str, np.ndarray], dict[str, str]
         value = dataset.attrs.get("units", "")
         return value.decode() if isinstance(value, bytes) else str(value)
 
+    path = Path(path)
     try:
-        with h5py.File(path, "r") as f:
+        with _open_received(path) as (f, size):
+            _check_contents(path, f, size)
             group = f.get("system")
             if isinstance(group, h5py.Group):
                 def visit(name, obj):
@@ -471,7 +714,9 @@ def read_system(path: Path | str) -> tuple[dict[str, np.ndarray], dict[str, str]
                 for name, obj in episodes[first].items():
                     if isinstance(obj, h5py.Dataset):
                         units[name] = units_of(obj)
-    except (OSError, KeyError, ValueError, TypeError) as exc:
+    except StorageError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError, RuntimeError) as exc:
         raise StorageError(f"{path}: unreadable or corrupt HDF5 file ({first_line(exc)})") from None
     return system, units
 

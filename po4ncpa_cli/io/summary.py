@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any, Optional
 
 from ..errors import UserError, first_line
+from .storage import open_regular
 
 SCHEMA = "po4ncpa-eval-summary"
 SCHEMA_VERSION = 1
@@ -100,7 +101,8 @@ def read_summary(path: Path) -> dict[str, Any]:
     """``summary.json`` at ``path``, checked against :data:`LAYOUT`; one-line :class:`UserError` otherwise."""
     path = Path(path)
     try:
-        summary = json.loads(path.read_bytes().decode("utf-8"))
+        with open_regular(path) as fh:  # a FIFO named summary.json is refused, not waited on
+            summary = json.loads(fh.read().decode("utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise UserError(f"{path}: unreadable summary ({first_line(exc)})") from None
     problem = summary_problem(summary)
