@@ -9,12 +9,14 @@ exit status 2, and no traceback.
 
 from __future__ import annotations
 
+import itertools
 import os
 import sys
 from typing import Callable, Optional, Sequence
 
 from .commands import subcommand_checks
 from .config.budget import check_memory
+from .config.limits import MAX_JOBS
 from .config.compose import (CONF_MODULE, HYDRA_VERSION_BASE, LOCAL_CONF_ENV, agent_config, close_key, compose,
                              unapplied_site_default, with_local_searchpath)
 from .errors import (EXIT_FAILURE, EXIT_INTERRUPT, EXIT_USAGE, INTERRUPTED, ConfigError, UserError, exit_on_error,
@@ -95,10 +97,14 @@ def _expand_sweeps(overrides: list[str]) -> list[list[str]]:
         parsed = OverridesParser.create().parse_overrides(overrides)
     except Exception as exc:
         raise ConfigError(first_line(exc)) from None
-    base, variants = [], []
+    base, variants, jobs = [], [], 1
     for i, ov in enumerate(parsed):
         if ov.is_sweep_override():
-            values = list(ov.sweep_string_iterator())
+            values = list(itertools.islice(ov.sweep_string_iterator(), MAX_JOBS + 1))
+            jobs *= len(values)
+            if jobs > MAX_JOBS:
+                raise ConfigError(f"{ov.input_line}: this multirun has more than {MAX_JOBS} jobs; at most {MAX_JOBS} "
+                                  "(split the sweep into several multiruns)")
             key = ov.get_key_element()
             base.append(f"{key}={values[0]}")
             variants += [(i, f"{key}={v}") for v in values[1:]]
@@ -187,7 +193,11 @@ def check_overrides(config_name: str, overrides: list[str], multirun: bool):
 
     cfg = None
     extra = subcommand_checks(config_name)
-    for variant in (_expand_sweeps(overrides) if multirun else [overrides]):
+    variants = _expand_sweeps(overrides) if multirun else [overrides]
+    if len(variants) > 20:
+        print(f"po4ncpa: checking the {len(variants)} values of this multirun's sweeps before the first job starts",
+              file=sys.stderr)
+    for variant in variants:
         cfg = compose(config_name, variant, return_hydra_config=True, extra_checks=extra)
         _check_added_keys(config_name, variant, cfg)
         _check_hydra_targets(cfg)
@@ -424,6 +434,7 @@ def _subcommand_help(sub: str) -> None:
 
 def _main(argv: Optional[Sequence[str]] = None) -> None:
     from .io.resume import check_existing_run, claim_run_dir, expand_resume, release_claim
+    from .io.run_dir import check_claimable, claim
 
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] not in SUBCOMMANDS:
@@ -453,9 +464,13 @@ def _main(argv: Optional[Sequence[str]] = None) -> None:
                 # Lock the run directory first, then check the run in it: a second launch at a
                 # directory in use is refused before Hydra rewrites its .hydra/.
                 run_dir = _fixed_run_dir(cfg)
+                if cfg.train.get("run_dir"):  # the training's own folder: someone else's is refused before Hydra writes
+                    check_claimable(str(cfg.train.run_dir), hydra_started=False)
                 if run_dir is not None:
                     claim_run_dir(run_dir)
                 check_existing_run(cfg, multirun)
+            if sub == "inspect" and cfg is not None and _fixed_run_dir(cfg) is not None:
+                claim(_fixed_run_dir(cfg), hydra_started=False, command="po4ncpa inspect")  # its figures go there
         except (ConfigError, UserError) as exc:
             release_claim()
             fail(str(exc))

@@ -52,7 +52,7 @@ from .errors import ConfigError, UserError, first_line
 from .evaluation_settings import EVALUATION_CHECKS, EvalSettings, EvaluateSettings
 from .io.checkpoint import SYSTEM_SECTIONS, load_agent, load_checkpoint
 from .io import summary as summary_layout
-from .io.resume import config_differences, flock_dir, override_key, resolve_latest
+from .io.resume import TEMPORARY, config_differences, flock_dir, override_key, resolve_latest
 from .io.run_dir import RecordedConfigError, checkpoint_path, config_path, read_config
 from .io.storage import (file_sha256, package_versions, read_attrs, read_episodes, run_metadata,
                          write_episodes, write_json_atomic, write_text_atomic)
@@ -375,10 +375,7 @@ def prepare_eval_dir(eval_dir: Path, cfg: DictConfig, overrides: Sequence[str]) 
     eval_dir.mkdir(parents=True, exist_ok=True)
     recorded = eval_dir / "config.yaml"
     if (eval_dir / "summary.json").exists():
-        shutil.rmtree(eval_dir / PARTS_DIR, ignore_errors=True)  # a kill between the summary and this cleanup
         raise UserError(f"{eval_dir} holds a finished evaluation (summary.json): choose another evaluate.out_dir")
-    for stale in list(eval_dir.glob("*.tmp-*")) + list((eval_dir / PARTS_DIR).glob("*.tmp-*")):
-        stale.unlink(missing_ok=True)
     if not recorded.is_file():
         # config.yaml is written last: a directory holding only overrides.yaml was never started.
         if any(p.name not in ("eval.lock", "overrides.yaml") for p in eval_dir.iterdir()):
@@ -388,6 +385,15 @@ def prepare_eval_dir(eval_dir: Path, cfg: DictConfig, overrides: Sequence[str]) 
         write_text_atomic(recorded, to_yaml(cfg))
         return [], cfg
     saved = read_config(recorded, recorded, sections=())
+    parts = eval_dir / PARTS_DIR
+    if parts.is_symlink():
+        raise UserError(f"{parts} is a symbolic link; po4ncpa writes and cleans an evaluation's {PARTS_DIR}/ only "
+                        "inside the evaluation (replace the link by the folder itself)")
+    # what a killed writer of this evaluation left: its own temporary files, never through a link
+    for folder in (eval_dir, parts):
+        for stale in (folder.iterdir() if folder.is_dir() else ()):
+            if TEMPORARY.fullmatch(stale.name) and stale.is_file() and not stale.is_symlink():
+                stale.unlink(missing_ok=True)
     diff = evaluation_differences(saved, cfg)
     if diff:
         key, was, now = diff[0]

@@ -8,6 +8,7 @@ file with h5py and NumPy alone and compared with the simulator's.
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -264,3 +265,22 @@ def test_the_recorded_reference_is_the_citation_files():
     head = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True)
     if head.returncode == 0:                                   # a git checkout (not an unpacked sdist)
         assert git_commit().split("-")[0] == head.stdout.strip()
+
+
+def test_reading_the_commit_writes_nothing_into_the_checkout():
+    """Provenance only reads the package's checkout: with a tracked file's time changed (so a plain
+    ``git status`` refreshes and rewrites ``.git/index``, taking ``.git/index.lock`` while it does)
+    the index is byte-identical after :func:`git_commit` runs."""
+    repo = Path(__file__).resolve().parents[1]
+    index = repo / ".git" / "index"
+    if not index.is_file():                                     # not a git checkout (an unpacked sdist)
+        pytest.skip("not a git checkout")
+    readme = repo / "README.md"
+    before_stat = readme.stat()
+    os.utime(readme, (before_stat.st_atime, before_stat.st_mtime + 1))
+    try:
+        before = index.read_bytes()
+        git_commit.__wrapped__()
+        assert index.read_bytes() == before
+    finally:
+        os.utime(readme, (before_stat.st_atime, before_stat.st_mtime))

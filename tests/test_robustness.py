@@ -474,6 +474,66 @@ def run_config_bomb(tmp: Path) -> None:
     path.write_text(path.read_text() + ALIAS_BOMB)
 
 
+# ---- round four: folders and files someone else wrote
+#: A folder of someone else's, named like a run's contents (relative path -> bytes).
+THEIRS = {"notes.txt": b"their notes\n", "data.tmp-123": b"their temporary file\n",
+          "episodes/train_000000-000001.h5": b"their episodes\n", "checkpoints/best.pt": b"their checkpoint\n",
+          "train_log.csv": b"their,log\n1,2\n", ".hydra/config.yaml": b"their: config\n",
+          "partial/batch_00000_open_loop.h5": b"their batch\n"}
+
+
+def _snapshot(folder: Path) -> dict:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def _record_theirs(tmp: Path) -> None:
+    """Keep what ``tmp/theirs`` holds now (outside it), for :func:`their_folder_intact`."""
+    (tmp / "theirs.pickle").write_bytes(pickle.dumps(_snapshot(tmp / "theirs")))
+
+
+def their_folder(tmp: Path) -> None:
+    """``tmp/theirs``: :data:`THEIRS`, files po4ncpa did not write."""
+    for rel, data in THEIRS.items():
+        (tmp / "theirs" / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp / "theirs" / rel).write_bytes(data)
+    _record_theirs(tmp)
+
+
+def their_folder_intact(tmp: Path) -> None:
+    """Every file of ``tmp/theirs`` byte-identical to what the setup left, and nothing added there."""
+    assert _snapshot(tmp / "theirs") == pickle.loads((tmp / "theirs.pickle").read_bytes())
+
+
+def their_summary(tmp: Path) -> None:
+    """:func:`their_folder` with a ``summary.json`` of theirs too (a finished evaluation, not po4ncpa's)."""
+    their_folder(tmp)
+    (tmp / "theirs" / "summary.json").write_bytes(b"{}\n")
+    _record_theirs(tmp)
+
+
+def resumable_run_linking(folder: str) -> Callable[[Path], None]:
+    """:func:`resumable_run` whose ``folder`` (``episodes``, ``.hydra``) is a symbolic link to
+    ``tmp/theirs`` (:func:`their_folder`; for ``.hydra``, the run's records moved there)."""
+
+    def setup(tmp: Path) -> None:
+        resumable_run(tmp)
+        their_folder(tmp)
+        link = tmp / "run" / folder
+        if link.exists():
+            for p in link.iterdir():
+                shutil.move(str(p), str(tmp / "theirs" / p.name))
+            link.rmdir()
+        link.symlink_to(tmp / "theirs", target_is_directory=True)
+        _record_theirs(tmp)
+
+    return setup
+
+
+def no_pwn_dir(tmp: Path) -> None:
+    """No directory was made from a controller's name."""
+    assert not any(p.name == "pwn" for p in tmp.rglob("*")), sorted(tmp.rglob("*pwn*"))
+
+
 #: A two-batch evaluation of a dummy run (open loop only), and the command that resumes it into {tmp}/ev.
 BATCH_ARGS = ["eval.static.episodes=2", "eval.static.steps=4", "eval.static.discard=1", "evaluate.batch_episodes=1",
               "evaluate.controllers=[open_loop]", "evaluate.report=false"]
@@ -1129,7 +1189,7 @@ CASES: list[Case] = [
     # ---- summary.json and train_log.csv given to po4ncpa report
     Case("report-summary-wrong-type", "summary.json with text where a Strehl belongs", ["report", "run={tmp}/run"],
          "po4ncpa: error: {tmp}/run/eval/.../summary.json: not a valid po4ncpa evaluation summary "
-         "(controllers.open_loop.strehl_percent is 'high', expected a number)",
+         "(controllers.open_loop.strehl_percent is 'high', expected a finite number)",
          setup=summary_edited(lambda s: s["controllers"]["open_loop"].update(strehl_percent="high"))),
     Case("report-summary-missing-key", "summary.json without its protocol", ["report", "run={tmp}/run"],
          "po4ncpa: error: {tmp}/run/eval/.../summary.json: not a valid po4ncpa evaluation summary (protocol is missing)",
@@ -1224,6 +1284,80 @@ CASES: list[Case] = [
     Case("env-action-shape", "an action of shape (5, 1) instead of (5,)", ["env.reset(); env.step(np.zeros((5, 1)))"],
          "ValueError: action has shape (5, 1); expected (5,) metres, one command per mode", kind="api",
          call=_env_call("env.reset(); env.step(np.zeros((5, 1)))"), exit="ValueError"),
+    # ---- round four: folders and files someone else wrote
+    Case("train-their-folder", "a training aimed at an existing folder of someone else's files (named like a run's)",
+         ["train", *TINY, "hydra.run.dir={tmp}/theirs"],
+         "po4ncpa: error: {tmp}/theirs holds files po4ncpa train did not write (.hydra, checkpoints, data.tmp-123 and 4 "
+         "more); po4ncpa train writes only into a new or empty directory or its own: choose another "
+         "directory", setup=their_folder, check=their_folder_intact),
+    Case("train-their-run-dir", "the same folder as `train.run_dir`", ["train", *TINY, "train.run_dir={tmp}/theirs"],
+         "po4ncpa: error: {tmp}/theirs holds files po4ncpa train did not write (.hydra, checkpoints, data.tmp-123 and 4 "
+         "more); po4ncpa train writes only into a new or empty directory or its own: choose another "
+         "directory", setup=their_folder, check=their_folder_intact),
+    Case("inspect-their-folder", "inspect's figures aimed at a folder of someone else's (they overwrote its `.hydra/`)",
+         ["inspect", *TINY, "hydra.run.dir={tmp}/theirs"],
+         "po4ncpa: error: {tmp}/theirs holds files po4ncpa inspect did not write (.hydra, checkpoints, data.tmp-123 and "
+         "4 more); po4ncpa inspect writes only into a new or empty directory or its own: choose another directory",
+         setup=their_folder, check=their_folder_intact),
+    Case("train-root-dir", "a training aimed at the file system's root", ["train", *TINY, "hydra.run.dir=/"],
+         "po4ncpa: error: / holds files po4ncpa train did not write (...); po4ncpa train writes only into a new or "
+         "empty directory or its own: choose another directory"),
+    Case("resume-linked-episodes", "resuming a run whose `episodes/` is a symbolic link to someone else's folder",
+         ["train", "resume={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/episodes is a symbolic link; po4ncpa writes and cleans a run's episodes/ only inside "
+         "the run directory (replace the link by the folder itself)",
+         setup=resumable_run_linking("episodes"), check=their_folder_intact),
+    Case("resume-linked-records", "resuming a run whose `.hydra/` is a symbolic link to someone else's folder",
+         ["train", "resume={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/.hydra is a symbolic link; po4ncpa writes and cleans a run's .hydra/ only inside "
+         "the run directory (replace the link by the folder itself)",
+         setup=resumable_run_linking(".hydra"), check=their_folder_intact),
+    Case("evaluate-their-summary", "an evaluation aimed at a folder of someone else's holding a summary.json and a "
+         "`partial/` (it used to delete `partial/`)",
+         ["evaluate", "run=none", *TINY, "evaluate.out_dir={tmp}/theirs"],
+         "po4ncpa: error: {tmp}/theirs holds a finished evaluation (summary.json): choose another evaluate.out_dir",
+         setup=their_summary, check=their_folder_intact),
+    Case("evaluate-their-folder", "an evaluation aimed at a folder of someone else's (it used to delete their "
+         "`*.tmp-*` files first)", ["evaluate", "run=none", *TINY, "evaluate.out_dir={tmp}/theirs"],
+         "po4ncpa: error: {tmp}/theirs is not empty and holds no evaluation (no config.yaml): choose another "
+         "evaluate.out_dir", setup=their_folder, check=their_folder_intact),
+    Case("report-summary-controller-path", "summary.json whose controller is named like a path outside the evaluation "
+         "(its FITS files were written there)", ["report", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/eval/.../summary.json: not a valid po4ncpa evaluation summary (controller name "
+         "'../../x/pwn' is not allowed: 1-64 ASCII letters, digits, _ or -, starting with a letter or a digit)",
+         setup=summary_edited(lambda s: s["controllers"].update({"../../x/pwn": s["controllers"].pop("fitting")})
+                              or s["files"].update({"../../x/pwn": s["files"].pop("fitting")})
+                              or s.update(controller_order=[n if n != "fitting" else "../../x/pwn"
+                                                            for n in s["controller_order"]])),
+         check=no_pwn_dir),
+    Case("report-summary-absolute-name", "summary.json whose agent is an absolute path",
+         ["report", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/eval/.../summary.json: not a valid po4ncpa evaluation summary (controller name "
+         "'/abs/dir/pwn' is not allowed: 1-64 ASCII letters, digits, _ or -, starting with a letter or a digit)",
+         setup=summary_edited(lambda s: s.update(agent="/abs/dir/pwn")), check=no_pwn_dir),
+    Case("report-summary-nan", "summary.json with NaN for a Strehl", ["report", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/eval/.../summary.json: not a valid po4ncpa evaluation summary "
+         "(controllers.open_loop.strehl_percent is nan, expected a finite number)",
+         setup=summary_edited(lambda s: s["controllers"]["open_loop"].update(strehl_percent=float("nan")))),
+    Case("report-summary-coronagraph", "summary.json of a coronagraph po4ncpa does not know", ["report", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/eval/.../summary.json: not a valid po4ncpa evaluation summary (coronagraph is "
+         "'apodizer', expected one of svc, vvc, none)", setup=summary_edited(lambda s: s.update(coronagraph="apodizer"))),
+    Case("report-summary-ncpa-mode", "summary.json of an NCPA mode po4ncpa does not know", ["report", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/eval/.../summary.json: not a valid po4ncpa evaluation summary (ncpa_mode is "
+         "'chaotic', expected one of static, dynamic)", setup=summary_edited(lambda s: s.update(ncpa_mode="chaotic"))),
+    Case("report-summary-deep", "summary.json nested 200 000 deep", ["report", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/eval/.../summary.json: unreadable summary (nested deeper than Python's JSON reader "
+         "goes)", setup=evaluation_file("summary.json", b"[" * 200_000 + b"]" * 200_000)),
+    Case("report-summary-huge-integer", "summary.json holding a 5000-digit integer", ["report", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/eval/.../summary.json: unreadable summary (Exceeds the limit (4300 digits) for "
+         "integer string conversion...)",
+         setup=evaluation_file("summary.json", b"{\"schema\": " + b"7" * 5000 + b"}")),
+    Case("multirun-endless", "a multirun of 100 000 jobs (its checks used to compose each, ~14 h without a line)",
+         ["inspect", "-m", "seed=range(0,100000)"],
+         "po4ncpa: error: seed=range(0,100000): this multirun has more than 1000 jobs; at most 1000 (split the sweep "
+         "into several multiruns)"),
+    Case("range-diameter-huge", "a telescope 1e308 m across", ["inspect", "telescope.diameter_m=1e308"],
+         "po4ncpa: error: telescope.diameter_m=1e+308 is not allowed: must be in (0, 1000] metres"),
 ]
 
 
@@ -1298,6 +1432,25 @@ def test_bad_input(case: Case, tmp_path, monkeypatch, capfd):
             assert not (tmp_path / "outputs").exists(), "a rejected command left a run directory behind"
     if case.check:
         case.check(tmp_path)
+
+
+#: Every command that writes into a folder, aimed at someone else's (``{tmp}/theirs``).
+WRITERS = [["train", *TINY, "hydra.run.dir={tmp}/theirs"], ["train", *TINY, "train.run_dir={tmp}/theirs"],
+           ["train", "resume={tmp}/theirs"], ["evaluate", "run=none", *TINY, "evaluate.out_dir={tmp}/theirs"],
+           ["evaluate", "run={tmp}/theirs", *TINY], ["report", "run={tmp}/theirs"], ["analyze", "run={tmp}/theirs"],
+           ["inspect", *TINY, "hydra.run.dir={tmp}/theirs"]]
+
+
+def test_no_command_writes_into_a_folder_of_someone_elses(tmp_path, monkeypatch, capfd):
+    """Each command that writes into a folder, aimed at a folder of someone else's files named like
+    a run's and an evaluation's (:data:`THEIRS`): it refuses in one line or writes elsewhere, and
+    every file there is byte-identical afterwards, with nothing added."""
+    monkeypatch.chdir(tmp_path)
+    their_folder(tmp_path)
+    for args in WRITERS:
+        code, out, err = run_cli([a.replace("{tmp}", str(tmp_path)) for a in args], capfd)
+        assert "Traceback" not in out + err, (args, err[-2000:])
+        their_folder_intact(tmp_path)
 
 
 def test_report_of_an_evaluation_without_the_agent(tmp_path):

@@ -60,6 +60,7 @@ from ..config.sections import TrainSpec
 from ..devices import resolve_device
 from ..errors import ConfigError, RunFailure, UserError, console_logging
 from ..io.resume import lock_run_dir
+from ..io.run_dir import check_claimable, claim
 from ..io.run_files import RunFiles, TrainState
 from ..io.run_start import RunStart, find_start
 from ..io.tensorboard import summary_writer_class
@@ -98,8 +99,10 @@ def run(cfg: DictConfig, run_dir: Optional[Path] = None) -> Path:
                           "(the default) or another PO4NCPA agent (po4ncpa, po4ncpa_svc, po4ncpa_paper); baselines "
                           "are run by po4ncpa evaluate")
     start = find_start(cfg, tc, run_dir)  # resumed, fine-tuned or new: decided before anything is built
+    check_claimable(start.run_dir)  # someone else's folder: one line before anything is written there
     start.run_dir.mkdir(parents=True, exist_ok=True)
     with closing(lock_run_dir(start.run_dir)):  # held until run() ends (or the process dies)
+        claim(start.run_dir)
         return _train(cfg, tc, start)
 
 

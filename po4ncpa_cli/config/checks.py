@@ -33,12 +33,16 @@ MIN_MAGNITUDE, MAX_MAGNITUDE = -15.0, 30.0
 #: polarisations, averaged for unpolarised light); ``none`` no mask. The checks below and the engines
 #: (:attr:`po4ncpa_cli.optics.system.OpticalSystem.vortex_charges`) read this table.
 CORONAGRAPHS: dict[str, tuple[int, ...]] = {"svc": (1,), "vvc": (1, -1), "none": ()}
+#: Largest telescope diameter (metres): 25 times the ELT's; 1e308 overflowed the pupil's sampling.
+MAX_DIAMETER_M = 1000.0
+#: ``ncpa.mode``: a screen fixed over an episode, or one that moves by frozen flow.
+NCPA_MODES = ("static", "dynamic")
 
 # (key, test, what is allowed). Tests take the value and the whole config.
 RANGE_CHECKS: list[tuple[str, Any, str]] = [
     ("seed", lambda v, c: is_int(v) and 0 <= v < MAX_SEED, "a non-negative integer below 2**63"),
     ("device", lambda v, c: v in ("auto", "cpu", "cuda"), "one of auto, cpu, cuda"),
-    ("telescope.diameter_m", lambda v, c: v > 0, "> 0 metres"),
+    ("telescope.diameter_m", lambda v, c: 0 < v <= MAX_DIAMETER_M, f"in (0, {MAX_DIAMETER_M:g}] metres"),
     ("telescope.pupil_pixels", lambda v, c: 16 <= v <= 2048, "an integer in [16, 2048]"),
     ("telescope.spider_width_m", lambda v, c: 0 <= v < c.telescope.diameter_m / 4, ">= 0 and < D/4"),
     ("telescope.crane_width_m", lambda v, c: 0 <= v < c.telescope.diameter_m / 4, ">= 0 and < D/4"),
@@ -73,9 +77,9 @@ RANGE_CHECKS: list[tuple[str, Any, str]] = [
     ("reward.outer_lambda_d", lambda v, c: v > c.reward.inner_lambda_d, "> reward.inner_lambda_d (lambda/D)"),
     ("reward.side", lambda v, c: v in ("+x", "-x", "+y", "-y"), "one of +x, -x, +y, -y"),
     ("reward.half_height_lambda_d", lambda v, c: v > 0, "> 0 lambda/D"),
-    ("ncpa.mode", lambda v, c: v in ("static", "dynamic"), "one of static, dynamic"),
+    ("ncpa.mode", lambda v, c: v in NCPA_MODES, f"one of {', '.join(NCPA_MODES)}"),
     ("ncpa.r0_m", lambda v, c: v >= MIN_R0_M, f"> 0 metres (at least {MIN_R0_M:g} m: a smaller r0 overflows Cn^2)"),
-    ("ncpa.r0_wavelength_m", lambda v, c: v > 0, "> 0 metres"),
+    ("ncpa.r0_wavelength_m", lambda v, c: 0 < v < 1e-3, "in (0, 1e-3) metres"),
     ("ncpa.L0_m", lambda v, c: v >= MIN_R0_M,
      f"> 0 metres (at least {MIN_R0_M:g} m: a smaller L0 overflows the von Karman spectrum)"),
     ("ncpa.wind_speed_m_s", lambda v, c: 0 <= v <= c.telescope.diameter_m * c.camera.frame_rate_hz,

@@ -32,6 +32,9 @@ def number_in(lo: float, hi: float, open_low: bool = False) -> tuple:
     def ok(v, c) -> bool:
         return is_number(v) and (lo < v if open_low else lo <= v) and v <= hi
     return ok, f"a number in {'(' if open_low else '['}{lo:g}, {hi:g}]"
+#: Jobs of one multirun (``-m``): each is composed and checked before the first starts (about half
+#: a second each), and each is a run directory; ``seed=range(0,100000)`` would check for 14 hours.
+MAX_JOBS = 1000
 #: Seeds are stored as int64 (HDF5 attributes, checkpoints).
 MAX_SEED = 2 ** 63
 #: Frames per episode: 1e5 frames of a 33 x 33 image are 0.4 GB per episode on disk.

@@ -7,6 +7,7 @@ Recorded in every episode file (root attributes ``po4ncpa_version``, ``git_commi
 from __future__ import annotations
 
 import functools
+import os
 import subprocess
 from pathlib import Path
 
@@ -31,11 +32,14 @@ def git_commit() -> str:
     tracked files differ from it; ``""`` when not known (installed from a wheel, no ``git``).
 
     Only a checkout that tracks this package's own files counts: an installation inside some
-    other repository (a virtual environment in a project's tree) gives ``""``."""
+    other repository (a virtual environment in a project's tree) gives ``""``. It only reads:
+    ``GIT_OPTIONAL_LOCKS=0`` keeps ``git status`` from refreshing the index (which takes
+    ``.git/index.lock`` and can fail a ``git commit`` running there at the same time)."""
     here = Path(__file__).resolve().parent.parent
+    env = {**os.environ, "GIT_OPTIONAL_LOCKS": "0"}
 
     def git(*args: str) -> subprocess.CompletedProcess:
-        return subprocess.run(["git", "-C", str(here), *args], capture_output=True, text=True, timeout=10)
+        return subprocess.run(["git", "-C", str(here), *args], capture_output=True, text=True, timeout=10, env=env)
 
     try:
         if git("ls-files", "--error-unmatch", "__init__.py").returncode != 0:

@@ -23,8 +23,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from ..config.sections import canonical, flatten
 from ..errors import ConfigError, UserError, first_line
-from .run_dir import (RecordedConfigError, checkpoint_dir, checkpoint_path, config_path, episodes_dir,
-                      hydra_dir, overrides_path, read_config)
+from .run_dir import (EPISODE_FILE, RecordedConfigError, check_claimable, checkpoint_dir, checkpoint_path, claim, config_path,
+                      episodes_dir, hydra_dir, overrides_path, read_config)
 
 #: The two keys naming the run to resume (the same setting).
 RESUME_KEYS = ("resume", "train.resume")
@@ -253,11 +253,14 @@ _claim: Optional[tuple[Path, Any]] = None
 def claim_run_dir(run_dir: Path) -> None:
     """The console script takes ``run_dir``'s lock before Hydra writes ``.hydra/`` into it, so a
     second ``po4ncpa train`` aimed at a directory in use is refused before it changes anything
-    there. One-line :class:`UserError` if another process holds it."""
+    there, and claims it (:func:`~po4ncpa_cli.io.run_dir.claim`). One-line :class:`UserError` if
+    another process holds it or it is someone else's folder."""
     global _claim
     run_dir = Path(run_dir).expanduser()
+    check_claimable(run_dir, hydra_started=False)  # someone else's folder: one line before anything is written
     run_dir.mkdir(parents=True, exist_ok=True)
     _claim = (run_dir.resolve(), flock_dir(run_dir))
+    claim(run_dir, hydra_started=False)
 
 
 def release_claim() -> None:
@@ -302,13 +305,24 @@ def flock_dir(folder: Path, name: str = "train.lock", command: str = "po4ncpa tr
     return fh
 
 
+#: A temporary file of po4ncpa's atomic writer (``<name>.tmp-<pid>``, :func:`~po4ncpa_cli.io.storage.atomic_path`).
+TEMPORARY = re.compile(r".+\.tmp-\d+")
+
+
 def remove_stale_files(run_dir: Path, keep_episode_files: list[str]) -> list[Path]:
-    """Temporary files of a killed writer, and episode files the checkpoint does not list (written
-    after it, so written again by the resumed run); returns what was removed."""
+    """In a claimed run directory (:func:`~po4ncpa_cli.io.run_dir.claim`): temporary files of a
+    killed writer (:data:`TEMPORARY`), and training episode files the checkpoint does not list
+    (written after it, so written again by the resumed run); returns what was removed. Never
+    through a link: a linked folder or file is left alone."""
     removed = []
     for folder in (run_dir, checkpoint_dir(run_dir), episodes_dir(run_dir)):
-        removed += [p for p in folder.glob("*.tmp-*") if p.is_file()]
-    removed += [p for p in episodes_dir(run_dir).glob("train_*.h5") if p.name not in keep_episode_files]
+        if folder.is_symlink() or not folder.is_dir():
+            continue
+        removed += [p for p in folder.iterdir() if TEMPORARY.fullmatch(p.name) and p.is_file() and not p.is_symlink()]
+    episodes = episodes_dir(run_dir)
+    if episodes.is_dir() and not episodes.is_symlink():
+        removed += [p for p in episodes.iterdir() if EPISODE_FILE.fullmatch(p.name) and p.name not in keep_episode_files
+                    and p.is_file() and not p.is_symlink()]
     for p in removed:
         p.unlink(missing_ok=True)
     return removed

@@ -2,21 +2,30 @@
 
 :func:`po4ncpa_cli.evaluation.build_summary` writes it (docs/files.md documents every key);
 :func:`read_summary` reads it back for the report and refuses, in one line naming the first
-problem, a file that is not JSON, not UTF-8, or lacks a key of :data:`LAYOUT` or has a value of
-the wrong type or length there.
+problem, a file that is not JSON, not UTF-8, larger than :data:`MAX_BYTES` or nested deeper than
+:data:`MAX_DEPTH`, or lacks a key of :data:`LAYOUT` or has a value of the wrong type or length
+there, a number there that is not finite, a coronagraph or NCPA mode po4ncpa does not know, or a
+controller name that is not a :data:`~po4ncpa_cli.io.names.SAFE_NAME` (it names files).
 """
 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any, Optional
 
+from ..config.checks import CORONAGRAPHS, NCPA_MODES
 from ..errors import UserError, first_line
 from .storage import open_regular
+from .names import name_problem
 
 SCHEMA = "po4ncpa-eval-summary"
 SCHEMA_VERSION = 1
+#: A summary is a few hundred kB at most (54 modes, a few controllers): larger is not one.
+MAX_BYTES = 64 * 2 ** 20
+#: Nesting of mappings and lists a summary's reader accepts (the layout's is 5).
+MAX_DEPTH = 32
 
 #: A number (int or float, not a bool); a list of numbers; ``"*"``: every entry of a mapping.
 NUMBER = "number"
@@ -63,7 +72,8 @@ def _type_problem(value: Any, kind: Any, where: str) -> Optional[str]:
             return f"{where} is not a list"
         return next((p for i, v in enumerate(value) if (p := _type_problem(v, kind[0], f"{where}[{i}]"))), None)
     if kind == NUMBER:
-        ok, name = isinstance(value, (int, float)) and not isinstance(value, bool), "a number"
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        name = "a finite number"
     elif kind == OPTIONAL_STR:
         ok, name = value is None or isinstance(value, str), "a string or null"
     else:
@@ -79,6 +89,17 @@ def summary_problem(summary: Any) -> Optional[str]:
         return problem.removeprefix("summary.")
     if summary["schema"] != SCHEMA or summary["schema_version"] != SCHEMA_VERSION:
         return f"schema {summary['schema']!r} version {summary['schema_version']!r}, expected {SCHEMA!r} {SCHEMA_VERSION}"
+    if summary["coronagraph"] not in CORONAGRAPHS:
+        return f"coronagraph is {summary['coronagraph']!r:.40}, expected one of {', '.join(CORONAGRAPHS)}"
+    if summary["ncpa_mode"] not in NCPA_MODES:
+        return f"ncpa_mode is {summary['ncpa_mode']!r:.40}, expected one of {', '.join(NCPA_MODES)}"
+    order = summary.get("controller_order", list(summary["controllers"]))
+    if not isinstance(order, list) or sorted(map(str, order)) != sorted(summary["controllers"]):
+        return "controller_order does not list the controllers"
+    for name in [summary["agent"], *summary["controllers"]]:
+        problem = name_problem(name)
+        if problem:
+            return f"controller {problem}"
     n_modes = len(summary["noll_indices"])
     if len(summary["radial_orders"]) != n_modes:
         return f"radial_orders has {len(summary['radial_orders'])} entries, noll_indices {n_modes}"
@@ -97,14 +118,33 @@ def summary_problem(summary: Any) -> Optional[str]:
     return None
 
 
+def _depth(value: Any) -> int:
+    """Nesting depth of mappings and lists (1 for a scalar), without recursion (counted to :data:`MAX_DEPTH` + 1)."""
+    deepest, stack = 0, [(value, 1)]
+    while stack:
+        v, d = stack.pop()
+        deepest = max(deepest, d)
+        if d <= MAX_DEPTH and isinstance(v, (dict, list)):
+            stack.extend((x, d + 1) for x in (v.values() if isinstance(v, dict) else v))
+    return deepest
+
+
 def read_summary(path: Path) -> dict[str, Any]:
     """``summary.json`` at ``path``, checked against :data:`LAYOUT`; one-line :class:`UserError` otherwise."""
     path = Path(path)
     try:
+        size = path.stat().st_size
+        if size > MAX_BYTES:
+            raise UserError(f"{path}: not a po4ncpa evaluation summary ({size} bytes; a summary is at most "
+                            f"{MAX_BYTES} bytes)")
         with open_regular(path) as fh:  # a FIFO named summary.json is refused, not waited on
             summary = json.loads(fh.read().decode("utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, ValueError) as exc:  # ValueError: JSON's, and integers of 4300+ digits
         raise UserError(f"{path}: unreadable summary ({first_line(exc)})") from None
+    except RecursionError:
+        raise UserError(f"{path}: unreadable summary (nested deeper than Python's JSON reader goes)") from None
+    if _depth(summary) > MAX_DEPTH:
+        raise UserError(f"{path}: not a valid po4ncpa evaluation summary (nested deeper than {MAX_DEPTH})")
     problem = summary_problem(summary)
     if problem:
         raise UserError(f"{path}: not a valid po4ncpa evaluation summary ({problem})")
