@@ -534,6 +534,131 @@ def no_pwn_dir(tmp: Path) -> None:
     assert not any(p.name == "pwn" for p in tmp.rglob("*")), sorted(tmp.rglob("*pwn*"))
 
 
+# ---- helpers for tests/test_robustness.py (issue 34, item 4: every page escapes what it shows) -----
+#: Raw HTML, an event handler, a remote image, a javascript: link, a backtick and a | in one value.
+HOSTILE_TEXT = ("<script>alert(1)</script><img src=x onerror=alert(2)> ![p](https://evil.example/p.png) "
+                "[l](javascript:alert(3)) `tick` a | b")
+
+
+def hostile_texts(s: dict) -> None:
+    """summary.json edit: the run, the checkpoint and the telescope's name carry :data:`HOSTILE_TEXT`."""
+    s["run"] = f"{s['run']}/{HOSTILE_TEXT}"
+    s["checkpoint"] = HOSTILE_TEXT
+    s["config"]["telescope"]["name"] = HOSTILE_TEXT
+
+
+def _eval_dir(tmp: Path) -> Path:
+    (eval_dir,) = (tmp / "run" / "eval").iterdir()
+    return eval_dir
+
+
+def pages_inert(tmp: Path) -> None:
+    """report.md (rendered as CommonMark + GFM tables) and report.html run nothing and load nothing."""
+    from tests.test_pages_escape import _md_html, assert_inert
+
+    eval_dir = _eval_dir(tmp)
+    assert_inert(_md_html((eval_dir / "report.md").read_text()), "report.md")
+    assert_inert((eval_dir / "report.html").read_text(), "report.html")
+
+
+def analysis_breaker(tmp: Path) -> None:
+    """An evaluated run whose analysis.json names a controller with a `|`, backticks and an <img onerror>."""
+    from tests.test_pages_escape import BREAKER
+
+    row = {"step_gain_median": 1.0, "step_gain_min": 0.9, "step_gain_max": 1.1, "step_sign_right": 5,
+           "step_cases": 5, "step_settle_median": 2, "step_never_settled": 0, "fixed_offset_noll": []}
+    (evaluated_run(tmp) / "analysis.json").write_text(json.dumps({"controllers": {BREAKER: row}}))
+
+
+def tables_whole(tmp: Path) -> None:
+    """Every table row of report.md keeps its header's cell count; the controller's name is one cell."""
+    import html as html_module
+
+    from tests.test_pages_escape import BREAKER, _Html, _md_html
+
+    rendered = _md_html((_eval_dir(tmp) / "report.md").read_text())
+    rows = _Html(rendered).rows
+    assert rows[-2:] == [7, 7] and all(n == 8 for n in rows[:-2]), rows  # comparison: 8 cells; analysis: 7
+    cells = [html_module.unescape(re.sub(r"<[^>]+>", "", c)) for c in re.findall(r"<td[^>]*>(.*?)</td>", rendered)]
+    assert BREAKER in cells
+
+
+def run_in_folder(name: str) -> Callable[[Path], None]:
+    """A directory of runs ``{tmp}/runs`` holding one evaluated run at ``runs/<name>/run``."""
+
+    def setup(tmp: Path) -> None:
+        evaluated_run(tmp)
+        (tmp / "runs" / name).mkdir(parents=True)
+        (tmp / "run").rename(tmp / "runs" / name / "run")
+
+    return setup
+
+
+def index_links_relative(tmp: Path) -> None:
+    """index.html and index.md link each report by a relative path below {tmp}/runs that resolves."""
+    from urllib.parse import unquote
+
+    from tests.test_pages_escape import _Html, _md_html, assert_inert
+
+    root = tmp / "runs"
+    for page in ((root / "index.html").read_text(), _md_html((root / "index.md").read_text())):
+        assert_inert(page, "index")
+        hrefs = [a["href"] for tag, a in _Html(page).tags if tag == "a"]
+        assert hrefs and all((root / unquote(h)).is_file() for h in hrefs), hrefs
+        assert not any(h.startswith("javascript:") for h in hrefs), hrefs
+
+
+def csv_cells_quoted(tmp: Path) -> None:
+    """No cell of index.csv starts like a formula; the numbers stay numbers."""
+    import csv
+
+    with open(tmp / "runs" / "index.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert rows and all(not c.startswith(("=", "+", "-", "@", "\t", "\r")) for r in rows for c in r.values())
+    assert all(r["eval_dir"].startswith("'=1+2/run/eval/") for r in rows)
+    assert all(float(r["strehl_percent"]) > 0 for r in rows)
+
+
+def fits_verify(tmp: Path) -> None:
+    """Every FITS file of the evaluation opens and passes astropy's verify('exception'); report.md is there."""
+    from astropy.io import fits
+
+    eval_dir = _eval_dir(tmp)
+    assert (eval_dir / "report.md").is_file()
+    paths = sorted((eval_dir / "fits").glob("*.fits"))
+    assert paths
+    for path in paths:
+        with fits.open(path) as hdul:
+            hdul.verify("exception")
+            assert all(32 <= ord(c) < 127 for c in str(hdul[0].header["TELCONF"]))
+
+
+def nan_in_episode_attrs(tmp: Path) -> None:
+    """An evaluated run whose episode files record lambda/D as NaN (summary.json's numbers must be finite)."""
+    for path in evaluated_run(tmp).glob("episodes_*.h5"):
+        with h5py.File(path, "r+") as f:
+            f.attrs["lambda_over_d_mas"] = float("nan")
+
+
+def deep_tree(tmp: Path) -> None:
+    """{tmp}/runs: one evaluated run and a chain of 1100 folders (mkdir(parents=True) and rmtree recurse)."""
+    run_in_folder("shallow")(tmp)
+    level = str(tmp / "runs")
+    for _ in range(1100):
+        level += "/a"
+        os.mkdir(level)
+
+
+def deep_tree_removed(tmp: Path) -> None:
+    """Remove deep_tree's chain from the bottom up (pytest's cleanup would recurse); the run is intact."""
+    levels = [str(tmp / "runs" / "a")]
+    for _ in range(1099):
+        levels.append(levels[-1] + "/a")
+    for level in reversed(levels):
+        os.rmdir(level)
+    assert not (tmp / "runs" / "index.md").exists() and (tmp / "runs" / "shallow" / "run" / "eval").is_dir()
+
+
 #: A two-batch evaluation of a dummy run (open loop only), and the command that resumes it into {tmp}/ev.
 BATCH_ARGS = ["eval.static.episodes=2", "eval.static.steps=4", "eval.static.discard=1", "evaluate.batch_episodes=1",
               "evaluate.controllers=[open_loop]", "evaluate.report=false"]
@@ -1358,6 +1483,32 @@ CASES: list[Case] = [
          "into several multiruns)"),
     Case("range-diameter-huge", "a telescope 1e308 m across", ["inspect", "telescope.diameter_m=1e308"],
          "po4ncpa: error: telescope.diameter_m=1e+308 is not allowed: must be in (0, 1000] metres"),
+    # ---- round four: pages that escape what they show
+    Case("report-html-in-summary", "summary.json whose run, checkpoint and telescope name carry <script>, "
+         "<img onerror>, a remote image and a javascript: link", ["report", "run={tmp}/run"], "", exit=0,
+         setup=summary_edited(hostile_texts), check=pages_inert),
+    Case("report-backtick-pipe-in-table", "analysis.json whose controller name carries a |, backticks and "
+         "<img onerror> (a table cell, a code span)", ["report", "run={tmp}/run"], "", exit=0,
+         setup=analysis_breaker, check=tables_whole),
+    Case("report-index-javascript-folder", "a directory of runs whose run folder is named javascript:alert(1)",
+         ["report", "run={tmp}/runs"], "", exit=0, setup=run_in_folder("javascript:alert(1)"),
+         check=index_links_relative),
+    Case("report-index-csv-formula", "a directory of runs whose run folder is named =1+2 (a spreadsheet formula "
+         "in index.csv)", ["report", "run={tmp}/runs"], "", exit=0, setup=run_in_folder("=1+2"),
+         check=csv_cells_quoted),
+    Case("report-fits-non-ascii", "summary.json whose telescope name is not ASCII and holds a newline",
+         ["report", "run={tmp}/run"],
+         "po4ncpa: note: {tmp}/run/eval/.../fits: FITS headers hold printable ASCII and finite numbers only: "
+         "TELCONF 'Télescope\\nESO' as 'Telescope ESO'", exit=0,
+         setup=summary_edited(lambda s: s["config"]["telescope"].update(name="Télescope\nESO")), check=fits_verify),
+    Case("report-fits-nan", "episode files whose lambda/D attribute is NaN (a FITS header value)",
+         ["report", "run={tmp}/run"],
+         "po4ncpa: note: {tmp}/run/eval/.../fits: FITS headers hold printable ASCII and finite numbers only: "
+         "LAMBDAD nan as undefined", exit=0, setup=nan_in_episode_attrs, check=fits_verify),
+    Case("report-deep-tree", "a directory of runs with a chain of 1100 folders (Path.rglob: RecursionError)",
+         ["report", "run={tmp}/runs"],
+         "po4ncpa: error: run={tmp}/runs: folders nest more than 32 levels below it (first: {tmp}/runs/a/...); "
+         "report on a folder nearer the runs", setup=deep_tree, check=deep_tree_removed),
 ]
 
 
@@ -1427,7 +1578,7 @@ def test_bad_input(case: Case, tmp_path, monkeypatch, capfd):
         first = lines[0] if lines else ""
         assert pattern.match(first), f"{first!r} does not match {case.sees!r}"
         if case.id != "unknown-subcommand":  # that one is followed by the usage text
-            assert len(lines) == 1, lines
+            assert len(lines) == (1 if case.sees else 0), lines  # "": a case that now runs safely, in silence
         if case.exit == 2:
             assert not (tmp_path / "outputs").exists(), "a rejected command left a run directory behind"
     if case.check:
@@ -1569,7 +1720,8 @@ def render_table() -> str:
     rows = ["| Bad input | Tried | What the user sees | Exit status (CLI) or exception (API) | Test id |", "|---|---|---|---|---|"]
     for c in CASES:
         tried = c.shown or (" ".join(c.args) if c.kind == "api" else "po4ncpa " + " ".join(c.args))
-        rows.append(f"| {cell(c.what)} | {code(tried)} | {code(c.sees)} | {c.exit} | `{c.id}` |")
+        seen = code(c.sees) if c.sees else "nothing (the command runs; the test checks its files)"
+        rows.append(f"| {cell(c.what)} | {code(tried)} | {seen} | {c.exit} | `{c.id}` |")
     return "\n".join([BEGIN, *rows, END])
 
 
