@@ -220,9 +220,11 @@ def test_a_declared_dataset_without_data_is_refused(tmp_path, where):
     ("/episodes/000000/images", np.zeros((3, 33, 33), np.complex64), "dtype complex64"),
     ("/episodes/000000/reward", np.zeros(3, bool), "dtype bool"),
     ("/system/noll_indices", np.arange(5.0), "dtype float64, the layout's integers (int64)"),
-    ("/episodes/000000/mean_psf", np.zeros((40, 40)), "shape (40, 40), the file's layout gives it (33, 33) (y, x)"),
+    ("/episodes/000000/mean_psf", np.zeros((40, 40)), "shape (40, 40), the file's layout gives it (33, 33) (y, x; "
+     "lengths from /episodes/000000/images)"),
     ("/system/modes", np.zeros((6, 16, 16)), "shape (6, 16, 16), the file's layout gives it (5, 16, 16)"),
-    ("/episodes/000000/actions", np.zeros((3, 5)), "shape (3, 5), the file's layout gives it (2, 5) (frame, mode)"),
+    ("/episodes/000000/actions", np.zeros((3, 5)), "shape (3, 5), the file's layout gives it (2, 5) (frame, mode; "
+     "lengths from /episodes/000000/images, /episodes/000000/dm_coeffs)"),
     ("/episodes/000000/reward", np.array(["a", "b", "c"], dtype=object), "holds variable-length data"),
 ])
 def test_a_dataset_off_the_layout_is_refused(tmp_path, where, data, expected):

@@ -558,7 +558,7 @@ def _check_contents(path: Path, f: h5py.File, size: int) -> None:
         raise StorageError(f"{path}: its datasets declare {sum(declared.values())} bytes (the largest: {where}, shape "
                            f"{ds.shape} {ds.dtype}), more than a {size}-byte episode file holds (at most "
                            f"{allowed} bytes: {MAX_INFLATION} times its size plus {INFLATION_ALLOWANCE >> 20} MiB)")
-    dims: dict[str, int] = {}
+    dims: dict[str, tuple[int, str]] = {}
     current = None
     episodes = sorted((item for item in found if item[0].startswith("/episodes/")), key=lambda i: _layout_order(i[0]))
     for where, ds in episodes + [item for item in found if item[0].startswith("/system/")]:
@@ -567,7 +567,7 @@ def _check_contents(path: Path, f: h5py.File, size: int) -> None:
             current = parent
             dims.pop("frame", None)  # each episode has its own number of frames
         if name in DATASETS and parent.count("/") in (1, 2):  # /system/<name>, /episodes/<NNNNNN>/<name>
-            problem = _layout_problem(name, ds, dims)
+            problem = _layout_problem(name, where, ds, dims)
             if problem:
                 raise StorageError(f"{path}: dataset {where} has {problem}")
 
@@ -578,12 +578,13 @@ def _layout_order(where: str) -> tuple[str, int]:
     return group, (list(DATASETS).index(name) if name in DATASETS else len(DATASETS))
 
 
-def _layout_problem(name: str, ds: h5py.h5d.DatasetID, dims: dict[str, int]) -> Optional[str]:
-    """How dataset ``name`` of the layout departs from the writer's dtype (integers for
-    ``noll_indices``, float32 or float64 otherwise) or from the shape ``dims`` (axis label ->
-    length, from the datasets checked before; unknown lengths are taken from this one) gives
-    it; ``actions`` has one frame fewer. ``None`` if it does not, or if it is empty (nothing is
-    read: the callers name an empty dataset in their own words)."""
+def _layout_problem(name: str, where: str, ds: h5py.h5d.DatasetID,
+                    dims: dict[str, tuple[int, str]]) -> Optional[str]:
+    """How dataset ``name`` of the layout (at ``where``) departs from the writer's dtype (integers
+    for ``noll_indices``, float32 or float64 otherwise) or from the shape ``dims`` (axis label ->
+    (length, the dataset it was taken from), from the datasets checked before; unknown lengths are
+    taken from this one) gives it; ``actions`` has one frame fewer. ``None`` if it does not, or if
+    it is empty (nothing is read: the callers name an empty dataset in their own words)."""
     spec, dtype = DATASETS[name], ds.dtype
     if name == "noll_indices":
         if dtype.kind not in "iu" or dtype.itemsize > 8:
@@ -598,10 +599,12 @@ def _layout_problem(name: str, ds: h5py.h5d.DatasetID, dims: dict[str, int]) -> 
     expected = []
     for label, n in zip(spec.dims, ds.shape):
         if label not in dims:
-            dims[label] = n - offset.get(label, 0)
-        expected.append(dims[label] + offset.get(label, 0))
+            dims[label] = (n - offset.get(label, 0), where)
+        expected.append(dims[label][0] + offset.get(label, 0))
     if tuple(expected) != ds.shape:
-        return f"shape {ds.shape}, the file's layout gives it {tuple(expected)} ({', '.join(spec.dims)})"
+        sources = ", ".join(dict.fromkeys(dims[label][1] for label in spec.dims))
+        return (f"shape {ds.shape}, the file's layout gives it {tuple(expected)} ({', '.join(spec.dims)}; lengths "
+                f"from {sources})")
     return None
 
 
@@ -756,13 +759,14 @@ def run_metadata(cfg, optics) -> dict[str, Any]:
 
 
 def file_sha256(path: Optional[Path]) -> str:
-    """SHA-256 of a file (a checkpoint), or ``"none"`` for a controller without one."""
+    """SHA-256 of a file (a checkpoint), or ``"none"`` for a controller without one; a FIFO or
+    device is refused in one line (:func:`open_regular`)."""
     import hashlib
 
     if path is None:
         return "none"
     digest = hashlib.sha256()
-    with open(path, "rb") as fh:
+    with open_regular(path, "rb") as fh:
         for block in iter(lambda: fh.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
