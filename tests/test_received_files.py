@@ -308,6 +308,9 @@ def test_atomic_writes_refuse_links(tmp_path):
     (tmp_path / "named").symlink_to(tmp_path / "eval", target_is_directory=True)
     with atomic_path(tmp_path / "named" / "sub2" / "ok.txt", inside=tmp_path / "named") as tmp:
         tmp.write_text("fine")
+    write_text_atomic(tmp_path / "named" / "report.md", "fine", inside=tmp_path / "named")
+    with pytest.raises(UserError, match="named is a symbolic link"):
+        write_text_atomic(tmp_path / "named" / "report.md", "refused")  # without inside=: the parent is a link
     assert (tmp_path / "eval" / "sub2" / "ok.txt").read_text() == "fine"
     # ... and a stale temporary file that is a link is replaced, not written through
     (tmp_path / "eval" / f"c.txt.tmp-{os.getpid()}").symlink_to(victim / "a.txt")

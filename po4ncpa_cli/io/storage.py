@@ -724,28 +724,29 @@ def read_system(path: Path | str) -> tuple[dict[str, np.ndarray], dict[str, str]
     return system, units
 
 
-def write_bytes_atomic(path: Path | str, data) -> Path:
+def write_bytes_atomic(path: Path | str, data, inside: Optional[Path | str] = None) -> Path:
     """Write ``data`` (bytes or a buffer, built in memory) atomically with plain file I/O, so that
-    a full disk is one ``OSError`` (ENOSPC), whatever library serialised the data."""
+    a full disk is one ``OSError`` (ENOSPC), whatever library serialised the data; ``inside``: as
+    :func:`atomic_path` (no link below it, default: the parent folder)."""
     path = Path(path)
-    with atomic_path(path) as tmp:
+    with atomic_path(path, inside) as tmp:
         with open(tmp, "wb") as fh:
             fh.write(data)
     return path
 
 
-def write_json_atomic(path: Path | str, obj: Any) -> Path:
-    """Write ``obj`` as indented JSON, atomically."""
+def write_json_atomic(path: Path | str, obj: Any, inside: Optional[Path | str] = None) -> Path:
+    """Write ``obj`` as indented JSON, atomically (``inside``: as :func:`atomic_path`)."""
     path = Path(path)
-    with atomic_path(path) as tmp:
+    with atomic_path(path, inside) as tmp:
         tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
     return path
 
 
-def write_text_atomic(path: Path | str, text: str) -> Path:
-    """Write ``text`` atomically."""
+def write_text_atomic(path: Path | str, text: str, inside: Optional[Path | str] = None) -> Path:
+    """Write ``text`` atomically (``inside``: as :func:`atomic_path`)."""
     path = Path(path)
-    with atomic_path(path) as tmp:
+    with atomic_path(path, inside) as tmp:
         tmp.write_text(text)
     return path
 
