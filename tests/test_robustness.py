@@ -659,6 +659,25 @@ def deep_tree_removed(tmp: Path) -> None:
     assert not (tmp / "runs" / "index.md").exists() and (tmp / "runs" / "shallow" / "run" / "eval").is_dir()
 
 
+def evaluation_naming_another_run(tmp: Path) -> None:
+    """An evaluation moved out of its run to ``tmp/moved``, whose summary.json names as its run
+    ``tmp/elsewhere``: a run directory of someone else's holding a training log."""
+    eval_dir = evaluated_run(tmp)
+    shutil.move(str(eval_dir), str(tmp / "moved"))
+    train_run_dir(tmp)
+    (tmp / "run").rename(tmp / "elsewhere")
+    (tmp / "elsewhere" / "train_log.csv").write_text("episode,frames,wall_time_s,strehl\n0,20,1.0,0.5\n1,40,2.0,0.6\n")
+    path = tmp / "moved" / "summary.json"
+    summary = json.loads(path.read_text())
+    summary["run"] = str(tmp / "elsewhere")
+    path.write_text(json.dumps(summary))
+
+
+def no_training_curve_from_elsewhere(tmp: Path) -> None:
+    """The report of ``tmp/moved`` is written, without a training curve (it would be the other folder's log)."""
+    assert (tmp / "moved" / "report.md").is_file()
+    assert not (tmp / "moved" / "training_curve.png").exists()
+
 #: A two-batch evaluation of a dummy run (open loop only), and the command that resumes it into {tmp}/ev.
 BATCH_ARGS = ["eval.static.episodes=2", "eval.static.steps=4", "eval.static.discard=1", "evaluate.batch_episodes=1",
               "evaluate.controllers=[open_loop]", "evaluate.report=false"]
@@ -1460,6 +1479,9 @@ CASES: list[Case] = [
          "po4ncpa: error: {tmp}/run/eval/.../summary.json: not a valid po4ncpa evaluation summary (controller name "
          "'/abs/dir/pwn' is not allowed: 1-64 ASCII letters, digits, _ or -, starting with a letter or a digit)",
          setup=summary_edited(lambda s: s.update(agent="/abs/dir/pwn")), check=no_pwn_dir),
+    Case("report-summary-run-elsewhere", "summary.json of an evaluation outside its run naming another folder as its run "
+         "(the report plotted that folder's CSV)", ["report", "run={tmp}/moved"], "", exit=0,
+         setup=evaluation_naming_another_run, check=no_training_curve_from_elsewhere),
     Case("report-summary-nan", "summary.json with NaN for a Strehl", ["report", "run={tmp}/run"],
          "po4ncpa: error: {tmp}/run/eval/.../summary.json: not a valid po4ncpa evaluation summary "
          "(controllers.open_loop.strehl_percent is nan, expected a finite number)",

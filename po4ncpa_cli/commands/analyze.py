@@ -65,7 +65,7 @@ def analyze(target: Path, nperseg: int = 128, log=print) -> list[Path]:
         if name not in names or name in responses:
             continue
         if name == agent_name:
-            run_dir = train_run_of(eval_dir, summary)
+            run_dir = train_run_of(eval_dir, summary, follow_record=True)
             if summary.get("run") is None:
                 raise UserError(f"{eval_dir}: an evaluation without a trained run (run=none); po4ncpa analyze reads "
                                 "a trained policy's evaluation")

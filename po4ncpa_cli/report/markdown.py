@@ -67,15 +67,19 @@ def load_summary(eval_dir: Path) -> dict[str, Any]:
     return read_summary(Path(eval_dir) / "summary.json")
 
 
-def train_run_of(eval_dir: Path, summary: dict) -> Optional[Path]:
-    """The train run an evaluation belongs to: ``<run>/eval/<time>`` -> ``<run>``, else the recorded path."""
+def train_run_of(eval_dir: Path, summary: dict, follow_record: bool = False) -> Optional[Path]:
+    """The train run an evaluation belongs to: ``<run>/eval/<time>`` -> ``<run>``. The path the
+    summary records (an evaluation written elsewhere, ``evaluate.out_dir``) only with
+    ``follow_record`` (``po4ncpa analyze``, which loads that run's policy): a report reads the
+    files of the evaluation it reports and of the run it sits in, never a folder a received
+    summary names."""
     if not summary.get("run"):  # run=none: no train run
         return None
     parent = Path(eval_dir).resolve().parent.parent
     if is_run_dir(parent):
         return parent
     recorded = Path(summary["run"])
-    return recorded if is_run_dir(recorded) else None
+    return recorded if follow_record and is_run_dir(recorded) else None
 
 
 def find_training_log(run_dir: Optional[Path]) -> Optional[Path]:
