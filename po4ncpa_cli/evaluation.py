@@ -664,7 +664,7 @@ def evaluate_run(run_dir, overrides: Sequence[str] = (), composed: Optional[Dict
                  "evaluate.batch_episodes (times the controllers)")
     out_dir = evaluate_settings(cfg).out_dir
     if out_dir is not None:
-        eval_dir = Path(str(out_dir)).expanduser()
+        eval_dir = Path(str(out_dir)).expanduser().resolve()  # a link the user names is its choice
     else:
         eval_dir = new_eval_dir(run_dir if no_run else run_dir / "eval")
     try:

@@ -678,6 +678,124 @@ def no_training_curve_from_elsewhere(tmp: Path) -> None:
     assert (tmp / "moved" / "report.md").is_file()
     assert not (tmp / "moved" / "training_curve.png").exists()
 
+SECRET = b"SECRET-0123456789-do-not-read-" * 40
+
+
+def secret_files(tmp: Path) -> None:
+    """``tmp/secret.txt`` and ``tmp/secret.h5``: files of the user's that a received file must never reach."""
+    (tmp / "secret.txt").write_bytes(SECRET)
+    with h5py.File(tmp / "secret.h5", "w") as f:
+        f["x"] = np.frombuffer(SECRET[:1200], dtype=np.float64)
+
+
+def secret_intact(tmp: Path) -> None:
+    assert (tmp / "secret.txt").read_bytes() == SECRET
+
+
+def external_storage_h5(tmp: Path) -> None:
+    """``bad.h5`` whose mean_psf keeps its data in ``tmp/secret.txt`` (HDF5 external raw storage)."""
+    secret_files(tmp)
+    write_good_h5(tmp / "bad.h5")
+    with h5py.File(tmp / "bad.h5", "r+") as f:
+        f["episodes/000000"].create_dataset("mean_psf", shape=(33, 33), dtype="u1",
+                                            external=[(str(tmp / "secret.txt"), 0, 33 * 33)])
+
+
+def external_link_h5(tmp: Path) -> None:
+    """``bad.h5`` whose mean_psf is an external link to ``tmp/secret.h5``."""
+    secret_files(tmp)
+    write_good_h5(tmp / "bad.h5")
+    with h5py.File(tmp / "bad.h5", "r+") as f:
+        f["episodes/000000/mean_psf"] = h5py.ExternalLink(str(tmp / "secret.h5"), "/x")
+
+
+def soft_link_h5(tmp: Path) -> None:
+    write_good_h5(tmp / "bad.h5")
+    with h5py.File(tmp / "bad.h5", "r+") as f:
+        f["episodes/000000/mean_psf"] = h5py.SoftLink("/episodes/000000/strehl")
+
+
+def virtual_h5(tmp: Path) -> None:
+    """``bad.h5`` with a virtual dataset whose data are ``tmp/secret.h5``'s."""
+    secret_files(tmp)
+    write_good_h5(tmp / "bad.h5")
+    with h5py.File(tmp / "bad.h5", "r+") as f:
+        layout = h5py.VirtualLayout(shape=(150,), dtype="f8")
+        layout[:] = h5py.VirtualSource(str(tmp / "secret.h5"), "x", shape=(150,))
+        f["episodes/000000"].create_virtual_dataset("residual_rms", layout)
+
+
+def gzip_bomb_h5(tmp: Path) -> None:
+    """``bad.h5`` of 0.3 MB whose one episode's 60 zero frames of 1024 x 1024 inflate to 240 MiB."""
+    write_good_h5(tmp / "bad.h5")
+    with h5py.File(tmp / "bad.h5", "r+") as f:
+        g = f["episodes/000000"]
+        for name in list(g):
+            del g[name]
+        images = g.create_dataset("images", shape=(60, 1024, 1024), dtype="f4", chunks=(1, 1024, 1024),
+                                  compression="gzip", compression_opts=9)
+        for t in range(60):
+            images[t] = np.zeros((1024, 1024), np.float32)
+        for name in ("strehl", "reward"):
+            g[name] = np.zeros(60)
+        for name in ("dm_coeffs", "ncpa_coeffs"):
+            g[name] = np.zeros((60, 5))
+
+
+def declared_huge_h5(tmp: Path) -> None:
+    write_good_h5(tmp / "bad.h5")
+    with h5py.File(tmp / "bad.h5", "r+") as f:
+        f["episodes/000000"].create_dataset("extra", shape=(100000, 100000), dtype="f8", chunks=(1000, 1000))
+
+
+def float16_h5(tmp: Path) -> None:
+    write_good_h5(tmp / "bad.h5")
+    with h5py.File(tmp / "bad.h5", "r+") as f:
+        del f["episodes/000000/strehl"]
+        f["episodes/000000/strehl"] = np.full(3, 0.9, np.float16)
+
+
+def off_layout_shape_h5(tmp: Path) -> None:
+    write_good_h5(tmp / "bad.h5")
+    with h5py.File(tmp / "bad.h5", "r+") as f:
+        del f["episodes/000000/ncpa_coeffs"]
+        f["episodes/000000/ncpa_coeffs"] = np.zeros((3, 100000))
+
+
+def fifo_h5(tmp: Path) -> None:
+    os.mkfifo(tmp / "bad.h5")
+
+
+def fifo_episode_files(tmp: Path) -> None:
+    for f in evaluated_run(tmp).glob("episodes_*.h5"):
+        f.unlink()
+        os.mkfifo(f)
+
+
+def fifo_at(relative: str) -> Callable[[Path], None]:
+    """An evaluated run whose ``relative`` path (from the eval directory) is a FIFO."""
+
+    def setup(tmp: Path) -> None:
+        path = evaluated_run(tmp) / relative
+        path.unlink(missing_ok=True)
+        os.mkfifo(path)
+
+    return setup
+
+
+def linked_fits_folder(tmp: Path) -> None:
+    """An evaluated run whose ``fits/`` is a symbolic link to ``tmp/victim``, a folder of the user's."""
+    eval_dir = evaluated_run(tmp)
+    (tmp / "victim").mkdir()
+    (tmp / "victim" / "open_loop_psf.fits").write_bytes(SECRET)
+    shutil.rmtree(eval_dir / "fits", ignore_errors=True)
+    (eval_dir / "fits").symlink_to(tmp / "victim", target_is_directory=True)
+
+
+def victim_folder_intact(tmp: Path) -> None:
+    assert os.listdir(tmp / "victim") == ["open_loop_psf.fits"]
+    assert (tmp / "victim" / "open_loop_psf.fits").read_bytes() == SECRET
+
 #: A two-batch evaluation of a dummy run (open loop only), and the command that resumes it into {tmp}/ev.
 BATCH_ARGS = ["eval.static.episodes=2", "eval.static.steps=4", "eval.static.discard=1", "evaluate.batch_episodes=1",
               "evaluate.controllers=[open_loop]", "evaluate.report=false"]
@@ -1531,6 +1649,74 @@ CASES: list[Case] = [
          ["report", "run={tmp}/runs"],
          "po4ncpa: error: run={tmp}/runs: folders nest more than 32 levels below it (first: {tmp}/runs/a/...); "
          "report on a folder nearer the runs", setup=deep_tree, check=deep_tree_removed),
+    # ---- round four: HDF5 and other files from elsewhere are data, never a way out
+    Case("h5-external-storage", "episode file whose mean_psf keeps its data in a text file of the user's (HDF5 "
+         "external storage)", ["read_episodes('bad.h5')"],
+         "StorageError: {tmp}/bad.h5: dataset /episodes/000000/mean_psf keeps its data in external files "
+         "({tmp}/secret.txt, ...); a received episode file must hold its own data", kind="api",
+         setup=external_storage_h5, call=read_bad_h5, check=secret_intact, exit="StorageError"),
+    Case("h5-external-link", "episode file whose mean_psf is an external link to another HDF5 file",
+         ["read_episodes('bad.h5')"],
+         "StorageError: {tmp}/bad.h5: /episodes/000000/mean_psf is an external link to {tmp}/secret.h5:/x; a received "
+         "episode file must be self-contained, po4ncpa follows no link out of it", kind="api",
+         setup=external_link_h5, call=read_bad_h5, check=secret_intact, exit="StorageError"),
+    Case("h5-soft-link", "episode file holding a soft link", ["read_episodes('bad.h5')"],
+         "StorageError: {tmp}/bad.h5: /episodes/000000/mean_psf is a soft link to /episodes/000000/strehl; the episode "
+         "layout has no links (a received file must be self-contained)", kind="api", setup=soft_link_h5,
+         call=read_bad_h5, exit="StorageError"),
+    Case("h5-virtual", "episode file with a virtual dataset (data of another file)", ["read_episodes('bad.h5')"],
+         "StorageError: {tmp}/bad.h5: dataset /episodes/000000/residual_rms is virtual (its data are in other files); "
+         "a received episode file must hold its own data", kind="api", setup=virtual_h5, call=read_bad_h5,
+         check=secret_intact, exit="StorageError"),
+    Case("h5-gzip-bomb", "episode file of 0.3 MB whose frames inflate to 240 MiB", ["read_episodes('bad.h5')"],
+         "StorageError: {tmp}/bad.h5: its datasets declare ... bytes (the largest: /episodes/000000/images, shape "
+         "(60, 1024, 1024) float32), more than a ...-byte episode file holds (at most ... bytes: 100 times its size "
+         "plus 64 MiB)", kind="api", setup=gzip_bomb_h5, call=read_bad_h5, exit="StorageError"),
+    Case("h5-declared-huge", "episode file declaring a (100000, 100000) dataset without data",
+         ["read_episodes('bad.h5')"],
+         "StorageError: {tmp}/bad.h5: its datasets declare ... bytes (the largest: /episodes/000000/extra, shape "
+         "(100000, 100000) float64), more than a ...-byte episode file holds (at most ... bytes: 100 times its size "
+         "plus 64 MiB)", kind="api", setup=declared_huge_h5, call=read_bad_h5, exit="StorageError"),
+    Case("h5-float16", "episode file with a float16 Strehl", ["read_episodes('bad.h5')"],
+         "StorageError: {tmp}/bad.h5: dataset /episodes/000000/strehl has dtype float16, the layout's float32 or "
+         "float64", kind="api", setup=float16_h5, call=read_bad_h5, exit="StorageError"),
+    Case("h5-off-layout-shape", "episode file whose NCPA has 100000 modes, its DM 5", ["read_episodes('bad.h5')"],
+         "StorageError: {tmp}/bad.h5: dataset /episodes/000000/ncpa_coeffs has shape (3, 100000), the file's layout "
+         "gives it (3, 5) (frame, mode; lengths from /episodes/000000/images, /episodes/000000/dm_coeffs)",
+         kind="api", setup=off_layout_shape_h5, call=read_bad_h5, exit="StorageError"),
+    Case("h5-fifo", "a FIFO named like an episode file", ["read_episodes('bad.h5')"],
+         "StorageError: {tmp}/bad.h5: not a regular file (a FIFO); po4ncpa reads only regular files", kind="api",
+         setup=fifo_h5, call=read_bad_h5, exit="StorageError"),
+    Case("report-h5-external-storage", "evaluation whose episode files keep mean_psf in a text file of the user's",
+         ["report", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/eval/.../episodes_open_loop.h5: dataset /episodes/000000/mean_psf keeps its data "
+         "in external files ({tmp}/secret.txt, ...); a received episode file must hold its own data",
+         setup=evaluation_with(external_storage_h5), check=secret_intact),
+    Case("report-h5-external-link", "evaluation whose episode files link mean_psf to another HDF5 file",
+         ["report", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/eval/.../episodes_open_loop.h5: /episodes/000000/mean_psf is an external link to "
+         "{tmp}/secret.h5:/x; a received episode file must be self-contained, po4ncpa follows no link out of it",
+         setup=evaluation_with(external_link_h5), check=secret_intact),
+    Case("report-h5-fifo", "evaluation whose episode files are FIFOs", ["report", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/eval/.../episodes_open_loop.h5: not a regular file (a FIFO); po4ncpa reads only "
+         "regular files", setup=fifo_episode_files),
+    Case("resume-fifo-overrides", "resuming a run whose `.hydra/overrides.yaml` is a FIFO (the resume hung)",
+         ["train", "resume={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/.hydra/overrides.yaml: not a regular file (a FIFO); po4ncpa reads only regular "
+         "files", setup=lambda tmp: resumable_run(tmp) or (tmp / "run/.hydra/overrides.yaml").unlink()
+         or os.mkfifo(tmp / "run/.hydra/overrides.yaml")),
+    Case("report-log-fifo", "train_log.csv that is a FIFO", ["report", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/train_log.csv: not a regular file (a FIFO); po4ncpa reads only regular files",
+         setup=fifo_at("../../train_log.csv")),
+    Case("report-through-a-link", "the report of an evaluation the user names through a symbolic link of its own "
+         "(followed: the user's choice; a link inside a received folder is not)", ["report", "run={tmp}/link"], "",
+         exit=0, setup=lambda tmp: (tmp / "link").symlink_to(evaluated_run(tmp), target_is_directory=True),
+         check=lambda tmp: [(d / "report.md").read_text() for d in (tmp / "run" / "eval").iterdir()]),
+    Case("report-fits-symlink", "evaluation whose fits/ is a symbolic link to a folder of the user's",
+         ["report", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/eval/.../fits is a symbolic link; po4ncpa writes open_loop_coronagraphic.fits only "
+         "into the folder itself, never through a link (replace the link by a real folder or file)",
+         setup=linked_fits_folder, check=victim_folder_intact),
 ]
 
 

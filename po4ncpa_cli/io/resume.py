@@ -23,6 +23,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from ..config.sections import canonical, flatten
 from ..errors import ConfigError, UserError, first_line
+from .storage import open_regular
 from .run_dir import (EPISODE_FILE, RecordedConfigError, check_claimable, checkpoint_dir, checkpoint_path, claim, config_path,
                       episodes_dir, hydra_dir, overrides_path, read_config)
 
@@ -99,15 +100,28 @@ def _refuse_other_run(run_dir: Path | str, saved: DictConfig, cfg: DictConfig) -
                           f"own config (po4ncpa train {own}) or train in another directory")
 
 
-def _recorded_site_config(run_dir: Path) -> Optional[str]:
-    """The site config a run was launched with (``local=<name>`` in its ``.hydra/overrides.yaml``),
-    which a resume applies only when named again; None if none or unreadable."""
+def recorded_overrides(path: Path) -> Optional[list[str]]:
+    """A run's recorded command-line overrides (``.hydra/overrides.yaml`` at ``path``), or None
+    when there is no such file. One-line :class:`UserError` for anything else there: not a
+    regular file (a FIFO would block the read), unreadable, not a list of strings."""
     import yaml
 
-    try:
-        saved = yaml.safe_load(overrides_path(run_dir).read_text())
-    except (OSError, UnicodeDecodeError, yaml.YAMLError):
+    if not os.path.lexists(path):
         return None
+    try:
+        with open_regular(path, "r", encoding="utf-8") as fh:
+            saved = yaml.safe_load(fh.read()) or []
+    except (yaml.YAMLError, OSError, UnicodeDecodeError) as exc:
+        raise UserError(f"{path}: unreadable ({first_line(exc)})") from None
+    if not isinstance(saved, list) or not all(isinstance(o, str) for o in saved):
+        raise UserError(f"{path}: not a list of overrides")
+    return saved
+
+
+def _recorded_site_config(run_dir: Path) -> Optional[str]:
+    """The site config a run was launched with (``local=<name>`` in its ``.hydra/overrides.yaml``),
+    which a resume applies only when named again; None if none."""
+    saved = recorded_overrides(overrides_path(run_dir))
     names = [o.split("=", 1)[1] for o in saved if isinstance(o, str) and override_key(o) == "local" and "=" in o] \
         if isinstance(saved, list) else []
     return hydra_quote(names[0]) if names and names[0] not in ("null", "") else None
@@ -199,17 +213,7 @@ def expand_resume(rest: list[str], overrides: list[str], multirun: bool) -> list
         raise UserError(f"resume={target}: resume one run at a time (without -m)")
     run = Path(target).expanduser()
     check_resume_dir(run, target)
-    saved: list = []
-    saved_path = overrides_path(run)
-    if saved_path.is_file():
-        import yaml
-
-        try:
-            saved = yaml.safe_load(saved_path.read_text()) or []
-        except (yaml.YAMLError, OSError, UnicodeDecodeError) as exc:
-            raise UserError(f"{saved_path}: unreadable ({first_line(exc)})") from None
-        if not isinstance(saved, list) or not all(isinstance(o, str) for o in saved):
-            raise UserError(f"{saved_path}: not a list of overrides")
+    saved = recorded_overrides(overrides_path(run)) or []
     given = {override_key(o) for o in overrides}
     # Hydra's own settings and the site config (local=) are the launching machine's: a resume
     # applies only the site config named on its own command line.
@@ -352,7 +356,8 @@ def evaluation_target(cfg: DictConfig, required: str) -> Path:
     target = OmegaConf.select(cfg, "run", throw_on_missing=False)
     if target is None or str(target) in ("", "???"):
         raise UserError(f"run= is required: {required}")
-    return Path(resolve_latest(str(target), "summary.json", "evaluation"))
+    # the folder the user names may be a link (its own choice); inside it, nothing is followed
+    return Path(resolve_latest(str(target), "summary.json", "evaluation")).expanduser().resolve()
 
 
 def resolve_latest(value: str, marker: str, what: str) -> str:

@@ -44,6 +44,12 @@ def output_dir(cfg: DictConfig, run_dir: Optional[Path] = None) -> Path:
 
 
 def _directory(resume: Optional[str], train: TrainSpec, run_dir: Optional[Path]) -> Path:
+    """The run directory, its links resolved: the folder the user names may be a link (its own
+    choice); inside it, po4ncpa follows none (:func:`~po4ncpa_cli.io.storage.atomic_path`)."""
+    return _named_directory(resume, train, run_dir).expanduser().resolve()
+
+
+def _named_directory(resume: Optional[str], train: TrainSpec, run_dir: Optional[Path]) -> Path:
     if resume:
         return Path(resume).expanduser().absolute()
     if train.run_dir:
