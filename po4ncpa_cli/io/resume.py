@@ -357,7 +357,8 @@ def evaluation_target(cfg: DictConfig, required: str) -> Path:
     if target is None or str(target) in ("", "???"):
         raise UserError(f"run= is required: {required}")
     # the folder the user names may be a link (its own choice); inside it, nothing is followed
-    return Path(resolve_latest(str(target), "summary.json", "evaluation")).expanduser().resolve()
+    named = Path(resolve_latest(str(target), "summary.json", "evaluation")).expanduser()
+    return named.resolve() if named.exists() else named  # a missing one keeps the user's spelling
 
 
 def resolve_latest(value: str, marker: str, what: str) -> str:
