@@ -251,7 +251,7 @@ def test_a_folder_tree_too_deep_to_walk_is_one_line(tmp_path, capfd):
     first = tmp_path / "runs" / Path(*["a"] * (MAX_DEPTH + 1))
     assert code == 2 and "Traceback" not in err
     assert err.strip() == (f"po4ncpa: error: run={tmp_path / 'runs'}: folders nest more than {MAX_DEPTH} levels "
-                           f"below it (first: {first}); report on a folder nearer the runs")
+                           f"below it (first: {first}); name a folder nearer the runs")
     assert report(tmp_path / "runs", capfd)[0] == 0 and (tmp_path / "runs" / "index.md").is_file()
 
 

@@ -796,6 +796,21 @@ def victim_folder_intact(tmp: Path) -> None:
     assert os.listdir(tmp / "victim") == ["open_loop_psf.fits"]
     assert (tmp / "victim" / "open_loop_psf.fits").read_bytes() == SECRET
 
+def evaluations_one_future_dated(tmp: Path) -> None:
+    """Two evaluated runs under ``tmp/outputs``: ``b``'s evaluation (its summary.json) dated in the
+    year 2100, as an archive made elsewhere can unpack it; ``a``'s made now."""
+    for name in ("a", "b"):
+        (tmp / "outputs" / name).mkdir(parents=True)
+        shutil.move(str(evaluated_run(tmp).parent.parent), str(tmp / "outputs" / name / "run"))
+    future = 4_102_444_800  # 2100-01-01
+    for summary in (tmp / "outputs" / "b").rglob("summary.json"):
+        os.utime(summary, (future, future))
+
+
+def latest_is_not_the_future_one(tmp: Path) -> None:
+    assert list((tmp / "outputs" / "a").rglob("report.md")) and not list((tmp / "outputs" / "b").rglob("report.md"))
+    shutil.rmtree(tmp / "outputs")  # (the rejected-command check of other cases looks for it)
+
 #: A two-batch evaluation of a dummy run (open loop only), and the command that resumes it into {tmp}/ev.
 BATCH_ARGS = ["eval.static.episodes=2", "eval.static.steps=4", "eval.static.discard=1", "evaluate.batch_episodes=1",
               "evaluate.controllers=[open_loop]", "evaluate.report=false"]
@@ -1648,7 +1663,7 @@ CASES: list[Case] = [
     Case("report-deep-tree", "a directory of runs with a chain of 1100 folders (Path.rglob: RecursionError)",
          ["report", "run={tmp}/runs"],
          "po4ncpa: error: run={tmp}/runs: folders nest more than 32 levels below it (first: {tmp}/runs/a/...); "
-         "report on a folder nearer the runs", setup=deep_tree, check=deep_tree_removed),
+         "name a folder nearer the runs", setup=deep_tree, check=deep_tree_removed),
     # ---- round four: HDF5 and other files from elsewhere are data, never a way out
     Case("h5-external-storage", "episode file whose mean_psf keeps its data in a text file of the user's (HDF5 "
          "external storage)", ["read_episodes('bad.h5')"],
@@ -1712,6 +1727,19 @@ CASES: list[Case] = [
          "(followed: the user's choice; a link inside a received folder is not)", ["report", "run={tmp}/link"], "",
          exit=0, setup=lambda tmp: (tmp / "link").symlink_to(evaluated_run(tmp), target_is_directory=True),
          check=lambda tmp: [(d / "report.md").read_text() for d in (tmp / "run" / "eval").iterdir()]),
+    Case("report-latest-future-dated", "`run=latest` with an evaluation dated in 2100 (unpacked from an archive): it "
+         "was the latest until then", ["report", "run=latest"], "", exit=0, setup=evaluations_one_future_dated,
+         check=latest_is_not_the_future_one),
+    Case("report-analysis-wrong-type", "analysis.json with text where a step gain belongs (never checked before)",
+         ["report", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/eval/.../analysis.json: not a valid po4ncpa analysis (controllers.x.step_gain_min "
+         "is 'low', expected a finite number)",
+         setup=evaluation_file("analysis.json", json.dumps({"controllers": {"x": {
+             "step_gain_median": 1.0, "step_gain_min": "low", "step_gain_max": 1.1, "step_sign_right": 5,
+             "step_cases": 5, "step_settle_median": 2, "step_never_settled": 0}}}).encode())),
+    Case("report-analysis-missing-key", "analysis.json without its controllers", ["report", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/eval/.../analysis.json: not a valid po4ncpa analysis (controllers is missing)",
+         setup=evaluation_file("analysis.json", b"{}")),
     Case("report-fits-symlink", "evaluation whose fits/ is a symbolic link to a folder of the user's",
          ["report", "run={tmp}/run"],
          "po4ncpa: error: {tmp}/run/eval/.../fits is a symbolic link; po4ncpa writes open_loop_coronagraphic.fits only "

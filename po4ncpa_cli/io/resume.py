@@ -16,6 +16,7 @@ import fcntl
 import os
 import re
 import shlex
+import time
 from pathlib import Path
 from typing import Any, Optional
 
@@ -24,6 +25,7 @@ from omegaconf import DictConfig, OmegaConf
 from ..config.sections import canonical, flatten
 from ..errors import ConfigError, UserError, first_line
 from .storage import open_regular
+from .walk import folders
 from .run_dir import (EPISODE_FILE, RecordedConfigError, check_claimable, checkpoint_dir, checkpoint_path, claim, config_path,
                       episodes_dir, hydra_dir, overrides_path, read_config)
 
@@ -339,14 +341,28 @@ def remove_stale_files(run_dir: Path, keep_episode_files: list[str]) -> list[Pat
 OUTPUTS = Path("outputs")
 
 
+#: Seconds a file's time may lie ahead of the clock (another machine's clock, a copy) and count.
+CLOCK_SLACK_S = 300.0
+
+
 def latest_under(root: Path, marker: str) -> Optional[Path]:
     """The directory under ``root`` whose file ``marker`` (a relative path such as
-    ``checkpoints/latest.pt``) was modified last; None if there is none."""
-    found = [p for p in Path(root).rglob(marker) if p.is_file()] if Path(root).is_dir() else []
+    ``checkpoints/latest.pt``) was modified last; None if there is none. A file dated in the
+    future (beyond :data:`CLOCK_SLACK_S`: unpacked from an archive made elsewhere) is never the
+    latest: it would stay so until the clock reaches it. A walk bounded as
+    :func:`~po4ncpa_cli.io.walk.folders` (one line for a tree too deep)."""
+    parts = Path(marker).parts
+    found = []
+    if Path(root).is_dir():
+        for folder, _ in folders(Path(root), f"run=latest (under {root})"):
+            path = folder.joinpath(*parts)
+            if path.is_file() and not path.is_symlink():
+                found.append((path.stat().st_mtime, path))
+    now = time.time() + CLOCK_SLACK_S
+    found = [(t, p) for t, p in found if t <= now]
     if not found:
         return None
-    newest = max(found, key=lambda p: p.stat().st_mtime)
-    return newest.parents[len(Path(marker).parts) - 1]
+    return max(found)[1].parents[len(parts) - 1]
 
 
 def evaluation_target(cfg: DictConfig, required: str) -> Path:

@@ -32,6 +32,8 @@ NUMBER = "number"
 NUMBERS = [NUMBER]
 #: A string or null (``run`` of an evaluation without a trained run, ``run=none``).
 OPTIONAL_STR = "optional str"
+#: A finite number or null (a step response that never settles, a rejection that never crosses 1).
+OPTIONAL_NUMBER = "optional number"
 CONTRAST = {"separation_lambda_d": NUMBERS, "raw_contrast": NUMBERS}
 CONTROLLER = {"strehl_percent": NUMBER, "strehl_median_percent": NUMBER, "median_rmse_nm": NUMBER,
               "modal_rms_nm": NUMBERS, "modal_mean_nm": NUMBERS, "modal_std_nm": NUMBERS,
@@ -76,6 +78,8 @@ def _type_problem(value: Any, kind: Any, where: str) -> Optional[str]:
         name = "a finite number"
     elif kind == OPTIONAL_STR:
         ok, name = value is None or isinstance(value, str), "a string or null"
+    elif kind == OPTIONAL_NUMBER:
+        return None if value is None else _type_problem(value, NUMBER, where)
     else:
         ok, name = isinstance(value, kind) and (kind is bool or not isinstance(value, bool)), kind.__name__
     return None if ok else f"{where} is {value!r:.40}, expected {name}"
@@ -129,26 +133,58 @@ def _depth(value: Any) -> int:
     return deepest
 
 
-def read_summary(path: Path) -> dict[str, Any]:
-    """``summary.json`` at ``path``, checked against :data:`LAYOUT`; one-line :class:`UserError` otherwise."""
-    path = Path(path)
+def _read_json(path: Path, what: str) -> Any:
+    """The JSON at ``path`` (a regular file of at most :data:`MAX_BYTES`, nested at most
+    :data:`MAX_DEPTH`); one-line :class:`UserError` naming ``what`` otherwise."""
+    noun = what.split()[-1]
     try:
         size = path.stat().st_size
         if size > MAX_BYTES:
-            raise UserError(f"{path}: not a po4ncpa evaluation summary ({size} bytes; a summary is at most "
-                            f"{MAX_BYTES} bytes)")
-        with open_regular(path) as fh:  # a FIFO named summary.json is refused, not waited on
-            summary = json.loads(fh.read().decode("utf-8"))
+            raise UserError(f"{path}: not a po4ncpa {what} ({size} bytes; one is at most {MAX_BYTES} bytes)")
+        with open_regular(path) as fh:  # a FIFO is refused, not waited on
+            data = json.loads(fh.read().decode("utf-8"))
     except (OSError, UnicodeDecodeError, ValueError) as exc:  # ValueError: JSON's, and integers of 4300+ digits
-        raise UserError(f"{path}: unreadable summary ({first_line(exc)})") from None
+        raise UserError(f"{path}: unreadable {noun} ({first_line(exc)})") from None
     except RecursionError:
-        raise UserError(f"{path}: unreadable summary (nested deeper than Python's JSON reader goes)") from None
-    if _depth(summary) > MAX_DEPTH:
-        raise UserError(f"{path}: not a valid po4ncpa evaluation summary (nested deeper than {MAX_DEPTH})")
+        raise UserError(f"{path}: unreadable {noun} (nested deeper than Python's JSON reader goes)") from None
+    if _depth(data) > MAX_DEPTH:
+        raise UserError(f"{path}: not a valid po4ncpa {what} (nested deeper than {MAX_DEPTH})")
+    return data
+
+
+def read_summary(path: Path) -> dict[str, Any]:
+    """``summary.json`` at ``path``, checked against :data:`LAYOUT`; one-line :class:`UserError` otherwise."""
+    path = Path(path)
+    summary = _read_json(path, "evaluation summary")
     problem = summary_problem(summary)
     if problem:
         raise UserError(f"{path}: not a valid po4ncpa evaluation summary ({problem})")
     return summary
+
+
+#: ``analysis.json`` of ``po4ncpa analyze`` (:func:`po4ncpa_cli.report.markdown.write_analysis`):
+#: what the report's table reads, per controller; :data:`ANALYSIS_OPTIONAL` where present.
+ANALYSIS_LAYOUT: dict[str, Any] = {"controllers": {"*": {
+    "step_gain_median": NUMBER, "step_gain_min": NUMBER, "step_gain_max": NUMBER, "step_sign_right": int,
+    "step_cases": int, "step_settle_median": OPTIONAL_NUMBER, "step_never_settled": int}}}
+ANALYSIS_OPTIONAL = {"crossing_hz": OPTIONAL_NUMBER, "fixed_offset_noll": [int]}
+ANALYSIS_OPTIONAL_TOP = {"noll_indices": [int], "mean_error_nm": [NUMBER]}
+
+
+def read_analysis(path: Path) -> dict[str, Any]:
+    """``analysis.json`` at ``path``, checked against :data:`ANALYSIS_LAYOUT` (and its optional
+    keys' types where present); one-line :class:`UserError` otherwise."""
+    path = Path(path)
+    analysis = _read_json(path, "analysis")
+    problem = _type_problem(analysis, ANALYSIS_LAYOUT, "analysis")
+    if not problem:
+        checks = [(analysis[k], t, k) for k, t in ANALYSIS_OPTIONAL_TOP.items() if k in analysis]
+        checks += [(a[k], t, f"controllers.{name}.{k}") for name, a in analysis["controllers"].items()
+                   for k, t in ANALYSIS_OPTIONAL.items() if k in a]
+        problem = next((p for v, t, w in checks if (p := _type_problem(v, t, w))), None)
+    if problem:
+        raise UserError(f"{path}: not a valid po4ncpa analysis ({problem.removeprefix('analysis.')})")
+    return analysis
 
 
 def primary_controller(summary: dict[str, Any]) -> str:

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import csv
 import io
-import json
+import os
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
@@ -34,7 +34,7 @@ from ..errors import ConfigError, UserError
 from ..io.checkpoint import system_difference
 from ..io.resume import config_differences
 from ..io.storage import write_json_atomic, write_text_atomic
-from ..io.summary import primary_controller, read_summary
+from ..io.summary import primary_controller, read_analysis, read_summary
 from ..io.train_log import read_csv_columns, read_log_rows
 from .figures import (controller_order, figure_magnitude_sweep, figure_mean_command, figure_modal_mean,
                       figure_modal_rms, figure_modal_rms_pair, figure_psf_contrast, figure_rejection,
@@ -343,7 +343,7 @@ def write_report(eval_dir: Path, formats: Sequence[str] = ("png",)) -> Path:
                                      f"training ({log_path.name})", formats)
         if made is not None:
             figures.append(made.name)
-    analysis = json.loads((eval_dir / ANALYSIS).read_text()) if (eval_dir / ANALYSIS).is_file() else None
+    analysis = read_analysis(eval_dir / ANALYSIS) if os.path.lexists(eval_dir / ANALYSIS) else None
     blocks = report_blocks(summary, figures, log_path, analysis)
     path = write_text_atomic(eval_dir / "report.md", to_markdown(blocks))
     write_html(eval_dir / "report.html", blocks, markdown_twin="report.md")  # the same page, self-contained
