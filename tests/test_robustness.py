@@ -1544,6 +1544,13 @@ CASES: list[Case] = [
     Case("ckpt-foreign", "someone else's torch checkpoint", ["load_checkpoint(...)"],
          "CheckpointError: {tmp}/run/checkpoints/latest.pt: not a po4ncpa checkpoint", kind="api",
          setup=foreign_checkpoint, call=load_bad_checkpoint, exit="CheckpointError"),
+    Case("ckpt-nan-weights", "a checkpoint whose policy weights are NaN (the evaluation died on the first DM command)",
+         ["evaluate run={tmp}/run"],
+         "CheckpointError: {tmp}/run/checkpoints/latest.pt: holds non-finite values (NaN or infinity) in "
+         "agent/policy/weight: a training writes none (it stops at the last good checkpoint when it diverges), so "
+         "this file was changed", kind="api", call=load_bad_checkpoint, exit="CheckpointError",
+         setup=lambda tmp: write_checkpoint(tmp, checkpoint_payload(
+             action_scale=__import__("torch").ones(3), policy={"weight": __import__("torch").full((2, 2), float("nan"))}))),
     Case("h5-pickled-code", "episode file holding a pickle in an attribute and a dataset", ["read_episodes('bad.h5')"],
          "read as bytes, never unpickled", kind="api", setup=pickled_code_h5, check=no_canary, exit="0 (data)",
          call=lambda tmp: _read_pickled_h5(tmp)),

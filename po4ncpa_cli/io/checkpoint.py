@@ -92,7 +92,28 @@ def load_checkpoint(path: Path | str) -> dict[str, Any]:
     for key, kind in REQUIRED_FIELDS.items():
         if not isinstance(payload.get(key), kind):
             raise CheckpointError(f"{path}: incomplete po4ncpa checkpoint (no valid '{key}')")
+    bad = _non_finite({k: v for k, v in payload["agent"].items() if k != "replay"})
+    if bad:
+        raise CheckpointError(f"{path}: holds non-finite values (NaN or infinity) in agent/{bad}: a training writes "
+                              "none (it stops at the last good checkpoint when it diverges), so this file was changed")
     return payload
+
+
+def _non_finite(state: Any, where: str = "") -> Optional[str]:
+    """The first floating-point tensor of a (nested) state with a NaN or infinity, by its key
+    path, or None; without recursion into anything but mappings and sequences."""
+    import torch
+
+    stack = [(where, state)]
+    while stack:
+        key, value = stack.pop()
+        if isinstance(value, dict):
+            stack += [(f"{key}/{k}".lstrip("/"), v) for k, v in reversed(list(value.items()))]
+        elif isinstance(value, (list, tuple)):
+            stack += [(f"{key}[{i}]", v) for i, v in reversed(list(enumerate(value)))]
+        elif torch.is_tensor(value) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            return key
+    return None
 
 
 def system_difference(recorded: DictConfig, expected: DictConfig) -> Optional[str]:
