@@ -20,7 +20,7 @@ from .config.limits import MAX_JOBS
 from .config.compose import (CONF_MODULE, HYDRA_VERSION_BASE, LOCAL_CONF_ENV, agent_config, close_key, compose,
                              unapplied_site_default, with_local_searchpath)
 from .errors import (EXIT_FAILURE, EXIT_INTERRUPT, EXIT_USAGE, INTERRUPTED, ConfigError, UserError, exit_on_error,
-                     fail, first_line, os_error_line)
+                     fail, first_line, os_error_line, terminate_as_interrupt)
 
 # subcommand -> one-line description
 SUBCOMMANDS: dict[str, str] = {
@@ -384,7 +384,7 @@ def subcommand_run(sub: str) -> Callable:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> None:
-    """The console script; Ctrl-C at any moment ends it with one line and status 130."""
+    """The console script; Ctrl-C or SIGTERM at any moment ends it with one line and status 130."""
     try:
         os.getcwd()
     except OSError:  # checked before torch is imported: its MKL aborts the process without a cwd
@@ -393,7 +393,8 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     from .io.resume import release_claim
 
     try:
-        _main(argv)
+        with terminate_as_interrupt():  # SIGTERM (a scheduler's preemption) ends it as Ctrl-C does
+            _main(argv)
     except KeyboardInterrupt:
         fail(INTERRUPTED, EXIT_INTERRUPT)
     finally:

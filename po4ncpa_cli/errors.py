@@ -11,8 +11,10 @@ from __future__ import annotations
 import errno
 import functools
 import logging
+import signal
 import sys
-from typing import Callable, NoReturn
+from contextlib import contextmanager
+from typing import Callable, Iterator, NoReturn
 
 #: Exit status of a user mistake (bad override, path, file).
 EXIT_USAGE = 2
@@ -93,3 +95,21 @@ def console_logging(logger: logging.Logger) -> None:
         handler.setFormatter(logging.Formatter("%(message)s"))
         logger.addHandler(handler)
         logger.setLevel(logging.INFO)
+
+
+@contextmanager
+def terminate_as_interrupt() -> Iterator[None]:
+    """Turn SIGTERM (a scheduler's preemption, ``kill``) into ``KeyboardInterrupt``, so that a
+    command stopped that way cleans its temporary files and says so in one line, as Ctrl-C does."""
+    def handler(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread (e.g. some launchers): leave signals alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)

@@ -28,10 +28,8 @@ from __future__ import annotations
 
 import json
 import shutil
-import signal
 import sys
 import time
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -48,7 +46,7 @@ from .config.budget import check_memory
 from .config.checks import check_rows
 from .config.sections import section
 from .devices import resolve_device
-from .errors import ConfigError, UserError, first_line
+from .errors import ConfigError, UserError, first_line, terminate_as_interrupt
 from .evaluation_settings import EVALUATION_CHECKS, EvalSettings, EvaluateSettings
 from .io.checkpoint import SYSTEM_SECTIONS, load_agent, load_checkpoint
 from .io import summary as summary_layout
@@ -600,23 +598,6 @@ def refuse_agent_overrides(run_cfg: DictConfig, overrides: Sequence[str]) -> Non
             raise ConfigError(f"{line}: the run's agent is trained and evaluated with the settings recorded in its "
                               "checkpoint, which an evaluation does not change; train (or fine-tune with init=<run>) "
                               "with it instead")
-
-
-@contextmanager
-def terminate_as_interrupt() -> Iterator[None]:
-    """Turn SIGTERM into ``KeyboardInterrupt`` so temporary files are cleaned up on the way out."""
-    def handler(signum, frame):
-        raise KeyboardInterrupt(f"signal {signum}")
-
-    try:
-        previous = signal.signal(signal.SIGTERM, handler)
-    except ValueError:  # not the main thread (e.g. some launchers): leave signals alone
-        yield
-        return
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 def run_target(cfg: DictConfig) -> str:
