@@ -185,6 +185,25 @@ def _print_reported_configs(overrides: list[str]) -> None:
     sys.exit(0)
 
 
+def _check_syntax(overrides: list[str]) -> None:
+    """Each override parsed alone, so that one Hydra cannot read is named in its one line
+    (Hydra's lexer says ``no viable alternative at input '[1,2'`` or ``LexerNoViableAltException``)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parser = OverridesParser.create()
+    for override in overrides:
+        try:
+            parser.parse_override(override)
+        except Exception as exc:  # Hydra's OverrideParseException, and the lexer's own
+            reason = first_line(exc)
+            why = "" if reason.endswith(override) or override in reason else f" ({reason})"
+            raise ConfigError(f"{override!r} is not an override Hydra can read{why}: write key=value, and quote a value "
+                              "that holds spaces, quotes, brackets or commas, e.g. 'telescope.name=\"My telescope\"'") \
+                from None
+        if not override.split("=", 1)[0].lstrip("+~"):
+            raise ConfigError(f"{override!r} is not an override: it names no key (write key=value)")
+
+
 def check_overrides(config_name: str, overrides: list[str], multirun: bool):
     """Compose and validate as the job will, the subcommand's own range checks included, every
     job of a sweep before the first starts; raises :class:`ConfigError` with one line. Returns
@@ -193,6 +212,7 @@ def check_overrides(config_name: str, overrides: list[str], multirun: bool):
 
     cfg = None
     extra = subcommand_checks(config_name)
+    _check_syntax(overrides)
     variants = _expand_sweeps(overrides) if multirun else [overrides]
     if len(variants) > 20:
         print(f"po4ncpa: checking the {len(variants)} values of this multirun's sweeps before the first job starts",

@@ -43,7 +43,16 @@ class RunFailure(RuntimeError):
 
 
 def first_line(exc: BaseException) -> str:
-    """The first line of an exception's message (its type name when the message is empty)."""
+    """The first line of an exception's message (its type name when the message is empty); for a
+    YAML error (PyYAML's marked errors, whose first line is only their context: ``while
+    constructing a mapping``) its problem and where, ``found duplicate key seed (line 2, column 1)``."""
+    problem, mark = getattr(exc, "problem", None), getattr(exc, "problem_mark", None)
+    if isinstance(problem, str) and problem.strip():
+        where = f" (line {mark.line + 1}, column {mark.column + 1})" if hasattr(mark, "line") else ""
+        name = str(getattr(mark, "name", "") or "")
+        if where and name and not name.startswith("<"):  # a file's name (a stream has <unicode string>)
+            where = f" ({name}, line {mark.line + 1}, column {mark.column + 1})"
+        return problem.strip().splitlines()[0] + where
     text = str(exc).strip().splitlines()
     return text[0] if text else type(exc).__name__
 

@@ -1639,6 +1639,21 @@ CASES: list[Case] = [
          "po4ncpa: error: {tmp}/run/eval/.../summary.json: unreadable summary (Exceeds the limit (4300 digits) for "
          "integer string conversion...)",
          setup=evaluation_file("summary.json", b"{\"schema\": " + b"7" * 5000 + b"}")),
+    Case("override-unreadable", "an override Hydra's lexer cannot read (an unclosed list)", ["inspect", "seed=[1,2"],
+         "po4ncpa: error: 'seed=[1,2' is not an override Hydra can read (no viable alternative at input '[1,2'): "
+         "write key=value, and quote a value that holds spaces, quotes, brackets or commas, e.g. "
+         "'telescope.name=\"My telescope\"'"),
+    Case("override-space-in-key", "an override with a space before its `=` (Hydra: LexerNoViableAltException alone)",
+         ["inspect", "a b=1"],
+         "po4ncpa: error: 'a b=1' is not an override Hydra can read (token recognition error at: ' '): write "
+         "key=value, and quote a value that holds spaces, quotes, brackets or commas, e.g. "
+         "'telescope.name=\"My telescope\"'"),
+    Case("override-no-key", "an override without a key", ["inspect", "=3"],
+         "po4ncpa: error: '=3' is not an override: it names no key (write key=value)"),
+    Case("site-config-duplicate-key", "a site config holding a key twice (the line named only YAML's context)",
+         ["inspect", "local=dup"],
+         "po4ncpa: error: found duplicate key seed ({tmp}/conf/local/dup.yaml, line 3, column 1)",
+         setup=site_config("dup", "# @package _global_\nseed: 1\nseed: 2\n")),
     Case("multirun-endless", "a multirun of 100 000 jobs (its checks used to compose each, ~14 h without a line)",
          ["inspect", "-m", "seed=range(0,100000)"],
          "po4ncpa: error: seed=range(0,100000): this multirun has more than 1000 jobs; at most 1000 (split the sweep "
