@@ -224,7 +224,7 @@ class Episodes:
 def _episode_file(path: Path, controller: Optional[str]) -> Path:
     """The episode file of ``controller`` in an evaluation directory (default:
     :func:`~po4ncpa_cli.io.summary.primary_controller`), or ``path`` itself when it is a file."""
-    if path.is_file():
+    if path.is_file() or (path.exists() and not path.is_dir()):  # a FIFO or device: read_episodes says so
         return path
     summary = load_summary(path)
     name = primary_controller(summary) if controller is None else controller

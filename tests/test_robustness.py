@@ -1742,6 +1742,15 @@ CASES: list[Case] = [
          "po4ncpa: error: {tmp}/run/.hydra/overrides.yaml: not a regular file (a FIFO); po4ncpa reads only regular "
          "files", setup=lambda tmp: resumable_run(tmp) or (tmp / "run/.hydra/overrides.yaml").unlink()
          or os.mkfifo(tmp / "run/.hydra/overrides.yaml")),
+    Case("report-summary-fifo", "an evaluation whose summary.json is a FIFO (the report said there was no evaluation)",
+         ["report", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/eval/.../summary.json: not a regular file (a FIFO); po4ncpa reads only regular files",
+         setup=fifo_at("summary.json")),
+    Case("api-episodes-fifo", "`load_episodes` of a FIFO (it said: no such file or directory)",
+         ["api.load_episodes('bad.h5')"],
+         "StorageError: {tmp}/bad.h5: not a regular file (a FIFO); po4ncpa reads only regular files", kind="api",
+         setup=fifo_h5, exit="StorageError",
+         call=lambda tmp: __import__("po4ncpa_cli.api", fromlist=["api"]).load_episodes(tmp / "bad.h5")),
     Case("report-log-fifo", "train_log.csv that is a FIFO", ["report", "run={tmp}/run"],
          "po4ncpa: error: {tmp}/run/train_log.csv: not a regular file (a FIFO); po4ncpa reads only regular files",
          setup=fifo_at("../../train_log.csv")),

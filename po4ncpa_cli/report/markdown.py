@@ -47,7 +47,9 @@ from .walk import evaluated_runs
 
 
 def is_eval_dir(path: Path) -> bool:
-    return (Path(path) / "summary.json").is_file()
+    """An evaluation directory: it holds a ``summary.json`` (a regular file, or something else
+    there, a FIFO, that its reader then refuses in one line rather than calling it no evaluation)."""
+    return os.path.lexists(Path(path) / "summary.json")
 
 
 def is_run_dir(path: Path) -> bool:
