@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import functools
 import os
+import tempfile
+from pathlib import Path
 
 import pytest
 
@@ -49,3 +51,24 @@ def tmp_outputs(tmp_path, monkeypatch):
     """Run from a temporary directory so relative ``outputs/`` paths land there."""
     monkeypatch.chdir(tmp_path)
     return tmp_path
+
+
+#: The tiny system of the received-file tests: 5 modes, no noise.
+TINY_RECEIVED = ("telescope=tiny", "dm.n_modes=5", "camera.noise=false")
+
+
+@functools.lru_cache(maxsize=None)
+def evaluated_template(controllers: str = "") -> Path:
+    """One baseline run (agent = open loop, ``TINY_RECEIVED``) with one tiny evaluation (1 episode
+    of 3 frames; ``controllers``, e.g. ``"[open_loop,fitting]"``, or the evaluation's default),
+    made once per test session; copy it before changing it."""
+    from po4ncpa_cli.commands.evaluate import evaluate_run
+    from po4ncpa_cli.config import to_yaml
+
+    run = Path(tempfile.mkdtemp(prefix="po4ncpa-evaluated-")) / "run"
+    (run / ".hydra").mkdir(parents=True)
+    (run / ".hydra" / "config.yaml").write_text(to_yaml(compose("train", [*TINY_RECEIVED, "agent=open_loop"])))
+    chosen = [f"evaluate.controllers={controllers}"] if controllers else []
+    evaluate_run(run, ["eval.static.episodes=1", "eval.static.steps=3", "eval.static.discard=1", *chosen,
+                       "evaluate.report=false"], log=lambda *a: None)
+    return run

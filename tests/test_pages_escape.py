@@ -6,19 +6,19 @@ folder tree too deep to walk is one line. Each runs the real console script in-p
 from __future__ import annotations
 
 import csv
-import functools
 import html
 import json
 import os
 import re
 import shutil
 import sys
-import tempfile
 from html.parser import HTMLParser
 from pathlib import Path
 from urllib.parse import unquote
 
 import pytest
+
+from tests.conftest import evaluated_template
 
 from po4ncpa_cli.report.document import (Code, Link, Paragraph, Table, csv_cell, fits_value, link_target, md_code,
                                          md_text, table_markdown, to_markdown)
@@ -32,25 +32,11 @@ HOSTILE = ("<script>alert(1)</script><img src=x onerror=alert(2)> ![p](https://e
 BREAKER = "fit | ` <img src=x onerror=alert(4)> ``"
 
 
-@functools.lru_cache(maxsize=None)
-def _template() -> Path:
-    """One baseline run (agent = open loop) with a tiny evaluation of open loop and fitting."""
-    from po4ncpa_cli.commands.evaluate import evaluate_run
-    from po4ncpa_cli.config import compose, to_yaml
-
-    run = Path(tempfile.mkdtemp(prefix="po4ncpa-escape-")) / "run"
-    (run / ".hydra").mkdir(parents=True)
-    (run / ".hydra" / "config.yaml").write_text(to_yaml(compose("train", [*TINY, "agent=open_loop"])))
-    evaluate_run(run, ["eval.static.episodes=1", "eval.static.steps=3", "eval.static.discard=1",
-                       "evaluate.controllers=[open_loop,fitting]", "evaluate.report=false"], log=lambda *a: None)
-    return run
-
-
 def evaluated_run(where: Path, edit=None) -> Path:
     """A copy of the template run at ``where`` (its parents made); ``edit(summary)`` changes its
     summary.json in place. The eval directory."""
     where.parent.mkdir(parents=True, exist_ok=True)
-    shutil.copytree(_template(), where)
+    shutil.copytree(evaluated_template("[open_loop,fitting]"), where)
     (eval_dir,) = (where / "eval").iterdir()
     if edit is not None:
         path = eval_dir / "summary.json"

@@ -10,18 +10,18 @@ files byte-identical. Every test runs under an alarm, so a regression fails inst
 
 from __future__ import annotations
 
-import functools
 import os
 import shutil
 import signal
 import sys
-import tempfile
 import tracemalloc
 from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
+
+from tests.conftest import evaluated_template
 
 from po4ncpa_cli.api import load_episodes
 from po4ncpa_cli.errors import UserError
@@ -321,22 +321,8 @@ def test_atomic_writes_refuse_links(tmp_path):
 # --------------------------------------------------------------------------------------------
 # The real command: po4ncpa report on a received evaluation
 # --------------------------------------------------------------------------------------------
-@functools.lru_cache(maxsize=None)
-def _evaluated_template() -> Path:
-    """One baseline run (agent = open loop) with one tiny evaluation, made once per test session."""
-    from po4ncpa_cli.commands.evaluate import evaluate_run
-    from po4ncpa_cli.config import compose, to_yaml
-
-    run = Path(tempfile.mkdtemp(prefix="po4ncpa-received-")) / "run"
-    (run / ".hydra").mkdir(parents=True)
-    (run / ".hydra" / "config.yaml").write_text(to_yaml(compose("train", [*TINY, "agent=open_loop"])))
-    evaluate_run(run, ["eval.static.episodes=1", "eval.static.steps=3", "eval.static.discard=1",
-                       "evaluate.report=false"], log=lambda *a: None)
-    return run
-
-
 def received_evaluation(tmp: Path) -> Path:
-    shutil.copytree(_evaluated_template(), tmp / "run")
+    shutil.copytree(evaluated_template(), tmp / "run")
     (eval_dir,) = (tmp / "run" / "eval").iterdir()
     return eval_dir
 

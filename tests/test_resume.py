@@ -233,10 +233,12 @@ def test_real_full_disk_then_more_space_resumes(tmp_path, reference):
     assert_same_run(tmp_path / "final", reference)
 
 
-@pytest.mark.slow  # 36 s: a training interrupted, then relaunched to the end
-def test_ctrl_c_during_training_is_one_line_130_and_resumes(tmp_path, reference):
-    """SIGINT (Ctrl-C) in the middle of a training: one line, exit 130, no traceback, no temporary
-    file; the same command again resumes and ends as the uninterrupted run."""
+@pytest.mark.slow  # 36 s each: a training interrupted, then relaunched to the end
+@pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_ctrl_c_or_sigterm_during_training_is_one_line_130_and_resumes(tmp_path, reference, stop):
+    """SIGINT (Ctrl-C) or SIGTERM (a scheduler's preemption; a training used to die without a
+    word) in the middle of a training: one line, exit 130, no traceback, no temporary file; the
+    same command again resumes and ends as the uninterrupted run."""
     run_dir = tmp_path / "run"
     args = cli(*SMALL, *EVERY, "train.episodes=6", "train.progress=none", f"hydra.run.dir={run_dir}")
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -244,7 +246,7 @@ def test_ctrl_c_during_training_is_one_line_130_and_resumes(tmp_path, reference)
     while checkpoint_episode(run_dir) < 2 and proc.poll() is None and time.time() < deadline:
         time.sleep(0.05)
     assert proc.poll() is None, "the run ended before it could be interrupted:\n" + proc.stderr.read()[-2000:]
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(stop)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err[-3000:]
     lines = [line for line in err.splitlines() if line.strip()]
@@ -254,25 +256,6 @@ def test_ctrl_c_during_training_is_one_line_130_and_resumes(tmp_path, reference)
     assert done.returncode == 0, done.stderr[-3000:]
     assert_complete(run_dir, 6)
     assert_same_run(run_dir, reference)
-
-
-@pytest.mark.slow  # 15 s: a training stopped by SIGTERM (a scheduler's preemption)
-def test_sigterm_during_training_is_the_same_one_line_130(tmp_path):
-    """SIGTERM in the middle of a training (a SLURM preemption sends it) ends it as Ctrl-C does:
-    one line, exit 130, no traceback, no temporary file (it used to die without a word)."""
-    run_dir = tmp_path / "run"
-    args = cli(*SMALL, *EVERY, "train.episodes=6", "train.progress=none", f"hydra.run.dir={run_dir}")
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 300
-    while checkpoint_episode(run_dir) < 1 and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.05)
-    assert proc.poll() is None, "the run ended before it could be stopped:\n" + proc.stderr.read()[-2000:]
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130, err[-3000:]
-    lines = [line for line in err.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("po4ncpa: error: interrupted"), lines
-    assert not list(run_dir.rglob("*.tmp-*")), "temporary files left behind"
 
 
 @pytest.mark.slow

@@ -15,7 +15,6 @@ calls a library function (``kind="api"``). ``sees`` is the exact line the user s
 from __future__ import annotations
 
 import errno
-import functools
 import json
 import os
 import pickle
@@ -23,7 +22,6 @@ import re
 import shutil
 import subprocess
 import sys
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Optional
@@ -32,7 +30,7 @@ import h5py
 import numpy as np
 import pytest
 
-from tests.conftest import tiny_training
+from tests.conftest import evaluated_template, tiny_training
 
 REPO = Path(__file__).resolve().parents[1]
 DOC = REPO / "docs" / "bad-inputs.md"
@@ -303,23 +301,9 @@ def resumable_run_at(name: str) -> Callable[[Path], None]:
     return setup
 
 
-@functools.lru_cache(maxsize=None)
-def _evaluated_template() -> Path:
-    """One baseline run (agent = open loop) with one tiny evaluation, made once per test session."""
-    from po4ncpa_cli.config import compose, to_yaml
-    from po4ncpa_cli.commands.evaluate import evaluate_run
-
-    run = Path(tempfile.mkdtemp(prefix="po4ncpa-evaluated-")) / "run"
-    (run / ".hydra").mkdir(parents=True)
-    (run / ".hydra" / "config.yaml").write_text(to_yaml(compose("train", [*TINY, "agent=open_loop"])))
-    evaluate_run(run, ["eval.static.episodes=1", "eval.static.steps=3", "eval.static.discard=1",
-                       "evaluate.report=false"], log=lambda *a: None)
-    return run
-
-
 def evaluated_run(tmp: Path) -> Path:
-    """A copy of :func:`_evaluated_template` at ``tmp/run``; its eval directory."""
-    shutil.copytree(_evaluated_template(), tmp / "run")
+    """A copy of :func:`tests.conftest.evaluated_template` at ``tmp/run``; its eval directory."""
+    shutil.copytree(evaluated_template(), tmp / "run")
     (eval_dir,) = (tmp / "run" / "eval").iterdir()
     return eval_dir
 
