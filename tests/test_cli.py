@@ -28,7 +28,7 @@ BAD = [
     (("ncpa=windy",), "ncpa=windy is not an option; choose one of: dynamic, static"),
     (("telescope.pupil_pixels=-3",), "telescope.pupil_pixels=-3 is not allowed"),
     (("telescope.pupil_pixels=abc",), "telescope.pupil_pixels"),
-    (("ncpa.r0_m=0",), "ncpa.r0_m=0 is not allowed: must be > 0"),
+    (("ncpa.r0_m=0",), "ncpa.r0_m=0 is not allowed: must be in [1e-06, 1e+06] metres"),
     (("ncpa.r0_m=-95",), "ncpa.r0_m=-95 is not allowed"),
     (("dm.n_modes=300",), "dm.n_modes=300 is not allowed"),
     (("camera.noise=maybe",), "camera.noise"),

@@ -1073,7 +1073,8 @@ CASES: list[Case] = [
     Case("range-negative", "negative pupil sampling", ["inspect", "telescope.pupil_pixels=-3"],
          "po4ncpa: error: telescope.pupil_pixels=-3 is not allowed: must be an integer in [16, 2048]"),
     Case("range-zero", "zero Fried parameter", ["inspect", "ncpa.r0_m=0"],
-         "po4ncpa: error: ncpa.r0_m=0 is not allowed: must be > 0 metres (at least 1e-06 m: a smaller r0 overflows Cn^2)"),
+         "po4ncpa: error: ncpa.r0_m=0 is not allowed: must be in [1e-06, 1e+06] metres (a smaller r0 overflows Cn^2; at "
+         "1e+06 m the NCPA is 0.2 nm)"),
     Case("range-modes", "more modes than the basis has", ["inspect", "dm.n_modes=300"],
          "po4ncpa: error: dm.n_modes=300 is not allowed: must be an integer in [1, 231 - dm.first_noll + 1] "
          "(the basis has Noll indices up to 231)"),
@@ -1088,8 +1089,8 @@ CASES: list[Case] = [
     Case("range-seed-too-wide", "a seed wider than 64 bits", ["train", "seed=18446744073709551616"],
          "po4ncpa: error: seed=18446744073709551616 is not allowed: must be a non-negative integer below 2**63"),
     Case("range-r0-overflow", "a Fried parameter so small that Cn^2 overflows", ["inspect", "ncpa.r0_m=1e-300"],
-         "po4ncpa: error: ncpa.r0_m=1e-300 is not allowed: must be > 0 metres (at least 1e-06 m: a smaller r0 "
-         "overflows Cn^2)"),
+         "po4ncpa: error: ncpa.r0_m=1e-300 is not allowed: must be in [1e-06, 1e+06] metres (a smaller r0 overflows "
+         "Cn^2; at 1e+06 m the NCPA is 0.2 nm)"),
     Case("range-num-envs-huge", "a million training environments side by side", ["train", "train.num_envs=1000000"],
          "po4ncpa: error: train.num_envs=1000000 is not allowed: must be an integer in [1, 4096]"),
     Case("range-batch-episodes-huge", "a million evaluation episodes at once",
@@ -1642,6 +1643,9 @@ CASES: list[Case] = [
          ["inspect", "-m", "seed=range(0,100000)"],
          "po4ncpa: error: seed=range(0,100000): this multirun has more than 1000 jobs; at most 1000 (split the sweep "
          "into several multiruns)"),
+    Case("range-r0-huge", "a Fried parameter of 1e308 m (a traceback)", ["inspect", "ncpa.r0_m=1e308"],
+         "po4ncpa: error: ncpa.r0_m=1e+308 is not allowed: must be in [1e-06, 1e+06] metres (a smaller r0 overflows "
+         "Cn^2; at 1e+06 m the NCPA is 0.2 nm)"),
     Case("range-diameter-huge", "a telescope 1e308 m across", ["inspect", "telescope.diameter_m=1e308"],
          "po4ncpa: error: telescope.diameter_m=1e+308 is not allowed: must be in (0, 1000] metres"),
     # ---- round four: pages that escape what they show

@@ -23,6 +23,8 @@ from .sections import ENGINES, SPECS, TRAIN_CHECKS
 MAX_NOLL = 231
 #: Floor of the Fried parameter (metres): far above where Cn^2 ~ r0^(-5/3) overflows a float.
 MIN_R0_M = 1e-6
+#: Largest Fried parameter (metres): the ELT's NCPA is then 0.2 nm RMS; 1e308 overflowed the screen.
+MAX_R0_M = 1e6
 #: Photons per pixel NumPy's Poisson sampler takes (it refuses lam > ~9.2e18).
 MAX_PHOTONS = 1e18
 #: N-band magnitudes taken (-17.5 would pass the Poisson sampler's 1e18 photons; 30 is no photon at all).
@@ -78,7 +80,8 @@ RANGE_CHECKS: list[tuple[str, Any, str]] = [
     ("reward.side", lambda v, c: v in ("+x", "-x", "+y", "-y"), "one of +x, -x, +y, -y"),
     ("reward.half_height_lambda_d", lambda v, c: v > 0, "> 0 lambda/D"),
     ("ncpa.mode", lambda v, c: v in NCPA_MODES, f"one of {', '.join(NCPA_MODES)}"),
-    ("ncpa.r0_m", lambda v, c: v >= MIN_R0_M, f"> 0 metres (at least {MIN_R0_M:g} m: a smaller r0 overflows Cn^2)"),
+    ("ncpa.r0_m", lambda v, c: MIN_R0_M <= v <= MAX_R0_M,
+     f"in [{MIN_R0_M:g}, {MAX_R0_M:g}] metres (a smaller r0 overflows Cn^2; at {MAX_R0_M:g} m the NCPA is 0.2 nm)"),
     ("ncpa.r0_wavelength_m", lambda v, c: 0 < v < 1e-3, "in (0, 1e-3) metres"),
     ("ncpa.L0_m", lambda v, c: v >= MIN_R0_M,
      f"> 0 metres (at least {MIN_R0_M:g} m: a smaller L0 overflows the von Karman spectrum)"),
