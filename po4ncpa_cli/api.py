@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import copy
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional, Sequence
@@ -46,6 +47,26 @@ from .io.summary import primary_controller, read_summary
 SUBCOMMANDS = ("train", "evaluate", "report", "analyze", "inspect")
 
 
+def _strings(values: Sequence[Any], where: str) -> list[str]:
+    """``values`` (overrides such as ``'coronagraph=vvc'``, dataset names, formats) as a list of
+    strings; a :class:`TypeError` naming ``where`` for one string alone or an item that is not one."""
+    if isinstance(values, str):
+        raise TypeError(f"{where} is a list of strings, not one string {values!r:.40}")
+    bad = next((v for v in values if not isinstance(v, str)), None)
+    if bad is not None:
+        raise TypeError(f"{where}: each is a string (an override such as 'coronagraph=vvc', a name), not "
+                        f"{type(bad).__name__} {bad!r:.40}")
+    return list(values)
+
+
+def _path(value: Any, what: str) -> Path:
+    """``value`` as a :class:`~pathlib.Path`; a :class:`TypeError` naming ``what`` for anything
+    but a string or a path."""
+    if not isinstance(value, (str, os.PathLike)):
+        raise TypeError(f"{what} is a path (a str or a pathlib.Path), not {type(value).__name__} {value!r:.40}")
+    return Path(value)
+
+
 def compose(*overrides: str, subcommand: str = "train") -> DictConfig:
     """The config ``po4ncpa <subcommand> <overrides>`` runs with, e.g.
     ``compose("experiment=smoke", "coronagraph=vvc")``: Hydra's composition of
@@ -57,7 +78,7 @@ def compose(*overrides: str, subcommand: str = "train") -> DictConfig:
     """
     if subcommand not in SUBCOMMANDS:
         raise UserError(f"subcommand={subcommand!r} is not one of: {', '.join(SUBCOMMANDS)}")
-    return compose_config(subcommand, list(overrides), extra_checks=subcommand_checks(subcommand))
+    return compose_config(subcommand, _strings(overrides, "compose"), extra_checks=subcommand_checks(subcommand))
 
 
 def _job_config(full: DictConfig) -> DictConfig:
@@ -82,8 +103,9 @@ def train(*overrides: str, run_dir: Optional[str | Path] = None) -> Path:
     from .commands.train import run
     from .io.run_start import output_dir
 
-    given = list(overrides)
+    given = _strings(overrides, "train")
     if run_dir is not None:
+        _path(run_dir, "train(run_dir=...)")
         given.append(f"hydra.run.dir={hydra_quote(str(run_dir))}")
     given = expand_resume(given, given, multirun=False)
     full = compose_config("train", given, return_hydra_config=True, extra_checks=subcommand_checks("train"))
@@ -110,7 +132,7 @@ def evaluation_config(run: str | Path, *overrides: str) -> DictConfig:
     ``run``: a train run directory, ``"latest"`` or ``"none"`` (no trained run)."""
     from .evaluation import evaluation_job, run_target
 
-    given = [f"run={hydra_quote(str(run))}", *overrides]
+    given = [f"run={hydra_quote(str(_path(run, 'evaluation_config(run)')))}", *_strings(overrides, "evaluation_config")]
     composed = compose(*given, subcommand="evaluate")
     return evaluation_job(run_target(composed), given, composed)[0]
 
@@ -130,7 +152,7 @@ def evaluate(run: str | Path, *overrides: str) -> Path:
     """
     from .evaluation import evaluate_run, run_target
 
-    given = [f"run={hydra_quote(str(run))}", *overrides]
+    given = [f"run={hydra_quote(str(_path(run, 'evaluate(run)')))}", *_strings(overrides, "evaluate")]
     composed = compose(*given, subcommand="evaluate")
     eval_dir, _ = evaluate_run(run_target(composed), given, composed=composed)
     return Path(eval_dir)
@@ -143,7 +165,9 @@ def report(target: str | Path, formats: Sequence[str] = ("png",)) -> list[Path]:
     ``formats``: ``("png",)`` or ``("png", "pdf")``."""
     from .commands.report import write_reports
 
-    cfg = compose(f"run={hydra_quote(str(target))}", f"report.formats=[{','.join(formats)}]", subcommand="report")
+    target = _path(target, "report(target)")
+    shown = ",".join(_strings(formats, "report(formats)"))
+    cfg = compose(f"run={hydra_quote(str(target))}", f"report.formats=[{shown}]", subcommand="report")
     return write_reports(cfg)
 
 
@@ -178,7 +202,7 @@ def load_summary(path: str | Path) -> dict[str, Any]:
     ``raw_contrast``, dimensionless: the azimuthal mean of the noise-free mean image divided by
     the off-axis PSF peak) and ``contrast_noisy`` (the same from the observed frames).
     """
-    return read_summary(_summary_path(Path(path)))
+    return read_summary(_summary_path(_path(path, "load_summary(path)")))
 
 
 @dataclass(frozen=True)
@@ -246,7 +270,12 @@ def load_episodes(path: str | Path, controller: Optional[str] = None,
     checked (:func:`po4ncpa_cli.io.storage.read_episodes`); one-line :class:`UserError` otherwise,
     or if its episodes differ in length or in their datasets.
     """
-    file = _episode_file(Path(path), controller)
+    if controller is not None and not isinstance(controller, str):
+        raise TypeError(f"load_episodes(controller=...) is a controller's name, not {type(controller).__name__} "
+                        f"{controller!r:.40}")
+    if datasets is not None:
+        datasets = _strings(datasets, "load_episodes(datasets=...)")
+    file = _episode_file(_path(path, "load_episodes(path)"), controller)
     episodes, attrs = read_episodes(file, datasets)
     if not episodes:
         raise UserError(f"{file}: holds no episode")
