@@ -27,6 +27,7 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="ru_maxrss is in KiB on Linux only")
+@pytest.mark.slow  # 16 s: a real process measured
 def test_estimate_bounds_the_peak_of_a_real_process_within_a_factor_two():
     """Build the default system and observe one frame of 16 environments x 100 AO sub-frames in a
     fresh process: its peak resident memory is below the estimate, and above half of it (an

@@ -76,6 +76,7 @@ def test_frames_and_commands_must_fit_the_model():
         fit_calibration(model, np.zeros((1, 2, 33 * 33)), np.zeros((1, 2, 4)), 0.0)
 
 
+@pytest.mark.slow  # 43 s: a registration profiled over a grid of Lyot stops
 def test_recovers_a_shifted_lyot_stop_and_the_gains_behind_it():
     """A Lyot stop shifted by 0.02 D in x (and the DM's gain error) behind a nominal model: the
     profile likelihood over the shift (grids of 0, +-0.02 D in x and y, refined by a parabola)

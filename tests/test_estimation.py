@@ -37,6 +37,17 @@ def tiny_estimator():
     return build_and_train(cfg, log=lambda line: None), cfg
 
 
+@pytest.fixture(scope="module")
+def small_estimator():
+    """An estimator trained in seconds (128 samples, 2 epochs): a valid file, not a good network."""
+    cfg = compose("estimator", [*TINY, "estimator.extra_modes=0", "estimator.samples=128",
+                                "estimator.validation_samples=16", "estimator.epochs=2", "estimator.hidden=32",
+                                "estimator.prior_screens=4"],
+                  extra_checks=EstimatorSettings.checks("estimator"))
+    return build_and_train(cfg, log=lambda line: None), cfg
+
+
+@pytest.mark.slow  # 34 s: a training of 3000 samples x 15 epochs
 def test_network_recovers_known_coefficients(tiny_estimator, tmp_path):
     """On held-out samples of its own law (aberrations up to the model's r0 / 3 = 1.5 its RMS, a
     frame before with a known DM change), the estimate's relative RMS error is below 0.35: well
@@ -146,12 +157,12 @@ def test_the_guard_sends_a_lost_fit_back_to_open_loop():
 
 
 @pytest.mark.parametrize("use", ["lead", "alone", "start"])
-def test_evaluate_with_a_learned_estimator(tmp_outputs, tiny_estimator, use):
+def test_evaluate_with_a_learned_estimator(tmp_outputs, small_estimator, use):
     """``po4ncpa evaluate run=none agent=phase_diversity agent.estimator=<file>``: the user's path,
     each use of the estimator; the summary records the file and its use."""
     from po4ncpa_cli.commands import evaluate as ev
 
-    est, _ = tiny_estimator
+    est, _ = small_estimator
     path = tmp_outputs / "tiny.pt"
     est.save(path)
     overrides = [*TINY, "eval.static.episodes=2", "eval.static.steps=6", "eval.static.discard=2",

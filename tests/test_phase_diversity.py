@@ -191,6 +191,7 @@ def test_motion_model_predicts_the_next_frame_on_the_torch_engine():
     assert np.sqrt(np.trace(process)) < 0.5 * change
 
 
+@pytest.mark.slow  # 13 s: closed loops of 30 frames, three ways
 def test_the_motion_model_follows_frozen_flow():
     """Closed loop on dynamic NCPA (tiny VVC, the default noise, 30 frames, the last 15 kept): with
     the motion model (`prediction: auto` -> `motion`, `history: auto` -> true) the residual is

@@ -46,6 +46,7 @@ def _learning_run(tmp_path, overrides, episodes, eval_episodes=16):
     return result, untrained
 
 
+@pytest.mark.slow  # 49 s: a training of the CNN agent to its first win
 def test_po4ncpa_learns_to_beat_open_loop_on_a_tiny_system(tmp_path):
     result, untrained = _learning_run(tmp_path, [], episodes=64)
     rms = {k: v["residual_rms_nm"] for k, v in result["controllers"].items()}

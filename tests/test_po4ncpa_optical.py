@@ -79,6 +79,7 @@ def test_a_finite_max_command_clips_each_mode_at_that_many_action_scale_units(nc
         api.compose("telescope=tiny", "agent=po4ncpa", "agent.max_command=null")
 
 
+@pytest.mark.slow  # 29 s: a training with calibrations
 def test_calibration_recovers_the_dm_gains_from_its_own_episodes_and_survives_a_checkpoint():
     """Behind a nominal model of a DM 10 % low: after 8 warm-up episodes (random commands, all 8 calibrated on) the
     calibration removes at least 80 % of the nominal model's gain error in the median mode (within
@@ -112,6 +113,7 @@ def test_calibration_recovers_the_dm_gains_from_its_own_episodes_and_survives_a_
     np.testing.assert_array_equal(first["dm_coeffs"], second["dm_coeffs"])
 
 
+@pytest.mark.slow  # 18 s: a policy trained through imagination
 def test_the_policy_learns_to_predict_a_moving_aberration():
     """Estimates that move at a constant rate per mode (frozen flow, to first order): the policy
     starts as the integrator on the estimate, ``(1 + lag) = 2`` frames of motion behind the NCPA
@@ -143,6 +145,7 @@ def test_episodes_it_did_not_run_are_refused_in_one_line():
         agent.add_episodes(np.zeros((1, 21, 33, 33)), np.zeros((1, 21, 5)))
 
 
+@pytest.mark.slow  # 37 s: two trainings of the optical agent
 def test_a_resumed_training_continues_as_if_uninterrupted(tmp_path):
     """12 episodes in one go, and 4 then a resume to 12: the same log (every column but the wall
     times) and the same calibration and policy."""
