@@ -330,6 +330,18 @@ def _fixed_run_dir(cfg) -> Optional[str]:
         return None
 
 
+def _fixed_train_run_dir(cfg) -> Optional[str]:
+    """``train.run_dir`` if it is set and known before Hydra starts (not a run-time value such as
+    ``${hydra:runtime.output_dir}``, which the job checks itself)."""
+    from omegaconf import OmegaConf
+
+    try:
+        value = OmegaConf.select(cfg, "train.run_dir", throw_on_resolution_failure=True)
+    except Exception:  # a value that needs run-time values: the job checks the folder itself
+        return None
+    return None if value in (None, "") else str(value)
+
+
 #: Longest file name most file systems allow, in bytes.
 NAME_MAX = 255
 
@@ -485,8 +497,9 @@ def _main(argv: Optional[Sequence[str]] = None) -> None:
                 # Lock the run directory first, then check the run in it: a second launch at a
                 # directory in use is refused before Hydra rewrites its .hydra/.
                 run_dir = _fixed_run_dir(cfg)
-                if cfg.train.get("run_dir"):  # the training's own folder: someone else's is refused before Hydra writes
-                    check_claimable(str(cfg.train.run_dir), hydra_started=False)
+                own = _fixed_train_run_dir(cfg)
+                if own is not None:  # the training's own folder: someone else's is refused before Hydra writes
+                    check_claimable(own, hydra_started=False)
                 if run_dir is not None:
                     claim_run_dir(run_dir)
                 check_existing_run(cfg, multirun)

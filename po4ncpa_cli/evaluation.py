@@ -27,6 +27,7 @@ controller's episodes while its file is assembled. ``po4ncpa evaluate``
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import sys
 import time
@@ -294,6 +295,12 @@ def part_path(eval_dir: Path, batch: int, controller: str) -> Path:
     return Path(eval_dir) / PARTS_DIR / f"batch_{batch:05d}_{controller}.h5"
 
 
+#: A finished batch's file in ``partial/`` (:func:`part_path`).
+PART_FILE = re.compile(r"batch_\d{5,}_[A-Za-z0-9_-]+\.h5")
+#: The temporary file of an evaluation's first records (overrides.yaml, config.yaml).
+RECORD_TEMPORARY = re.compile(r"(overrides|config)\.yaml\.tmp-\d+")
+
+
 def check_batch(path: Path, record_yaml: str, controller: str, batch: int, episodes: Sequence[int],
                 checkpoint_sha256: str) -> None:
     """A finished batch file found on resume belongs to this evaluation: the same recorded config
@@ -372,18 +379,25 @@ def prepare_eval_dir(eval_dir: Path, cfg: DictConfig, overrides: Sequence[str]) 
     evaluation, another evaluation's config, or files that are not an evaluation's."""
     eval_dir.mkdir(parents=True, exist_ok=True)
     recorded = eval_dir / "config.yaml"
+    parts = eval_dir / PARTS_DIR
     if (eval_dir / "summary.json").exists():
+        if recorded.is_file() and parts.is_dir() and not parts.is_symlink() and all(
+                PART_FILE.fullmatch(p.name) or TEMPORARY.fullmatch(p.name) for p in parts.iterdir()):
+            shutil.rmtree(parts, ignore_errors=True)  # this evaluation's own, killed before its clean-up
         raise UserError(f"{eval_dir} holds a finished evaluation (summary.json): choose another evaluate.out_dir")
     if not recorded.is_file():
-        # config.yaml is written last: a directory holding only overrides.yaml was never started.
-        if any(p.name not in ("eval.lock", "overrides.yaml") for p in eval_dir.iterdir()):
+        # config.yaml is written last: a directory holding only overrides.yaml was never started;
+        # a kill while it wrote its two records leaves their temporary files
+        started = [p for p in eval_dir.iterdir() if p.name not in ("eval.lock", "overrides.yaml")]
+        if any(not (RECORD_TEMPORARY.fullmatch(p.name) and p.is_file() and not p.is_symlink()) for p in started):
             raise UserError(f"{eval_dir} is not empty and holds no evaluation (no config.yaml): choose another "
                             "evaluate.out_dir")
+        for p in started:
+            p.unlink(missing_ok=True)
         write_text_atomic(eval_dir / "overrides.yaml", OmegaConf.to_yaml(OmegaConf.create(list(overrides))))
         write_text_atomic(recorded, to_yaml(cfg))
         return [], cfg
     saved = read_config(recorded, recorded, sections=())
-    parts = eval_dir / PARTS_DIR
     if parts.is_symlink():
         raise UserError(f"{parts} is a symbolic link; po4ncpa writes and cleans an evaluation's {PARTS_DIR}/ only "
                         "inside the evaluation (replace the link by the folder itself)")

@@ -518,3 +518,35 @@ def test_a_received_runs_agent_settings_are_range_checked(tmp_path):
     (run / ".hydra" / "config.yaml").write_text(to_yaml(cfg))
     with pytest.raises(UserError, match=r"config\.yaml: agent\.obs_transform='foo' is not allowed: must be "):
         evaluation.load_run_config(run)
+
+
+def test_a_kill_while_writing_the_first_records_or_after_the_summary_leaves_a_folder_that_resumes(tmp_path):
+    """The evaluation's own leftovers after a SIGKILL are its own, and cleaned: the temporary file
+    of ``config.yaml`` (killed while writing its first records) does not make the folder someone
+    else's; ``partial/`` of batch files beside a finished summary (killed before its clean-up) is
+    removed. Someone else's file beside them still refuses the folder."""
+    from po4ncpa_cli.evaluation import prepare_eval_dir
+
+    cfg = compose("evaluate", ["run=none", "telescope=tiny", "dm.n_modes=5"])
+    killed = tmp_path / "killed"
+    killed.mkdir()
+    (killed / "overrides.yaml").write_text("[]\n")
+    (killed / "config.yaml.tmp-4242").write_text("half a config")
+    assert prepare_eval_dir(killed, cfg, []) == ([], cfg)
+    assert sorted(p.name for p in killed.iterdir()) == ["config.yaml", "overrides.yaml"]
+
+    finished = tmp_path / "finished"
+    (finished / "partial").mkdir(parents=True)
+    for name in ("config.yaml", "summary.json", "partial/batch_00000_fitting.h5", "partial/batch_00001_fitting.h5.tmp-7"):
+        (finished / name).write_text("x")
+    with pytest.raises(UserError, match="holds a finished evaluation"):
+        prepare_eval_dir(finished, cfg, [])
+    assert not (finished / "partial").exists()
+
+    theirs = tmp_path / "theirs"
+    theirs.mkdir()
+    (theirs / "config.yaml.tmp-4242").write_text("x")
+    (theirs / "notes.txt").write_text("theirs")
+    with pytest.raises(UserError, match="holds no evaluation"):
+        prepare_eval_dir(theirs, cfg, [])
+    assert sorted(p.name for p in theirs.iterdir()) == ["config.yaml.tmp-4242", "notes.txt"]

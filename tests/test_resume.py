@@ -357,3 +357,24 @@ def test_resume_applies_only_the_site_config_named_on_its_own_command_line(tmp_p
     assert "coronagraph=vvc" in out and not any("local" in o or "callbacks" in o for o in out), out
     args = [f"resume={run}", "local=slurm"]
     assert "local=slurm" in expand_resume(args, args, False)
+
+
+def test_a_schedulers_log_in_a_new_run_directory_does_not_make_it_someone_elses(tmp_path):
+    """``#SBATCH --output=<run>/slurm-%j.out`` with a fixed ``hydra.run.dir=<run>``: SLURM writes
+    its log into the folder before the job starts; the folder is still the training's to claim.
+    A file of anyone else's there still refuses it, before anything is written."""
+    from po4ncpa_cli.errors import UserError
+    from po4ncpa_cli.io.run_dir import MARKER, check_claimable, claim
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "slurm-123456.out").write_text("job started\n")
+    claim(run, hydra_started=False)
+    assert (run / MARKER).is_file()
+    theirs = tmp_path / "theirs"
+    theirs.mkdir()
+    (theirs / "slurm-7.out").write_text("")
+    (theirs / "notes.txt").write_text("theirs")
+    with pytest.raises(UserError, match=r"holds files po4ncpa train did not write \(notes.txt\)"):
+        check_claimable(theirs, hydra_started=False)
+    assert sorted(p.name for p in theirs.iterdir()) == ["notes.txt", "slurm-7.out"]

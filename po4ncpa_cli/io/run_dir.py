@@ -53,6 +53,9 @@ MARKER = ".po4ncpa-run"
 #: lock, the claim itself and, once Hydra has started the job, its record of the job and its log.
 FRESH = frozenset({"train.lock", MARKER})
 FRESH_HYDRA_STARTED = FRESH | {".hydra", "train.log"}
+#: A scheduler's job log, which it creates before the job starts when told to write it into the
+#: run directory (``#SBATCH --output=<run>/slurm-%j.out``): it does not make the folder someone else's.
+SCHEDULER_LOG = re.compile(r"slurm-[0-9_A-Za-z.%-]*\.(out|err)")
 #: Sub-folders a training writes into: a symbolic link there would take its writes (and its
 #: clean-up) elsewhere.
 WRITTEN_FOLDERS = (".hydra", "checkpoints", EPISODES)
@@ -97,10 +100,11 @@ def episodes_dir(run_dir: Path | str) -> Path:
 def check_claimable(run_dir: Path | str, hydra_started: bool = True, command: str = "po4ncpa train") -> None:
     """One-line :class:`UserError` unless a training may write into ``run_dir`` (module docstring):
     it is absent, holds only :data:`FRESH` entries (:data:`FRESH_HYDRA_STARTED` once Hydra has
-    started the job, ``hydra_started``), holds the claim :data:`MARKER`, or is a run
-    recorded before the claim existed (``checkpoints/latest.pt`` and ``.hydra/config.yaml``); and
-    none of :data:`WRITTEN_FOLDERS` is a symbolic link. Reads only. ``command`` names the writer
-    (``po4ncpa train``, ``po4ncpa inspect``: its figures go into its Hydra run directory)."""
+    started the job, ``hydra_started``) and scheduler logs (:data:`SCHEDULER_LOG`), holds the
+    claim :data:`MARKER`, or is a run recorded before the claim existed (``checkpoints/latest.pt``
+    and ``.hydra/config.yaml``); and none of :data:`WRITTEN_FOLDERS` is a symbolic link. Reads
+    only. ``command`` names the writer (``po4ncpa train``, ``po4ncpa inspect``: its figures go
+    into its Hydra run directory)."""
     run_dir = Path(run_dir).expanduser()
     if not os.path.lexists(run_dir):
         return
@@ -117,7 +121,8 @@ def check_claimable(run_dir: Path | str, hydra_started: bool = True, command: st
     if marker.is_file() or recorded:
         return
     try:
-        foreign = sorted(set(os.listdir(run_dir)) - (FRESH_HYDRA_STARTED if hydra_started else FRESH))
+        foreign = sorted(name for name in set(os.listdir(run_dir)) - (FRESH_HYDRA_STARTED if hydra_started else FRESH)
+                         if not SCHEDULER_LOG.fullmatch(name))
     except OSError as exc:
         raise UserError(f"{run_dir}: cannot list the directory ({exc.strerror})") from None
     if foreign:
