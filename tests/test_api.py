@@ -232,3 +232,15 @@ def test_the_notebook_runs_top_to_bottom(tmp_path):
     images = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if "image/png" in o.get("data", {})]
     assert len(images) == 3  # contrast curve, modal RMS, mean image
     assert list((tmp_path / "outputs" / "train" / "svc_static").glob("*/eval/*/summary.json"))
+
+
+def test_the_evaluated_controller_of_a_run_none_evaluation_is_its_first_in_the_evaluations_order():
+    """``run=none``: the agent was not evaluated, so the evaluation is about its first controller in
+    the order it ran them (``controller_order``: phase diversity), not the alphabetical first key of
+    ``summary.json``'s sorted mapping (``fitting``)."""
+    from po4ncpa_cli.io.summary import primary_controller
+
+    order = ["phase_diversity", "open_loop", "fitting", "fitting_delay"]
+    summary = {"agent": "po4ncpa", "controller_order": order, "controllers": {name: {} for name in sorted(order)}}
+    assert primary_controller(summary) == "phase_diversity"
+    assert primary_controller(summary | {"agent": "fitting"}) == "fitting"  # an evaluated agent is the one

@@ -189,5 +189,9 @@ def read_analysis(path: Path) -> dict[str, Any]:
 
 def primary_controller(summary: dict[str, Any]) -> str:
     """The controller an evaluation is about: its agent, or (an evaluation of ``run=none``, whose
-    agent was not evaluated) its first controller."""
-    return summary["agent"] if summary["agent"] in summary["controllers"] else next(iter(summary["controllers"]))
+    agent was not evaluated) its first controller in the evaluation's own order
+    (``controller_order``; ``summary.json`` is written with sorted keys, so the mapping's first
+    key is the alphabetical first: ``fitting`` where phase diversity was evaluated first)."""
+    if summary["agent"] in summary["controllers"]:
+        return summary["agent"]
+    return summary.get("controller_order", list(summary["controllers"]))[0]
