@@ -29,7 +29,8 @@ from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
 
-from .io.storage import StorageError, read_episodes
+from .io.storage import read_episodes
+from .io.files import StorageError
 from .metrics import NM, mode_classes, modal_errors, retained
 
 #: Step amplitude (metres RMS) of the step-response episodes and the settling band (fraction of it).

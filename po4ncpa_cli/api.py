@@ -40,7 +40,8 @@ from .commands import subcommand_checks
 from .config import compose as compose_config
 from .errors import UserError
 from .io.resume import check_existing_run, claim_run_dir, expand_resume, hydra_quote, release_claim, resolve_latest
-from .io.storage import read_episodes, read_system, write_text_atomic
+from .io.storage import read_episodes, read_system
+from .io.files import write_text_atomic
 from .io.summary import primary_controller, read_summary
 
 #: The subcommands whose config :func:`compose` composes (``conf/<name>.yaml``).

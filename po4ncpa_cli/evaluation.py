@@ -53,8 +53,8 @@ from .io.checkpoint import SYSTEM_SECTIONS, load_agent, load_checkpoint
 from .io import summary as summary_layout
 from .io.resume import TEMPORARY, config_differences, flock_dir, override_key, resolve_latest
 from .io.run_dir import RecordedConfigError, checkpoint_path, config_path, read_config
-from .io.storage import (file_sha256, package_versions, read_attrs, read_episodes, run_metadata,
-                         write_episodes, write_json_atomic, write_text_atomic)
+from .io.storage import package_versions, read_attrs, read_episodes, run_metadata, write_episodes
+from .io.files import file_sha256, write_json_atomic, write_text_atomic
 from .metrics import radial_orders, raw_contrast, region_contrast, summarize_controller
 from .optics.system import OpticalSystem
 from .report.markdown import write_report

@@ -17,7 +17,7 @@ from omegaconf import OmegaConf
 from po4ncpa_cli import api
 from po4ncpa_cli.config import compose
 from po4ncpa_cli.errors import ConfigError, UserError
-from po4ncpa_cli.io.storage import StorageError
+from po4ncpa_cli.io.files import StorageError
 from po4ncpa_cli.metrics import FIRST_KEPT_FRAME, NM, modal_errors, modal_statistics
 
 from .conftest import tiny_training

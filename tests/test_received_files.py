@@ -25,8 +25,8 @@ from tests.conftest import evaluated_template
 
 from po4ncpa_cli.api import load_episodes
 from po4ncpa_cli.errors import UserError
-from po4ncpa_cli.io.storage import (StorageError, atomic_path, open_regular, read_attrs, read_episodes, read_system,
-                                    write_episodes, write_text_atomic)
+from po4ncpa_cli.io.storage import read_attrs, read_episodes, read_system, write_episodes
+from po4ncpa_cli.io.files import StorageError, atomic_path, open_regular, write_text_atomic
 
 SECRET = b"SECRET-0123456789-do-not-read-" * 40  # 1200 bytes of the user's own text
 TINY = ["telescope=tiny", "dm.n_modes=5", "camera.noise=false"]

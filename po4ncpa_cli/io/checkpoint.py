@@ -37,7 +37,8 @@ from omegaconf import DictConfig
 from ..config.sections import canonical_section, flatten
 from ..errors import ConfigError, UserError, first_line
 from .run_dir import RecordedConfigError, checkpoint_path, read_config
-from .storage import package_versions, write_bytes_atomic
+from .storage import package_versions
+from .files import write_bytes_atomic
 
 FORMAT = "po4ncpa-checkpoint"
 VERSION = 1

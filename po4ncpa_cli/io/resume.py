@@ -24,7 +24,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from ..config.sections import canonical, flatten
 from ..errors import ConfigError, UserError, first_line
-from .storage import open_regular
+from .files import open_regular
 from .walk import folders
 from .run_dir import (EPISODE_FILE, RecordedConfigError, check_claimable, checkpoint_dir, checkpoint_path, claim, config_path,
                       episodes_dir, hydra_dir, overrides_path, read_config)
@@ -311,7 +311,7 @@ def flock_dir(folder: Path, name: str = "train.lock", command: str = "po4ncpa tr
     return fh
 
 
-#: A temporary file of po4ncpa's atomic writer (``<name>.tmp-<pid>``, :func:`~po4ncpa_cli.io.storage.atomic_path`).
+#: A temporary file of po4ncpa's atomic writer (``<name>.tmp-<pid>``, :func:`~po4ncpa_cli.io.files.atomic_path`).
 TEMPORARY = re.compile(r".+\.tmp-\d+")
 
 

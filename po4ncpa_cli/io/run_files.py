@@ -16,6 +16,7 @@ from omegaconf import DictConfig
 from ..config import to_yaml
 from ..config.sections import TrainSpec
 from . import storage
+from .files import write_json_atomic
 from .checkpoint import save_checkpoint
 from .run_dir import checkpoint_path, episodes_dir
 from .tensorboard import ScalarLog
@@ -106,7 +107,7 @@ class RunFiles:
         """``calibration.json``: every calibration of an optical-model agent (none for the CNN one)."""
         records = getattr(agent, "calibrations", None)
         if records:
-            storage.write_json_atomic(self.run_dir / "calibration.json", records)
+            write_json_atomic(self.run_dir / "calibration.json", records)
 
     def close(self) -> None:
         if self.scalars is not None:

@@ -27,7 +27,7 @@ from .checkpoint import MALFORMED, CheckpointError, load_checkpoint
 from .resume import check_resume_dir, check_same_run, remove_stale_files, resume_target
 from .run_dir import EPISODE_FILE, checkpoint_path, read_config
 from .run_files import TrainState
-from .storage import file_sha256, write_json_atomic
+from .files import file_sha256, write_json_atomic
 
 #: Agent settings that give the networks' inputs and outputs their meaning: ``init=`` refuses a change.
 INIT_SAME_MEANING = ("obs_transform", "obs_scale", "obs_mask_radius", "command_inputs", "action_history",
@@ -45,7 +45,7 @@ def output_dir(cfg: DictConfig, run_dir: Optional[Path] = None) -> Path:
 
 def _directory(resume: Optional[str], train: TrainSpec, run_dir: Optional[Path]) -> Path:
     """The run directory, its links resolved: the folder the user names may be a link (its own
-    choice); inside it, po4ncpa follows none (:func:`~po4ncpa_cli.io.storage.atomic_path`)."""
+    choice); inside it, po4ncpa follows none (:func:`~po4ncpa_cli.io.files.atomic_path`)."""
     return _named_directory(resume, train, run_dir).expanduser().resolve()
 
 

@@ -50,20 +50,17 @@ the reset with the DM flat; the command computed from frame t acts on frame t + 
 delay). A training episode of ``sim.episode_steps = S`` commands has T = S + 1 frames; an
 evaluation episode of ``eval.<mode>.steps = T`` frames has T - 1 commands.
 
-Files are written atomically: built in memory, written to ``<name>.tmp-<pid>`` in the same
-directory, flushed, fsynced, then renamed, so a file is either complete or absent. A write
-failure (e.g. a full disk) leaves any earlier file of the same name untouched and no temporary
-file behind.
+Files are built in memory and written atomically (:mod:`.files`); a received file is opened
+only if it is a regular one, and checked before it is read: self-contained (no external or soft
+link, virtual dataset or external storage) and no dataset larger than its layout allows.
 """
 
 from __future__ import annotations
 
-import fcntl
 import io
 import json
 import math
 import os
-import stat
 from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
@@ -72,7 +69,8 @@ from typing import Any, Iterator, Mapping, NamedTuple, Optional, Sequence
 import h5py
 import numpy as np
 
-from ..errors import UserError, first_line
+from ..errors import first_line
+from .files import StorageError, open_regular, write_bytes_atomic
 from .provenance import PAPER_REFERENCE, git_commit, software_version
 
 SCHEMA = "po4ncpa-episodes"
@@ -192,51 +190,6 @@ def astropy_units(units: str, lambda_over_d_mas: Optional[float] = None) -> str:
     return ASTROPY_UNITS[units]
 
 
-class StorageError(UserError):
-    """An episode file that is missing, truncated, corrupt or not ours (one-line message; the CLI
-    prints it without traceback and exits with status 2)."""
-
-
-#: What :func:`open_regular` names a file that is not a regular one, by its ``stat`` type.
-_FILE_KINDS = ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISDIR, "a directory"), (stat.S_ISCHR, "a character device"),
-               (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
-
-
-def _not_regular(path, mode: int) -> Optional[str]:
-    """The one-line refusal of ``path`` whose ``st_mode`` is ``mode``, ``None`` for a regular file."""
-    if stat.S_ISREG(mode):
-        return None
-    kind = next((name for test, name in _FILE_KINDS if test(mode)), "not a plain file")
-    return f"{path}: not a regular file ({kind}); po4ncpa reads only regular files"
-
-
-def open_regular(path: Path | str, mode: str = "rb", **kwargs):
-    """Open ``path`` for reading, only if it is a regular file (a symbolic link to one is read).
-
-    A FIFO, device, socket or directory is refused with one :class:`StorageError` line
-    (``<path>: not a regular file (a FIFO); ...``) instead of blocking on it: the path is checked
-    with ``os.stat`` before it is opened, and the descriptor (opened with ``O_NONBLOCK``, which
-    a FIFO without a writer does not block on) with ``os.fstat`` after, so a file swapped in
-    between is refused too. ``mode``: ``"rb"`` or ``"r"``; ``kwargs`` go to :func:`os.fdopen`
-    (``encoding``, ``newline``). A missing or unreadable path raises the plain ``OSError``.
-    """
-    if mode not in ("r", "rb"):
-        raise ValueError(f"open_regular opens files for reading (mode 'r' or 'rb'), not {mode!r}")
-    problem = _not_regular(path, os.stat(path).st_mode)
-    if problem:
-        raise StorageError(problem)
-    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
-    try:
-        problem = _not_regular(path, os.fstat(fd).st_mode)
-        if problem:
-            raise StorageError(problem)
-        fcntl.fcntl(fd, fcntl.F_SETFL, fcntl.fcntl(fd, fcntl.F_GETFL) & ~os.O_NONBLOCK)
-        return os.fdopen(fd, mode, **kwargs)
-    except BaseException:
-        os.close(fd)
-        raise
-
-
 def package_versions() -> dict[str, str]:
     """Versions of the packages that determine results."""
     from importlib.metadata import PackageNotFoundError, version
@@ -248,65 +201,6 @@ def package_versions() -> dict[str, str]:
         except PackageNotFoundError:
             out[name] = "absent"
     return out
-
-
-def refuse_linked_target(path: Path | str, inside: Optional[Path | str] = None) -> None:
-    """One-line :class:`UserError` when a write of ``path`` would go through a symbolic link: ``path``
-    itself, or a folder of it below ``inside`` (default: its parent folder, e.g. a received
-    ``<eval>/fits/`` linked elsewhere), is a link. ``inside`` itself may be one (a run directory
-    the user named through a link). Reads only."""
-    path = Path(path)
-    folders = [path.parent] if inside is None else [p for p in path.parents
-                                                    if p != Path(inside) and p.is_relative_to(inside)]
-    for link in (path, *folders):
-        if link.is_symlink():
-            raise UserError(f"{link} is a symbolic link; po4ncpa writes {path.name} only into the folder itself, "
-                            "never through a link (replace the link by a real folder or file)")
-
-
-@contextmanager
-def atomic_path(path: Path | str, inside: Optional[Path | str] = None) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; on success fsync and rename it onto ``path``.
-
-    On any exception the temporary file is removed and ``path`` is left as it was. An OS error
-    (full disk, quota, read-only file system) comes out as one ``OSError`` naming ``path`` with
-    the plain system message, whatever library wrote the file (h5py's are several lines long).
-    A ``path`` that is a symbolic link, or whose parent folder (every folder below ``inside``,
-    when given) is one, is refused in one line (:func:`refuse_linked_target`): a write never goes
-    out of the folder being written; a stale temporary file (or link) of the same name is removed,
-    not written through.
-    """
-    path = Path(path)
-    refuse_linked_target(path, inside)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    if tmp.is_symlink() or tmp.is_file():
-        tmp.unlink()
-    try:
-        yield tmp
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-        _fsync_dir(path.parent)
-    except BaseException as exc:
-        tmp.unlink(missing_ok=True)
-        if isinstance(exc, OSError) and exc.errno:
-            raise OSError(exc.errno, os.strerror(exc.errno), str(path)) from None
-        raise
-
-
-def _fsync_dir(folder: Path) -> None:
-    """Make a rename durable (a crash of the machine, not only of the process, keeps it)."""
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:  # pragma: no cover - platforms without directory descriptors
-        return
-    try:
-        os.fsync(fd)
-    except OSError:  # pragma: no cover - file systems that refuse it
-        pass
-    finally:
-        os.close(fd)
 
 
 def episode_file_metadata(optics) -> dict[str, Any]:
@@ -724,33 +618,6 @@ def read_system(path: Path | str) -> tuple[dict[str, np.ndarray], dict[str, str]
     return system, units
 
 
-def write_bytes_atomic(path: Path | str, data, inside: Optional[Path | str] = None) -> Path:
-    """Write ``data`` (bytes or a buffer, built in memory) atomically with plain file I/O, so that
-    a full disk is one ``OSError`` (ENOSPC), whatever library serialised the data; ``inside``: as
-    :func:`atomic_path` (no link below it, default: the parent folder)."""
-    path = Path(path)
-    with atomic_path(path, inside) as tmp:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-    return path
-
-
-def write_json_atomic(path: Path | str, obj: Any, inside: Optional[Path | str] = None) -> Path:
-    """Write ``obj`` as indented JSON, atomically (``inside``: as :func:`atomic_path`)."""
-    path = Path(path)
-    with atomic_path(path, inside) as tmp:
-        tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
-    return path
-
-
-def write_text_atomic(path: Path | str, text: str, inside: Optional[Path | str] = None) -> Path:
-    """Write ``text`` atomically (``inside``: as :func:`atomic_path`)."""
-    path = Path(path)
-    with atomic_path(path, inside) as tmp:
-        tmp.write_text(text)
-    return path
-
-
 def run_metadata(cfg, optics) -> dict[str, Any]:
     """Root attributes every episode file of a run carries: resolved config YAML, seed, and the
     system's metadata (:func:`episode_file_metadata`)."""
@@ -759,15 +626,3 @@ def run_metadata(cfg, optics) -> dict[str, Any]:
     return {"config_yaml": to_yaml(cfg), "seed": int(cfg.seed), **episode_file_metadata(optics)}
 
 
-def file_sha256(path: Optional[Path]) -> str:
-    """SHA-256 of a file (a checkpoint), or ``"none"`` for a controller without one; a FIFO or
-    device is refused in one line (:func:`open_regular`)."""
-    import hashlib
-
-    if path is None:
-        return "none"
-    digest = hashlib.sha256()
-    with open_regular(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()

@@ -17,7 +17,7 @@ from typing import Any, Optional
 
 from ..config.checks import CORONAGRAPHS, NCPA_MODES
 from ..errors import UserError, first_line
-from .storage import open_regular
+from .files import open_regular
 from .names import name_problem
 
 SCHEMA = "po4ncpa-eval-summary"

@@ -20,7 +20,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..errors import UserError, first_line
-from .storage import open_regular, write_text_atomic
+from .files import open_regular, write_text_atomic
 
 LOG_COLUMNS = ("episode", "frames", "phase", "mean_strehl", "mean_reward", "mean_residual_rms_nm", "dynamics_loss",
                "policy_loss", "wall_time_s", "episode_sim_s", "episode_agent_s", "episode_train_s", "episode_io_s",
@@ -69,7 +69,7 @@ def read_log_rows(path: Path) -> list[dict[str, Any]]:
     """Rows of a CSV log with a header row: numbers as floats, other cells as text ('' if empty).
 
     A file that is not UTF-8 CSV, or a row with more cells than the header, or not a regular file
-    (a FIFO: :func:`~po4ncpa_cli.io.storage.open_regular`), is a one-line
+    (a FIFO: :func:`~po4ncpa_cli.io.files.open_regular`), is a one-line
     :class:`~po4ncpa_cli.errors.UserError` naming it."""
     try:
         with open_regular(path, "r", newline="", encoding="utf-8") as fh:

@@ -28,7 +28,8 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from ..io.storage import MAS_PER_RAD, StorageError, atomic_path, read_episodes
+from ..io.storage import MAS_PER_RAD, read_episodes
+from ..io.files import StorageError, atomic_path
 from ..metrics import azimuthal_orders, contrast_curves, modal_errors, rmse_per_frame
 
 LABELS = {"po4ncpa": "PO4NCPA", "phase_diversity": "phase diversity", "open_loop": "open loop", "fitting": "fitting",

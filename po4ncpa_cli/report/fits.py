@@ -25,7 +25,8 @@ from pathlib import Path
 from typing import Any, Mapping, Optional
 
 from ..io.provenance import PAPER_REFERENCE, git_commit, software_version
-from ..io.storage import ORIENTATION, atomic_path, read_attrs
+from ..io.storage import ORIENTATION, read_attrs
+from ..io.files import atomic_path
 from .document import fits_text, fits_value
 from .figures import controller_order, label, read_episode_images
 

@@ -12,7 +12,7 @@ from typing import Sequence
 
 from ..errors import UserError
 from ..io.provenance import software_version
-from ..io.storage import write_text_atomic
+from ..io.files import write_text_atomic
 from .document import (Block, Bullets, Code, Figure, Heading, Link, Paragraph, Strong, Table, Text, html_attr,
                        html_text, link_target, pieces, plain, title_of)
 

@@ -33,7 +33,7 @@ from ..config.sections import magnitude_of_photons, section
 from ..errors import ConfigError, UserError
 from ..io.checkpoint import system_difference
 from ..io.resume import config_differences
-from ..io.storage import write_json_atomic, write_text_atomic
+from ..io.files import write_json_atomic, write_text_atomic
 from ..io.summary import primary_controller, read_analysis, read_summary
 from ..io.train_log import read_csv_columns, read_log_rows
 from .figures import (controller_order, figure_magnitude_sweep, figure_mean_command, figure_modal_mean,

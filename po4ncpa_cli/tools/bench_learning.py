@@ -43,7 +43,8 @@ from ..evaluation import evaluate_run as po4ncpa_evaluate
 from ..evaluation import load_run_config
 from ..io.checkpoint import load_checkpoint
 from ..io.run_dir import checkpoint_path, read_config
-from ..io.storage import read_episodes, write_json_atomic
+from ..io.storage import read_episodes
+from ..io.files import write_json_atomic
 from ..io.train_log import read_csv_columns
 from ..metrics import NM, mode_class_rms, modal_errors, retained
 from ..runner import FIRST_KEPT_FRAME

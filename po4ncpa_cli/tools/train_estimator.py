@@ -25,7 +25,7 @@ from ..config.sections import section
 from ..errors import ConfigError, UserError
 from ..estimation.learned import EstimatorSettings
 from ..estimation.training import train_estimator
-from ..io.storage import atomic_path
+from ..io.files import atomic_path
 from ..ncpa.screens import STREAM_PRIOR
 from ..ncpa.statistics import estimate_mode_std
 from ..optics.model import OpticalModel
