@@ -3,6 +3,7 @@
 The run directory (Hydra's output directory, ``outputs/train/<coronagraph>_<ncpa>/<time>``, or
 ``train.run_dir``) receives::
 
+    .po4ncpa-run              the claim: a training writes only into a folder it claims (io/run_dir.py)
     .hydra/                   resolved config and overrides (written by Hydra)
     checkpoints/latest.pt     everything to resume (see po4ncpa_cli.io.checkpoint)
     checkpoints/best.pt       networks of the best validation Strehl so far
