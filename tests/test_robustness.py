@@ -1385,6 +1385,13 @@ CASES: list[Case] = [
          ["evaluate", "run=none", "telescope.pupil_pixels=1024"],
          "po4ncpa: error: this command needs about 29.7 GiB of memory, more than the 16.0 GiB available (largest: the "
          "optical system, 27.2 GiB): reduce telescope.pupil_pixels", inject=machine_of(16)),
+    Case("analyze-run-none", "analyze an evaluation without a trained run (run=none): it wrote 'What the policy does' "
+         "for fitting + delay and rewrote report.md", ["analyze", "run={tmp}/run"],
+         "po4ncpa: error: {tmp}/run/eval/...: an evaluation without a trained run (run=none); po4ncpa analyze reads a "
+         "trained policy's evaluation (run=<train run> or its eval directory)",
+         setup=summary_edited(lambda s: s.update(run=None)),
+         check=lambda tmp: [not any((d / n).exists() for n in ("analysis.md", "analysis.json", "report.md"))
+                            or (_ for _ in ()).throw(AssertionError(d)) for d in (tmp / "run" / "eval").iterdir()]),
     Case("analyze-summary-config", "analyze an evaluation whose summary.json records 1e8 frames per episode (the "
          "step responses would never end)", ["analyze", "run={tmp}/ev"],
          "po4ncpa: error: {tmp}/ev/summary.json: its recorded config is not valid (sim.episode_steps=100000000 is not "

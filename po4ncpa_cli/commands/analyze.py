@@ -57,6 +57,9 @@ def analyze(target: Path, nperseg: int = 128, log=print) -> list[Path]:
     if summary["ncpa_mode"] == "dynamic" and present:
         files = {name: Path(eval_dir) / summary["files"][name] for name in present}
         curves = an.rejection_curves(files, discard, float(cfg.camera.frame_rate_hz), noll, nperseg)
+    if summary.get("run") is None:  # its files read and checked; nothing simulated or written (report.md included)
+        raise UserError(f"{eval_dir}: an evaluation without a trained run (run=none); po4ncpa analyze reads a "
+                        "trained policy's evaluation (run=<train run> or its eval directory)")
     n = len(noll)
     sim = Simulator(cfg, num_envs=2 * n)
     spec = AgentSpec.from_simulator(sim)
@@ -66,9 +69,6 @@ def analyze(target: Path, nperseg: int = 128, log=print) -> list[Path]:
             continue
         if name == agent_name:
             run_dir = train_run_of(eval_dir, summary, follow_record=True)
-            if summary.get("run") is None:
-                raise UserError(f"{eval_dir}: an evaluation without a trained run (run=none); po4ncpa analyze reads "
-                                "a trained policy's evaluation")
             if run_dir is None:
                 raise UserError(f"{eval_dir}: the train run it evaluated ({summary['run']}) is not there any more")
             agent, _ = load_trained_agent(run_dir, cfg, spec, resolve_device(str(cfg.device)),
