@@ -795,6 +795,26 @@ def latest_is_not_the_future_one(tmp: Path) -> None:
     assert list((tmp / "outputs" / "a").rglob("report.md")) and not list((tmp / "outputs" / "b").rglob("report.md"))
     shutil.rmtree(tmp / "outputs")  # (the rejected-command check of other cases looks for it)
 
+def outputs_with_a_loose_evaluation(tmp: Path) -> None:
+    """``tmp/outputs``: a trained run's evaluation under ``train/`` and a ``run=none`` evaluation
+    under ``evaluate/`` (outside any run's ``eval/``), as po4ncpa writes them."""
+    eval_dir = evaluated_run(tmp)
+    (tmp / "outputs" / "train").mkdir(parents=True)
+    loose = tmp / "outputs" / "evaluate" / "svc_static" / "2026-12-22_10-00-00"
+    loose.parent.mkdir(parents=True)
+    shutil.copytree(eval_dir, loose)
+    summary = json.loads((loose / "summary.json").read_text())
+    summary["run"] = None
+    (loose / "summary.json").write_text(json.dumps(summary))
+    shutil.move(str(tmp / "run"), str(tmp / "outputs" / "train" / "run"))
+
+
+def index_holds_both(tmp: Path) -> None:
+    index = (tmp / "outputs" / "index.md").read_text()
+    assert "evaluate/svc_static/2026-12-22_10-00-00/report.md" in index and "train/run/eval/" in index, index
+    assert index.startswith("# 2 evaluations under outputs"), index.splitlines()[0]
+    shutil.rmtree(tmp / "outputs")  # (the rejected-command check of other cases looks for it)
+
 #: A two-batch evaluation of a dummy run (open loop only), and the command that resumes it into {tmp}/ev.
 BATCH_ARGS = ["eval.static.episodes=2", "eval.static.steps=4", "eval.static.discard=1", "evaluate.batch_episodes=1",
               "evaluate.controllers=[open_loop]", "evaluate.report=false"]
@@ -1779,6 +1799,9 @@ CASES: list[Case] = [
     Case("report-analysis-missing-key", "analysis.json without its controllers", ["report", "run={tmp}/run"],
          "po4ncpa: error: {tmp}/run/eval/.../analysis.json: not a valid po4ncpa analysis (controllers is missing)",
          setup=evaluation_file("analysis.json", b"{}")),
+    Case("report-outputs-loose-evaluations", "`report run=outputs` where `run=none` evaluations sit in "
+         "`outputs/evaluate/` (left out without a word; the page titled 'The paper's four experiments')",
+         ["report", "run={tmp}/outputs"], "", exit=0, setup=outputs_with_a_loose_evaluation, check=index_holds_both),
     Case("report-fits-symlink", "evaluation whose fits/ is a symbolic link to a folder of the user's",
          ["report", "run={tmp}/run"],
          "po4ncpa: error: {tmp}/run/eval/.../fits is a symbolic link; po4ncpa writes open_loop_coronagraphic.fits only "

@@ -43,7 +43,7 @@ from .fits import write_fits
 from .paper import PAPER, PAPER_NCPA_RMS_NM, PAPER_PROTOCOL
 from .document import Block, Bullets, Code, Figure, Heading, Link, Paragraph, Strong, Table, csv_cell, to_markdown
 from .html import write_html
-from .walk import evaluated_runs
+from .walk import evaluations_below
 
 
 def is_eval_dir(path: Path) -> bool:
@@ -411,7 +411,7 @@ def write_index(root: Path, eval_dirs: list[Path], formats: Sequence[str] = ("pn
             pairs += [Heading(2, f"SVC and VVC, {mode} NCPA: RMS modal error per mode"),
                       Figure(f"SVC | VVC {mode}", fig.name)]
     blocks: list[Block] = [
-        Heading(1, "The paper's four experiments: this reproduction next to Taskin et al. 2026"),
+        Heading(1, _index_title([s for *_, s in entries], root)),
         Table(["experiment", *COMPARISON_HEADER], rows),
         Paragraph("Strehl: of the time-averaged noise-free PSF; RMSE: over the controlled modes, median ± std over the "
                   "retained frames; paper values from its Sec. 3 text (— where it gives none). Every experiment's "
@@ -546,11 +546,25 @@ def _joined(items: Sequence[Any], sep: str) -> list[Any]:
     return out
 
 
+#: The index of a folder holding exactly the paper's four experiments, and those experiments.
+PAPER_INDEX_TITLE = "The paper's four experiments: this reproduction next to Taskin et al. 2026"
+PAPER_EXPERIMENTS = {(c, m) for c in ("svc", "vvc") for m in ("static", "dynamic")}
+
+
+def _index_title(summaries: list[dict], root: Path) -> str:
+    """The index's title by what it holds: the paper's four experiments, or how many evaluations."""
+    held = [(s["coronagraph"], s["ncpa_mode"]) for s in summaries]
+    if len(held) == len(PAPER_EXPERIMENTS) and set(held) == PAPER_EXPERIMENTS:
+        return PAPER_INDEX_TITLE
+    return f"{len(held)} evaluation{'s' if len(held) != 1 else ''} under {root.name}: next to Taskin et al. 2026"
+
+
 def report_sources(target: Path) -> list[Path]:
     """The evaluation directories ``po4ncpa report run=<target>`` reports on: ``target`` itself (an
     eval dir), a train run's latest evaluation, or each run's latest under a directory of runs.
-    One-line :class:`UserError` when there is none, or for a folder tree deeper than
-    :data:`~.walk.MAX_DEPTH` (:func:`~.walk.evaluated_runs`)."""
+    with the evaluations outside any run's ``eval/`` there (``po4ncpa evaluate run=none``'s,
+    ``outputs/evaluate/...``). One-line :class:`UserError` when there is none, or for a folder
+    tree deeper than :data:`~po4ncpa_cli.io.walk.MAX_DEPTH` (:func:`~.walk.evaluations_below`)."""
     target = Path(target)
     if not target.is_dir():
         raise UserError(f"run={target}: no such directory")
@@ -562,7 +576,8 @@ def report_sources(target: Path) -> list[Path]:
             raise UserError(f"run={target}: no evaluation yet (no eval/<time>/summary.json); "
                             f"run `po4ncpa evaluate run={target}` first")
         return [latest]
-    evals = [e for e in (latest_eval_dir(r) for r in evaluated_runs(target)) if e is not None]
+    runs, loose = evaluations_below(target)
+    evals = [e for e in (latest_eval_dir(r) for r in runs) if e is not None] + loose
     if not evals:
         raise UserError(f"run={target}: neither an evaluation, a train run, nor a directory of evaluated runs")
     return evals

@@ -9,13 +9,17 @@ from pathlib import Path
 from ..io.walk import MAX_DEPTH, folders
 
 
-def evaluated_runs(target: Path, max_depth: int = MAX_DEPTH) -> list[Path]:
-    """The folders at or below ``target`` holding an ``eval/<name>/summary.json``, sorted (what
-    ``{p.parent.parent.parent for p in target.rglob("eval/*/summary.json")}`` gave). One-line
-    :class:`~po4ncpa_cli.errors.UserError` for a folder deeper than ``max_depth`` levels below
-    ``target``."""
-    found = set()
+def evaluations_below(target: Path, max_depth: int = MAX_DEPTH) -> tuple[list[Path], list[Path]]:
+    """``(runs, loose)``, sorted, below ``target`` (itself included): the folders holding an
+    ``eval/<name>/summary.json`` (train runs and their evaluations), and the evaluations outside
+    any run's ``eval/`` (``po4ncpa evaluate run=none``: ``outputs/evaluate/<system>/<time>/``).
+    One-line :class:`~po4ncpa_cli.errors.UserError` for a folder deeper than ``max_depth`` levels
+    below ``target``."""
+    runs, loose = set(), set()
     for folder, entries in folders(Path(target), f"run={target}", max_depth):
-        if any(e.name == "eval" for e in entries) and any(folder.glob("eval/*/summary.json")):
-            found.add(folder)
-    return sorted(found)
+        names = {e.name for e in entries}
+        if "eval" in names and any(folder.glob("eval/*/summary.json")):
+            runs.add(folder)
+        if "summary.json" in names and folder.parent.name != "eval":
+            loose.add(folder)
+    return sorted(runs), sorted(loose)
