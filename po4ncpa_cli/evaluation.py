@@ -51,10 +51,10 @@ from .errors import ConfigError, UserError, first_line, terminate_as_interrupt
 from .evaluation_settings import EVALUATION_CHECKS, EvalSettings, EvaluateSettings
 from .io.checkpoint import SYSTEM_SECTIONS, load_agent, load_checkpoint
 from .io import summary as summary_layout
-from .io.resume import TEMPORARY, config_differences, flock_dir, override_key, resolve_latest
+from .io.resume import config_differences, flock_dir, override_key, resolve_latest
 from .io.run_dir import RecordedConfigError, checkpoint_path, config_path, read_config
 from .io.storage import package_versions, read_attrs, read_episodes, run_metadata, write_episodes
-from .io.files import file_sha256, write_json_atomic, write_text_atomic
+from .io.files import TEMPORARY, file_sha256, matching_files, write_json_atomic, write_text_atomic
 from .metrics import radial_orders, raw_contrast, region_contrast, summarize_controller
 from .optics.system import OpticalSystem
 from .report.markdown import write_report
@@ -389,7 +389,7 @@ def prepare_eval_dir(eval_dir: Path, cfg: DictConfig, overrides: Sequence[str]) 
         # config.yaml is written last: a directory holding only overrides.yaml was never started;
         # a kill while it wrote its two records leaves their temporary files
         started = [p for p in eval_dir.iterdir() if p.name not in ("eval.lock", "overrides.yaml")]
-        if any(not (RECORD_TEMPORARY.fullmatch(p.name) and p.is_file() and not p.is_symlink()) for p in started):
+        if set(started) - set(matching_files(eval_dir, RECORD_TEMPORARY)):
             raise UserError(f"{eval_dir} is not empty and holds no evaluation (no config.yaml): choose another "
                             "evaluate.out_dir")
         for p in started:
@@ -402,10 +402,8 @@ def prepare_eval_dir(eval_dir: Path, cfg: DictConfig, overrides: Sequence[str]) 
         raise UserError(f"{parts} is a symbolic link; po4ncpa writes and cleans an evaluation's {PARTS_DIR}/ only "
                         "inside the evaluation (replace the link by the folder itself)")
     # what a killed writer of this evaluation left: its own temporary files, never through a link
-    for folder in (eval_dir, parts):
-        for stale in (folder.iterdir() if folder.is_dir() else ()):
-            if TEMPORARY.fullmatch(stale.name) and stale.is_file() and not stale.is_symlink():
-                stale.unlink(missing_ok=True)
+    for stale in matching_files(eval_dir, TEMPORARY) + matching_files(parts, TEMPORARY):
+        stale.unlink(missing_ok=True)
     diff = evaluation_differences(saved, cfg)
     if diff:
         key, was, now = diff[0]

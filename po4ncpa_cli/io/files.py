@@ -16,6 +16,7 @@ import fcntl
 import hashlib
 import json
 import os
+import re
 import stat
 from contextlib import contextmanager
 from pathlib import Path
@@ -81,6 +82,20 @@ def refuse_linked_target(path: Path | str, inside: Optional[Path | str] = None) 
         if link.is_symlink():
             raise UserError(f"{link} is a symbolic link; po4ncpa writes {path.name} only into the folder itself, "
                             "never through a link (replace the link by a real folder or file)")
+
+
+#: A temporary file of :func:`atomic_path` (``<name>.tmp-<pid>``), which a killed writer leaves.
+TEMPORARY = re.compile(r".+\.tmp-\d+")
+
+
+def matching_files(folder: Path, pattern: re.Pattern) -> list[Path]:
+    """The regular files directly in ``folder`` whose names match ``pattern`` in full, none of
+    them a link; none at all when ``folder`` is a link or not a folder (what a clean-up may
+    remove: nothing through a link)."""
+    folder = Path(folder)
+    if folder.is_symlink() or not folder.is_dir():
+        return []
+    return [p for p in folder.iterdir() if pattern.fullmatch(p.name) and p.is_file() and not p.is_symlink()]
 
 
 @contextmanager

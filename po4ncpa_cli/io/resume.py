@@ -24,7 +24,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from ..config.sections import canonical, flatten
 from ..errors import ConfigError, UserError, first_line
-from .files import open_regular
+from .files import TEMPORARY, matching_files, open_regular
 from .walk import folders
 from .run_dir import (EPISODE_FILE, RecordedConfigError, check_claimable, checkpoint_dir, checkpoint_path, claim, config_path,
                       episodes_dir, hydra_dir, overrides_path, read_config)
@@ -311,24 +311,14 @@ def flock_dir(folder: Path, name: str = "train.lock", command: str = "po4ncpa tr
     return fh
 
 
-#: A temporary file of po4ncpa's atomic writer (``<name>.tmp-<pid>``, :func:`~po4ncpa_cli.io.files.atomic_path`).
-TEMPORARY = re.compile(r".+\.tmp-\d+")
-
-
 def remove_stale_files(run_dir: Path, keep_episode_files: list[str]) -> list[Path]:
     """In a claimed run directory (:func:`~po4ncpa_cli.io.run_dir.claim`): temporary files of a
-    killed writer (:data:`TEMPORARY`), and training episode files the checkpoint does not list
-    (written after it, so written again by the resumed run); returns what was removed. Never
-    through a link: a linked folder or file is left alone."""
-    removed = []
-    for folder in (run_dir, checkpoint_dir(run_dir), episodes_dir(run_dir)):
-        if folder.is_symlink() or not folder.is_dir():
-            continue
-        removed += [p for p in folder.iterdir() if TEMPORARY.fullmatch(p.name) and p.is_file() and not p.is_symlink()]
-    episodes = episodes_dir(run_dir)
-    if episodes.is_dir() and not episodes.is_symlink():
-        removed += [p for p in episodes.iterdir() if EPISODE_FILE.fullmatch(p.name) and p.name not in keep_episode_files
-                    and p.is_file() and not p.is_symlink()]
+    killed writer (:data:`~po4ncpa_cli.io.files.TEMPORARY`), and training episode files the
+    checkpoint does not list (written after it, so written again by the resumed run); returns
+    what was removed. Never through a link (:func:`~po4ncpa_cli.io.files.matching_files`)."""
+    removed = [p for folder in (run_dir, checkpoint_dir(run_dir), episodes_dir(run_dir))
+               for p in matching_files(folder, TEMPORARY)]
+    removed += [p for p in matching_files(episodes_dir(run_dir), EPISODE_FILE) if p.name not in keep_episode_files]
     for p in removed:
         p.unlink(missing_ok=True)
     return removed
