@@ -503,8 +503,9 @@ def _main(argv: Optional[Sequence[str]] = None) -> None:
                 if run_dir is not None:
                     claim_run_dir(run_dir)
                 check_existing_run(cfg, multirun)
-            if sub == "inspect" and cfg is not None and _fixed_run_dir(cfg) is not None:
-                claim(_fixed_run_dir(cfg), hydra_started=False, command="po4ncpa inspect")  # its figures go there
+            figures_dir = _fixed_run_dir(cfg) if sub == "inspect" and cfg is not None else None
+            if figures_dir is not None:
+                claim(figures_dir, hydra_started=False, command="po4ncpa inspect")  # its figures go there
         except (ConfigError, UserError) as exc:
             release_claim()
             fail(str(exc))

@@ -310,8 +310,9 @@ class MapEstimator:
         cov = torch.linalg.inv(Lam) * rho[None, :, None] * rho[None, None, :] + torch.diag(self.change_var)
         self.old = (mu * rho, torch.linalg.inv(cov))
 
-    def _slope(self) -> Optional[torch.Tensor]:
-        """Least-squares slope ``(B, n)`` radians per frame of the last ``prediction_frames`` estimates."""
+    def rate(self) -> Optional[torch.Tensor]:
+        """``prediction: linear``: the least-squares slope ``(B, n)`` radians per frame of the last
+        ``prediction_frames`` estimates; else (or before two estimates) None."""
         if self.prediction != "linear" or len(self.estimates) < 2:
             return None
         e = torch.stack(self.estimates[-self.prediction_frames:])                 # (m, B, n)
@@ -396,11 +397,6 @@ class MapEstimator:
             self.restarts += int(keep.sum())
         return c_hat, H0, g0
 
-
-    def rate(self) -> Optional[torch.Tensor]:
-        """``prediction: linear``: the least-squares slope ``(B, n)`` radians per frame of the last
-        ``prediction_frames`` estimates; else (or before two estimates) None."""
-        return self._slope()
 
     def mean_age(self) -> float:
         """The window's weighted mean age (frames between the newest frame and the frames fitted)."""
